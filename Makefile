@@ -1,0 +1,31 @@
+# Entry points for a fresh machine. `make test` is what CI runs (.ci/run).
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+
+.PHONY: test bench system-deps clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	touch $@
+
+# tshark decodes the pcap files our recorder writes (tests assert on its output).
+system-deps:
+	@command -v tshark >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    echo "installing tshark (Debian package)"; \
+	    echo "wireshark-common wireshark-common/install-setuid boolean false" | debconf-set-selections; \
+	    DEBIAN_FRONTEND=noninteractive apt-get update -qq && \
+	    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends tshark >/dev/null; \
+	  else echo "tshark missing: run 'sudo make system-deps' (apt-get install tshark)"; exit 1; fi; }
+
+test: $(VENV)/.installed system-deps
+	$(PY) -m pytest -q
+
+bench: $(VENV)/.installed
+	$(PY) -m tools.bench_protocol
+
+clean:
+	rm -rf $(VENV) .pytest_cache

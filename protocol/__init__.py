@@ -1,0 +1,1 @@
+"""MAVLink transport layer: codec use, sans-I/O endpoints, clocks, link fault models, drivers."""

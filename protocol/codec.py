@@ -1,0 +1,147 @@
+"""pymavlink used purely as a codec.
+
+We import one generated dialect module directly (ardupilotmega, a superset of common, so PX4 and
+ArduPilot traffic both decode) instead of going through `mavutil`, whose process-wide globals and
+MAVLINK20/MAVLINK_DIALECT environment variables switch behaviour for everything in the process.
+
+`FrameParser` wraps one pymavlink parser per peer and turns everything pymavlink lets through that
+is not a valid MAVLink 2 message into a counted drop reason:
+
+* garbage, bad magic, bad CRC, wrong length, unknown incompat flags (pymavlink's "bad data");
+* unknown message ids: pymavlink returns `MAVLink_unknown` *before* any CRC check, so such frames
+  are unverified bytes and are dropped, never delivered;
+* payload length 0: the spec always sends the first payload byte, and pymavlink would otherwise
+  zero-fill and deliver an all-zero message (e.g. "fly to 0,0,0 in frame 0");
+* MAVLink 1 frames, unless accepted explicitly;
+* truncated frames at the end of a datagram.
+
+After a frame fails to decode, the parser rewinds to the byte after that frame's magic, so an
+inflated length byte cannot swallow the valid packets that follow it in the same datagram.
+"""
+from __future__ import annotations
+
+from collections import Counter
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+# pymavlink reads MAV_IGNORE_CRC from the environment at import; a stray variable must not turn
+# CRC checking off for our endpoints.
+mavlink.MAVLINK_IGNORE_CRC = 0
+
+MAGIC_V1 = 0xFE
+MAGIC_V2 = 0xFD
+_HEADER_V1_MIN = mavlink.HEADER_LEN_V1 + 2  # pymavlink's initial expected_length
+
+# Drop reasons, as counted per peer address. Keep these names stable: they appear in reports.
+DROP_REASONS = (
+    "bad_prefix",
+    "bad_crc",
+    "bad_length",
+    "bad_incompat_flags",
+    "bad_signature",
+    "undecodable",
+    "truncated",
+    "unknown_msgid",
+    "empty_payload",
+    "mavlink1",
+    "parser_error",
+)
+
+
+def new_mav(system_id: int, component_id: int) -> mavlink.MAVLink:
+    """A pymavlink codec object with no file attached: packs and parses bytes, does no I/O."""
+    mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+    mav.robust_parsing = True  # return bad data as objects instead of raising
+    return mav
+
+
+def _reason_of_bad_data(text: str) -> str:
+    # pymavlink reports decode failures only as strings; this maps them to counters (not dispatch).
+    if text == "Bad prefix":
+        return "bad_prefix"
+    if "CRC" in text:
+        return "bad_crc"
+    if "length" in text:
+        return "bad_length"
+    if "incompat_flags" in text:
+        return "bad_incompat_flags"
+    if "signature" in text:
+        return "bad_signature"
+    return "undecodable"
+
+
+class FrameParser:
+    """Parser state for one peer address; errors here cannot affect another peer's stream.
+
+    `datagram_framing=True` (UDP): every datagram holds whole packets, so bytes left over at its end
+    are a truncated frame and are dropped. `False` (TCP): a frame may continue in the next chunk.
+    """
+
+    __slots__ = ("_mav", "datagram_framing", "accept_mavlink1", "drops", "_resyncing")
+
+    def __init__(self, datagram_framing: bool = True, accept_mavlink1: bool = False) -> None:
+        self._mav = new_mav(0, 0)
+        self.datagram_framing = datagram_framing
+        self.accept_mavlink1 = accept_mavlink1
+        self.drops: Counter[str] = Counter()
+        self._resyncing = False
+
+    def feed(self, data: bytes) -> list[mavlink.MAVLink_message]:
+        """Valid messages in `data`, in order; everything else is counted in `drops`."""
+        out: list[mavlink.MAVLink_message] = []
+        try:
+            if self.datagram_framing:
+                self._resyncing = False
+            self._parse(data, out)
+            if self.datagram_framing:
+                while self._mav.buf_len() > 0:
+                    # The rest of the datagram is an incomplete frame: drop it, but look for a
+                    # packet starting inside it (a frame with an inflated length byte).
+                    self._count("truncated")
+                    self._replace_buffer(self._pending_bytes()[1:])
+                    self._parse(b"", out)
+        except Exception:  # noqa: BLE001 - hostile input must never escape the endpoint
+            self.drops["parser_error"] += 1
+            self._mav = new_mav(0, 0)
+        return out
+
+    def _parse(self, data: bytes, out: list) -> None:
+        parse_char = self._mav.parse_char
+        m = parse_char(data)
+        while m is not None:
+            msg_id = m._header.msgId if hasattr(m, "_header") else m.get_msgId()
+            if msg_id < 0:  # pymavlink's BAD_DATA (-1) and UNKNOWN (-2) pseudo messages
+                reason = "unknown_msgid" if msg_id == mavlink.MAVLINK_MSG_ID_UNKNOWN else _reason_of_bad_data(m.reason)
+                self._count(reason)
+                if reason != "bad_prefix":
+                    # The claimed frame was consumed whole; put back all of it but its magic byte
+                    # so a packet hidden behind an inflated length is still found.
+                    self._replace_buffer(bytes(m.data[1:]) + self._pending_bytes())
+            else:
+                self._resyncing = False
+                if m._header.mlen == 0:
+                    self.drops["empty_payload"] += 1
+                elif m._msgbuf[0] == MAGIC_V1 and not self.accept_mavlink1:
+                    self.drops["mavlink1"] += 1
+                else:
+                    out.append(m)
+            m = parse_char(b"")
+
+    def _count(self, reason: str) -> None:
+        # One corrupted region counts once: bytes skipped while resynchronising inside it (and
+        # false frame starts found there) are part of the same damage.
+        if not self._resyncing:
+            self.drops[reason] += 1
+            self._resyncing = True
+
+    # pymavlink keeps unparsed bytes in buf[buf_index:] and the length it waits for in
+    # expected_length; these two helpers are the only places that touch them.
+    def _pending_bytes(self) -> bytes:
+        mav = self._mav
+        return bytes(mav.buf[mav.buf_index:])
+
+    def _replace_buffer(self, data: bytes) -> None:
+        mav = self._mav
+        mav.buf = bytearray(data)
+        mav.buf_index = 0
+        mav.expected_length = _HEADER_V1_MIN

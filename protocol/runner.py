@@ -1,0 +1,183 @@
+"""Driver-independent glue: runs an Endpoint on a Scheduler and moves datagrams through link paths.
+
+The same two classes serve both drivers: on real time the scheduler is the asyncio event loop and
+the sink is a socket; on virtual time the scheduler is `VirtualScheduler` and the sink is the
+in-memory network.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Hashable, Protocol
+
+import numpy as np
+
+from .clock import Scheduler
+from .endpoint import Endpoint
+
+Address = Hashable
+Sink = Callable[[bytes, Address, Address], None]  # (datagram, src, dst)
+
+
+class PacketRecorder(Protocol):
+    def write(self, t_unix_s: float, src: Any, dst: Any, datagram: bytes, dropped: bool = False) -> None: ...
+
+
+class PacketLog(Protocol):
+    def write(self, t_unix_s: float, packet: bytes) -> None: ...
+
+
+@dataclass
+class PathStats:
+    """What one direction of a link did to the datagrams offered to it."""
+
+    sent: int = 0
+    delivered: int = 0
+    lost: int = 0
+    duplicated: int = 0
+    delay_sum_s: float = 0.0
+
+    @property
+    def mean_latency_s(self) -> float:
+        return self.delay_sum_s / self.delivered if self.delivered else 0.0
+
+    def as_dict(self) -> dict:
+        return {"sent": self.sent, "received": self.delivered, "lost": self.lost,
+                "duplicated": self.duplicated, "mean_latency_ms": round(self.mean_latency_s * 1e3, 3)}
+
+
+class LinkPath:
+    """One direction of a link: a fault model (optional) and a capture point (optional).
+
+    A pcap recorder sees each datagram when it actually leaves the path (after the model's delay),
+    and a datagram the model dropped at the moment it was dropped, marked as dropped."""
+
+    def __init__(self, scheduler: Scheduler, sink: Sink, model: Any = None, rng: np.random.Generator | None = None,
+                 pcap: PacketRecorder | None = None, epoch_offset_s: float = 0.0) -> None:
+        if model is not None and rng is None:
+            raise ValueError("a fault model needs an rng (seed it from the run seed)")
+        self.scheduler = scheduler
+        self.sink = sink
+        self.model = model
+        self.rng = rng
+        self.pcap = pcap
+        self.epoch_offset_s = epoch_offset_s
+        self.stats = PathStats()
+
+    def push(self, datagram: bytes, src: Address, dst: Address) -> None:
+        stats = self.stats
+        stats.sent += 1
+        if self.model is None:
+            self._deliver(datagram, src, dst, 0.0)
+            return
+        now = self.scheduler.time()
+        deliveries = self.model.transmit(datagram, now, self.rng)
+        if not deliveries:
+            stats.lost += 1
+            if self.pcap is not None:
+                self.pcap.write(now + self.epoch_offset_s, src, dst, datagram, True)
+            return
+        stats.duplicated += len(deliveries) - 1
+        for deliver_at, data in deliveries:
+            if deliver_at <= now:
+                self._deliver(data, src, dst, 0.0)
+            else:
+                self.scheduler.call_at(deliver_at, self._deliver, data, src, dst, deliver_at - now)
+
+    def _deliver(self, datagram: bytes, src: Address, dst: Address, delay_s: float) -> None:
+        self.stats.delivered += 1
+        self.stats.delay_sum_s += delay_s
+        if self.pcap is not None:
+            self.pcap.write(self.scheduler.time() + self.epoch_offset_s, src, dst, datagram, False)
+        self.sink(datagram, src, dst)
+
+
+MessagesHandler = Callable[[list, Address], None]
+
+
+class EndpointRunner:
+    """Keeps one endpoint's timer armed, hands its received messages to the application, and
+    flushes what it queues to `transmit(datagram, dst)`. Optionally logs valid packets to a .tlog."""
+
+    def __init__(self, endpoint: Endpoint, scheduler: Scheduler, transmit: Callable[[bytes, Address], None],
+                 on_messages: MessagesHandler | None = None, tlog: PacketLog | None = None,
+                 epoch_offset_s: float = 0.0) -> None:
+        self.endpoint = endpoint
+        self.scheduler = scheduler
+        self.transmit = transmit
+        self.on_messages = on_messages
+        self.tlog = tlog
+        self.epoch_offset_s = epoch_offset_s
+        self._timer = None
+        self._timer_at: float | None = None
+        self._closed = False
+        if tlog is not None:
+            endpoint.on_valid_packet = lambda packet: tlog.write(self.scheduler.time() + self.epoch_offset_s, packet)
+        self._rearm()
+
+    def deliver(self, datagram: bytes, source: Address, stream: bool = False) -> None:
+        """A datagram (or stream chunk) arrived from `source`."""
+        if self._closed:
+            return
+        ep = self.endpoint
+        now = self.scheduler.time()
+        msgs = ep.receive_bytes(datagram, source, now) if stream else ep.receive_datagram(datagram, source, now)
+        if msgs and self.on_messages is not None:
+            self.on_messages(msgs, source)
+        self.flush()
+
+    def send(self, msg, target_system: int | None = None) -> None:
+        self.endpoint.send(msg, target_system)
+        self.flush()
+
+    def command_long(self, target_system: int, target_component: int, command: int, params=(),
+                     timeout_s: float | None = None):
+        """Start a COMMAND_LONG now; the returned PendingCommand reports the ACK (or the timeout)."""
+        pending = self.endpoint.command_long(target_system, target_component, command, params,
+                                             self.scheduler.time(), timeout_s)
+        self.flush()
+        return pending
+
+    def command_int(self, target_system: int, target_component: int, command: int, frame: int, params=(),
+                    x: int = 0, y: int = 0, z: float = 0.0, timeout_s: float | None = None):
+        pending = self.endpoint.command_int(target_system, target_component, command, frame, params, x, y, z,
+                                            self.scheduler.time(), timeout_s)
+        self.flush()
+        return pending
+
+    def flush(self) -> None:
+        out = self.endpoint.datagrams_to_send()
+        if out:
+            tlog, transmit = self.tlog, self.transmit
+            t_unix = self.scheduler.time() + self.epoch_offset_s
+            last = None
+            for data, dst in out:
+                if tlog is not None and data is not last:  # one log entry per packet, not per copy
+                    tlog.write(t_unix, data)
+                    last = data
+                transmit(data, dst)
+        self._rearm()
+
+    def _rearm(self) -> None:
+        deadline = self.endpoint.next_deadline()
+        if deadline is None or self._closed:
+            return
+        if self._timer_at is not None and self._timer_at <= deadline:
+            return  # the armed timer fires first and re-arms
+        if self._timer is not None:
+            self._timer.cancel()
+        self._timer_at = deadline
+        self._timer = self.scheduler.call_at(deadline, self._on_timer)
+
+    def _on_timer(self) -> None:
+        self._timer = None
+        self._timer_at = None
+        if self._closed:
+            return
+        self.endpoint.handle_timers(self.scheduler.time())
+        self.flush()
+
+    def close(self) -> None:
+        self._closed = True
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None

@@ -1,0 +1,174 @@
+"""Real-time driver: an Endpoint on asyncio sockets (UDP in/out, TCP client).
+
+The only module besides the clocks that touches sockets and wall-clock time. Fault models apply
+per direction: `faults_out` to what we send, `faults_in` to what we receive (so one side can give a
+link both uplink and downlink faults without the other side's help); delayed datagrams are
+delivered with `loop.call_at`.
+"""
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Any
+
+import numpy as np
+
+from .commands import CommandResult, PendingCommand
+from .connstr import ConnectionSpec, parse_connection
+from .endpoint import Endpoint
+from .runner import Address, EndpointRunner, LinkPath, MessagesHandler, PacketLog, PacketRecorder
+
+TCP_RECONNECT_S = 1.0
+
+
+class _Datagrams(asyncio.DatagramProtocol):
+    def __init__(self, link: "MavlinkLink") -> None:
+        self.link = link
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        self.link._received(data, addr[:2])
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable and the like: the peer is not (yet) listening. Count, carry on.
+        self.link.socket_errors += 1
+
+
+class _Stream(asyncio.Protocol):
+    def __init__(self, link: "MavlinkLink") -> None:
+        self.link = link
+
+    def data_received(self, data: bytes) -> None:
+        self.link._received(data, self.link.spec.address, stream=True)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.link._tcp_lost()
+
+
+class MavlinkLink:
+    """One endpoint on one connection. Create with `await open_link(...)`."""
+
+    def __init__(self, endpoint: Endpoint, spec: ConnectionSpec, on_messages: MessagesHandler | None = None,
+                 *, faults_out: Any = None, faults_in: Any = None, rng: np.random.Generator | None = None,
+                 tlog: PacketLog | None = None, pcap: PacketRecorder | None = None) -> None:
+        self.loop = asyncio.get_running_loop()
+        self.spec = spec
+        self.endpoint = endpoint
+        self.socket_errors = 0
+        self._transport: asyncio.BaseTransport | None = None
+        self._closed = False
+        epoch_offset_s = time.time() - self.loop.time()  # loop time -> UNIX time, for recordings
+        if (faults_out is not None or faults_in is not None) and rng is None:
+            raise ValueError("fault models need a seeded rng")
+        self.out_path = LinkPath(self.loop, self._sendto, faults_out, rng, pcap, epoch_offset_s)
+        self.in_path = LinkPath(self.loop, self._to_endpoint, faults_in, rng, pcap, epoch_offset_s)
+        self.runner = EndpointRunner(endpoint, self.loop, self._transmit, on_messages, tlog, epoch_offset_s)
+        self.local_address: tuple[str, int] | None = None
+
+    async def _open(self) -> None:
+        spec = self.spec
+        if spec.kind == "tcp":
+            await self._connect_tcp()
+            return
+        if spec.kind == "udpin":
+            transport, _ = await self.loop.create_datagram_endpoint(lambda: _Datagrams(self), local_addr=spec.address)
+        else:
+            transport, _ = await self.loop.create_datagram_endpoint(
+                lambda: _Datagrams(self), local_addr=spec.bind or ("0.0.0.0", 0), remote_addr=None)
+        self._transport = transport
+        self.local_address = transport.get_extra_info("sockname")[:2]
+
+    async def _connect_tcp(self) -> None:
+        transport, _ = await self.loop.create_connection(lambda: _Stream(self), self.spec.host, self.spec.port)
+        self._transport = transport
+        self.local_address = transport.get_extra_info("sockname")[:2]
+
+    def _tcp_lost(self) -> None:
+        self._transport = None
+        if not self._closed:
+            self.loop.call_later(TCP_RECONNECT_S, self._reconnect)
+
+    def _reconnect(self) -> None:
+        if self._closed:
+            return
+
+        async def attempt() -> None:
+            try:
+                await self._connect_tcp()
+            except OSError:
+                self._tcp_lost()
+
+        self.loop.create_task(attempt())
+
+    # datagram plumbing: endpoint -> out_path -> socket; socket -> in_path -> endpoint
+    def _transmit(self, data: bytes, dst: Address) -> None:
+        self.out_path.push(data, self._local_for(dst), dst)
+
+    def _local_for(self, peer: Address) -> Address:
+        # A socket bound to 0.0.0.0 talks to a loopback peer from 127.0.0.1; say so in captures.
+        local = self.local_address
+        if local is not None and local[0] == "0.0.0.0" and isinstance(peer, tuple):
+            return (peer[0], local[1])
+        return local
+
+    def _sendto(self, data: bytes, src: Address, dst: Address) -> None:
+        transport = self._transport
+        if transport is None or transport.is_closing():
+            return
+        if self.spec.kind == "tcp":
+            transport.write(data)
+        else:
+            try:
+                transport.sendto(data, dst)
+            except OSError:
+                self.socket_errors += 1
+
+    def _received(self, data: bytes, addr: Address, stream: bool = False) -> None:
+        if stream:
+            # A byte stream has no datagram boundaries to drop or delay as units: deliver as is.
+            self.runner.deliver(data, addr, stream=True)
+            return
+        self.in_path.push(data, addr, self._local_for(addr))
+
+    def _to_endpoint(self, data: bytes, src: Address, dst: Address) -> None:
+        self.runner.deliver(data, src)
+
+    # application API
+    def send(self, msg, target_system: int | None = None) -> None:
+        self.runner.send(msg, target_system)
+
+    def flush(self) -> None:
+        self.runner.flush()
+
+    async def wait(self, pending: PendingCommand) -> CommandResult:
+        """Await a command started on this link (see command_long / command_int)."""
+        future: asyncio.Future = self.loop.create_future()
+        pending.add_done_callback(lambda result: future.done() or future.set_result(result))
+        return await future
+
+    async def command_long(self, target_system: int, target_component: int, command: int, params=(),
+                           timeout_s: float | None = None) -> CommandResult:
+        return await self.wait(self.runner.command_long(target_system, target_component, command, params, timeout_s))
+
+    async def command_int(self, target_system: int, target_component: int, command: int, frame: int, params=(),
+                          x: int = 0, y: int = 0, z: float = 0.0, timeout_s: float | None = None) -> CommandResult:
+        return await self.wait(self.runner.command_int(target_system, target_component, command, frame, params,
+                                                       x, y, z, timeout_s))
+
+    def close(self) -> None:
+        self._closed = True
+        self.runner.close()
+        self.endpoint.commands.cancel_all(self.loop.time())
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+
+
+async def open_link(connection: str | ConnectionSpec, endpoint: Endpoint, on_messages: MessagesHandler | None = None,
+                    **options: Any) -> MavlinkLink:
+    """Open `connection` for `endpoint`. Options: faults_out, faults_in, rng, tlog, pcap."""
+    spec = parse_connection(connection) if isinstance(connection, str) else connection
+    link = MavlinkLink(endpoint, spec, on_messages, **options)
+    if spec.kind in ("udpout", "tcp"):
+        endpoint.add_remote(spec.address)
+    await link._open()
+    return link

@@ -1,0 +1,28 @@
+"""Small builders shared by the tests: real MAVLink bytes from pymavlink used as a codec."""
+from __future__ import annotations
+
+from protocol.codec import mavlink, new_mav
+
+
+class Sender:
+    """Packs messages as system (sysid, compid) with its own sequence numbers."""
+
+    def __init__(self, system_id: int = 1, component_id: int = 1) -> None:
+        self.mav = new_mav(system_id, component_id)
+
+    def pack(self, msg, mavlink1: bool = False) -> bytes:
+        data = msg.pack(self.mav, force_mavlink1=mavlink1)
+        self.mav.seq = (self.mav.seq + 1) & 0xFF
+        return data
+
+    def heartbeat(self, **kw) -> bytes:
+        return self.pack(heartbeat_msg(**kw))
+
+
+def heartbeat_msg(mav_type: int = mavlink.MAV_TYPE_QUADROTOR, autopilot: int = mavlink.MAV_AUTOPILOT_PX4):
+    return mavlink.MAVLink_heartbeat_message(mav_type, autopilot, 0, 0, mavlink.MAV_STATE_STANDBY, 3)
+
+
+def command_long_msg(target_system: int, command: int, *params: float, target_component: int = 0):
+    p = list(params) + [0.0] * (7 - len(params))
+    return mavlink.MAVLink_command_long_message(target_system, target_component, command, 0, *p)
