@@ -1,0 +1,1 @@
+"""Orchestration and study tools: launching, batch runs, sweeps, plots, benchmarks."""
