@@ -49,10 +49,13 @@ class LinkPath:
     """One direction of a link: a fault model (optional) and a capture point (optional).
 
     A pcap recorder sees each datagram when it actually leaves the path (after the model's delay),
-    and a datagram the model dropped at the moment it was dropped, marked as dropped."""
+    and a datagram the model dropped at the moment it was dropped, marked as dropped.
+
+    The model sees run time, `scheduler.time() - run_start_s`, so scheduled outages written as
+    "seconds into the run" mean the same on the virtual clock and on the event loop's clock."""
 
     def __init__(self, scheduler: Scheduler, sink: Sink, model: Any = None, rng: np.random.Generator | None = None,
-                 pcap: PacketRecorder | None = None, epoch_offset_s: float = 0.0) -> None:
+                 pcap: PacketRecorder | None = None, epoch_offset_s: float = 0.0, run_start_s: float = 0.0) -> None:
         if model is not None and rng is None:
             raise ValueError("a fault model needs an rng (seed it from the run seed)")
         self.scheduler = scheduler
@@ -61,6 +64,7 @@ class LinkPath:
         self.rng = rng
         self.pcap = pcap
         self.epoch_offset_s = epoch_offset_s
+        self.run_start_s = run_start_s
         self.stats = PathStats()
 
     def push(self, datagram: bytes, src: Address, dst: Address) -> None:
@@ -70,14 +74,16 @@ class LinkPath:
             self._deliver(datagram, src, dst, 0.0)
             return
         now = self.scheduler.time()
-        deliveries = self.model.transmit(datagram, now, self.rng)
+        start = self.run_start_s
+        deliveries = self.model.transmit(datagram, now - start, self.rng)
         if not deliveries:
             stats.lost += 1
             if self.pcap is not None:
                 self.pcap.write(now + self.epoch_offset_s, src, dst, datagram, True)
             return
         stats.duplicated += len(deliveries) - 1
-        for deliver_at, data in deliveries:
+        for deliver_at_run, data in deliveries:
+            deliver_at = deliver_at_run + start
             if deliver_at <= now:
                 self._deliver(data, src, dst, 0.0)
             else:

@@ -49,8 +49,12 @@ class MavlinkLink:
 
     def __init__(self, endpoint: Endpoint, spec: ConnectionSpec, on_messages: MessagesHandler | None = None,
                  *, faults_out: Any = None, faults_in: Any = None, rng: np.random.Generator | None = None,
-                 tlog: PacketLog | None = None, pcap: PacketRecorder | None = None) -> None:
+                 tlog: PacketLog | None = None, pcap: PacketRecorder | None = None,
+                 run_start_s: float | None = None) -> None:
         self.loop = asyncio.get_running_loop()
+        # Loop time of the run's t = 0 (fault models' outage windows count from it): share one
+        # value across all links of a run.
+        self.run_start_s = self.loop.time() if run_start_s is None else run_start_s
         self.spec = spec
         self.endpoint = endpoint
         self.socket_errors = 0
@@ -59,8 +63,10 @@ class MavlinkLink:
         epoch_offset_s = time.time() - self.loop.time()  # loop time -> UNIX time, for recordings
         if (faults_out is not None or faults_in is not None) and rng is None:
             raise ValueError("fault models need a seeded rng")
-        self.out_path = LinkPath(self.loop, self._sendto, faults_out, rng, pcap, epoch_offset_s)
-        self.in_path = LinkPath(self.loop, self._to_endpoint, faults_in, rng, pcap, epoch_offset_s)
+        rng_out, rng_in = rng.spawn(2) if rng is not None else (None, None)  # one stream per direction
+        self.out_path = LinkPath(self.loop, self._sendto, faults_out, rng_out, pcap, epoch_offset_s, self.run_start_s)
+        self.in_path = LinkPath(self.loop, self._to_endpoint, faults_in, rng_in, pcap, epoch_offset_s,
+                                self.run_start_s)
         self.runner = EndpointRunner(endpoint, self.loop, self._transmit, on_messages, tlog, epoch_offset_s)
         self.local_address: tuple[str, int] | None = None
 
@@ -165,7 +171,7 @@ class MavlinkLink:
 
 async def open_link(connection: str | ConnectionSpec, endpoint: Endpoint, on_messages: MessagesHandler | None = None,
                     **options: Any) -> MavlinkLink:
-    """Open `connection` for `endpoint`. Options: faults_out, faults_in, rng, tlog, pcap."""
+    """Open `connection` for `endpoint`. Options: faults_out, faults_in, rng, tlog, pcap, run_start_s."""
     spec = parse_connection(connection) if isinstance(connection, str) else connection
     link = MavlinkLink(endpoint, spec, on_messages, **options)
     if spec.kind in ("udpout", "tcp"):
