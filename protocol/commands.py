@@ -48,7 +48,7 @@ class PendingCommand:
     """Handle for one command in flight; `result` is set once it is finished."""
 
     __slots__ = ("command", "target_system", "target_component", "factory", "sent_at_s", "deadline_s",
-                 "attempts", "progress", "result", "_callbacks")
+                 "timeout_s", "attempts", "progress", "result", "_callbacks")
 
     def __init__(self, command: int, target_system: int, target_component: int, factory: MessageFactory,
                  now: float, timeout_s: float) -> None:
@@ -57,6 +57,7 @@ class PendingCommand:
         self.target_component = target_component
         self.factory = factory
         self.sent_at_s = now
+        self.timeout_s = timeout_s  # per attempt
         self.deadline_s = now + timeout_s
         self.attempts = 1
         self.progress: int | None = None
@@ -110,7 +111,7 @@ class CommandTracker:
             return None
         if ack.result == mavlink.MAV_RESULT_IN_PROGRESS:
             pending.progress = ack.progress
-            pending.deadline_s = now + self.timeout_s
+            pending.deadline_s = now + pending.timeout_s
             return pending
         del self._pending[key]
         pending._finish(_OUTCOME_OF_RESULT.get(ack.result, f"mav_result_{ack.result}"), now, ack.result,
@@ -131,7 +132,7 @@ class CommandTracker:
                 del self._pending[key]
                 p._finish("timed_out", now)
                 continue
-            p.deadline_s = now + self.timeout_s
+            p.deadline_s = now + p.timeout_s
             resend.append((p, p.factory(p.attempts)))
             p.attempts += 1
         return resend

@@ -41,10 +41,9 @@ def _host_port(text: str, original: str) -> tuple[str, int]:
     if not sep:
         raise ConnectionStringError(f"{original!r}: expected HOST:PORT after the scheme, got {text!r}")
     host = host.strip("[]") or "0.0.0.0"
-    try:
-        port_n = int(port)
-    except ValueError:
-        raise ConnectionStringError(f"{original!r}: port {port!r} is not a number") from None
+    if not (port.isascii() and port.isdigit()):
+        raise ConnectionStringError(f"{original!r}: port {port!r} is not a number")
+    port_n = int(port)
     if not 0 <= port_n <= 65535:
         raise ConnectionStringError(f"{original!r}: port {port_n} is outside 0..65535")
     return host, port_n
@@ -68,6 +67,6 @@ def parse_connection(text: str) -> ConnectionSpec:
         if key != "bind" or kind != "udpout":
             raise ConnectionStringError(f"{original!r}: only udpout takes an option, ?bind=HOST:PORT")
         bind = _host_port(value, original)
-    if kind in ("udpout", "tcp") and (host == "0.0.0.0" or port == 0):
+    if kind in ("udpout", "tcp") and (host in ("0.0.0.0", "::") or port == 0):
         raise ConnectionStringError(f"{original!r}: {kind} needs a concrete destination host and port")
     return ConnectionSpec(kind, host, port, bind)

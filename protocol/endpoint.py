@@ -100,8 +100,13 @@ class Endpoint:
         stats = self.addresses[source]
         stats.datagrams += 1
         stats.bytes += len(data)
+        return self.receive_messages(parser.feed(data), source, now)
+
+    def receive_messages(self, msgs: list, source: Address, now: float) -> list[mavlink.MAVLink_message]:
+        """Accept messages another parser already validated (a link shared by many endpoints
+        parses each datagram once and hands each endpoint its messages)."""
         out = []
-        for m in parser.feed(data):
+        for m in msgs:
             header = m._header
             src_sys, src_comp = header.srcSystem, header.srcComponent
             if src_sys == 0:

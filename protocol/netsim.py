@@ -13,7 +13,7 @@ from typing import Any, Callable, Hashable
 from .clock import VirtualScheduler
 from .endpoint import Endpoint
 from .faults import link_rng
-from .runner import EndpointRunner, LinkPath, MessagesHandler, PacketLog, PacketRecorder
+from .runner import EndpointRunner, LinkPath, MessagesHandler, PacketLog, PacketRecorder, SharedLinkRunner
 
 Address = Hashable
 # Builds the fault model for the directed link src -> dst (None for an ideal link).
@@ -30,7 +30,7 @@ class VirtualNetwork:
         self.pcap = pcap
         self.model_factory = model_factory
         self.epoch_s = epoch_s
-        self.nodes: dict[Address, EndpointRunner] = {}
+        self.nodes: dict[Address, EndpointRunner | SharedLinkRunner] = {}
         self.paths: dict[tuple[Address, Address], LinkPath] = {}
         self.drops: Counter[str] = Counter()
 
@@ -42,6 +42,14 @@ class VirtualNetwork:
                                 on_messages, tlog, self.epoch_s)
         self.nodes[address] = runner
         return runner
+
+    def attach_shared(self, address: Address) -> SharedLinkRunner:
+        """One address for many systems (add endpoints to the returned runner)."""
+        if address in self.nodes:
+            raise ValueError(f"address {address} is already in use on this network")
+        shared = SharedLinkRunner(self.scheduler, lambda data, dst: self._send(address, dst, data), self.epoch_s)
+        self.nodes[address] = shared
+        return shared
 
     def detach(self, address: Address) -> None:
         runner = self.nodes.pop(address, None)

@@ -15,7 +15,7 @@ from .clock import Scheduler
 from .endpoint import Endpoint
 
 Address = Hashable
-Sink = Callable[[bytes, Address, Address], None]  # (datagram, src, dst)
+Sink = Callable[[bytes, Address, Address], "bool | None"]  # (datagram, src, dst); False: could not send
 
 
 class PacketRecorder(Protocol):
@@ -33,6 +33,7 @@ class PathStats:
     sent: int = 0
     delivered: int = 0
     lost: int = 0
+    not_sent: int = 0  # the socket was not there to take it (opening, reconnecting)
     duplicated: int = 0
     delay_sum_s: float = 0.0
 
@@ -90,11 +91,13 @@ class LinkPath:
                 self.scheduler.call_at(deliver_at, self._deliver, data, src, dst, deliver_at - now)
 
     def _deliver(self, datagram: bytes, src: Address, dst: Address, delay_s: float) -> None:
+        if self.sink(datagram, src, dst) is False:
+            self.stats.not_sent += 1
+            return
         self.stats.delivered += 1
         self.stats.delay_sum_s += delay_s
         if self.pcap is not None:
             self.pcap.write(self.scheduler.time() + self.epoch_offset_s, src, dst, datagram, False)
-        self.sink(datagram, src, dst)
 
 
 MessagesHandler = Callable[[list, Address], None]
@@ -129,6 +132,15 @@ class EndpointRunner:
         msgs = ep.receive_bytes(datagram, source, now) if stream else ep.receive_datagram(datagram, source, now)
         if msgs and self.on_messages is not None:
             self.on_messages(msgs, source)
+        self.flush()
+
+    def deliver_messages(self, msgs: list, source: Address, now: float) -> None:
+        """Messages a shared link already parsed."""
+        if self._closed:
+            return
+        accepted = self.endpoint.receive_messages(msgs, source, now)
+        if accepted and self.on_messages is not None:
+            self.on_messages(accepted, source)
         self.flush()
 
     def send(self, msg, target_system: int | None = None) -> None:
@@ -187,3 +199,58 @@ class EndpointRunner:
         if self._timer is not None:
             self._timer.cancel()
             self._timer = None
+
+
+class SharedLinkRunner:
+    """Many endpoints (systems) on one link, QGroundControl style: one socket or network address
+    carries every sysid. Each datagram is parsed once, by the parser of its source address, and each
+    endpoint gets the messages addressed to it (or to everyone)."""
+
+    def __init__(self, scheduler: Scheduler, transmit: Callable[[bytes, Address], None],
+                 epoch_offset_s: float = 0.0) -> None:
+        from .codec import FrameParser
+        from .peers import AddressStats
+
+        self._parser_cls = FrameParser
+        self._stats_cls = AddressStats
+        self.scheduler = scheduler
+        self.transmit = transmit
+        self.epoch_offset_s = epoch_offset_s
+        self.runners: dict[int, EndpointRunner] = {}
+        self.parsers: dict[Address, Any] = {}
+        self.addresses: dict[Address, Any] = {}
+
+    def add(self, endpoint: Endpoint, on_messages: MessagesHandler | None = None,
+            tlog: PacketLog | None = None) -> EndpointRunner:
+        if endpoint.system_id in self.runners:
+            raise ValueError(f"system {endpoint.system_id} is already on this shared link")
+        runner = EndpointRunner(endpoint, self.scheduler, self.transmit, on_messages, tlog, self.epoch_offset_s)
+        self.runners[endpoint.system_id] = runner
+        return runner
+
+    def deliver(self, datagram: bytes, source: Address) -> None:
+        parser = self.parsers.get(source)
+        if parser is None:
+            parser = self.parsers[source] = self._parser_cls(True)
+            self.addresses[source] = self._stats_cls(drops=parser.drops)
+        stats = self.addresses[source]
+        stats.datagrams += 1
+        stats.bytes += len(datagram)
+        msgs = parser.feed(datagram)
+        if not msgs:
+            return
+        now = self.scheduler.time()
+        by_target: dict[int | None, list] = {}
+        for m in msgs:
+            target = getattr(m, "target_system", 0) or None
+            by_target.setdefault(target, []).append(m)
+        everyone = by_target.pop(None, [])
+        for sysid, runner in self.runners.items():
+            mine = by_target.get(sysid)
+            batch = everyone + mine if mine else everyone
+            if batch:
+                runner.deliver_messages(batch, source, now)
+
+    def close(self) -> None:
+        for runner in self.runners.values():
+            runner.close()

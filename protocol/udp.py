@@ -1,13 +1,17 @@
-"""Real-time driver: an Endpoint on asyncio sockets (UDP in/out, TCP client).
+"""Real-time driver: endpoints on asyncio sockets (UDP in/out, TCP client).
 
 The only module besides the clocks that touches sockets and wall-clock time. Fault models apply
 per direction: `faults_out` to what we send, `faults_in` to what we receive (so one side can give a
 link both uplink and downlink faults without the other side's help); delayed datagrams are
-delivered with `loop.call_at`.
+delivered with `loop.call_at`. Each direction draws from its own random stream.
+
+`open_link` puts one endpoint on a connection; `open_shared_link` puts many systems on one socket
+(QGroundControl style), parsing each datagram once.
 """
 from __future__ import annotations
 
 import asyncio
+import socket
 import time
 from typing import Any
 
@@ -16,13 +20,14 @@ import numpy as np
 from .commands import CommandResult, PendingCommand
 from .connstr import ConnectionSpec, parse_connection
 from .endpoint import Endpoint
-from .runner import Address, EndpointRunner, LinkPath, MessagesHandler, PacketLog, PacketRecorder
+from .runner import (Address, EndpointRunner, LinkPath, MessagesHandler, PacketLog, PacketRecorder,
+                     SharedLinkRunner)
 
 TCP_RECONNECT_S = 1.0
 
 
 class _Datagrams(asyncio.DatagramProtocol):
-    def __init__(self, link: "MavlinkLink") -> None:
+    def __init__(self, link: "_SocketLink") -> None:
         self.link = link
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
@@ -34,7 +39,7 @@ class _Datagrams(asyncio.DatagramProtocol):
 
 
 class _Stream(asyncio.Protocol):
-    def __init__(self, link: "MavlinkLink") -> None:
+    def __init__(self, link: "_SocketLink") -> None:
         self.link = link
 
     def data_received(self, data: bytes) -> None:
@@ -44,30 +49,29 @@ class _Stream(asyncio.Protocol):
         self.link._tcp_lost()
 
 
-class MavlinkLink:
-    """One endpoint on one connection. Create with `await open_link(...)`."""
+class _SocketLink:
+    """A socket, the two fault/capture paths around it, and a receiver (`self.runner`)."""
 
-    def __init__(self, endpoint: Endpoint, spec: ConnectionSpec, on_messages: MessagesHandler | None = None,
-                 *, faults_out: Any = None, faults_in: Any = None, rng: np.random.Generator | None = None,
-                 tlog: PacketLog | None = None, pcap: PacketRecorder | None = None,
+    def __init__(self, spec: ConnectionSpec, *, faults_out: Any = None, faults_in: Any = None,
+                 rng: np.random.Generator | None = None, pcap: PacketRecorder | None = None,
                  run_start_s: float | None = None) -> None:
         self.loop = asyncio.get_running_loop()
+        self.spec = spec
+        self.socket_errors = 0
+        self.runner: Any = None
+        self._transport: asyncio.BaseTransport | None = None
+        self._closed = False
         # Loop time of the run's t = 0 (fault models' outage windows count from it): share one
         # value across all links of a run.
         self.run_start_s = self.loop.time() if run_start_s is None else run_start_s
-        self.spec = spec
-        self.endpoint = endpoint
-        self.socket_errors = 0
-        self._transport: asyncio.BaseTransport | None = None
-        self._closed = False
-        epoch_offset_s = time.time() - self.loop.time()  # loop time -> UNIX time, for recordings
+        self.epoch_offset_s = time.time() - self.loop.time()  # loop time -> UNIX time, for recordings
         if (faults_out is not None or faults_in is not None) and rng is None:
             raise ValueError("fault models need a seeded rng")
         rng_out, rng_in = rng.spawn(2) if rng is not None else (None, None)  # one stream per direction
-        self.out_path = LinkPath(self.loop, self._sendto, faults_out, rng_out, pcap, epoch_offset_s, self.run_start_s)
-        self.in_path = LinkPath(self.loop, self._to_endpoint, faults_in, rng_in, pcap, epoch_offset_s,
+        self.out_path = LinkPath(self.loop, self._sendto, faults_out, rng_out, pcap, self.epoch_offset_s,
+                                 self.run_start_s)
+        self.in_path = LinkPath(self.loop, self._to_receiver, faults_in, rng_in, pcap, self.epoch_offset_s,
                                 self.run_start_s)
-        self.runner = EndpointRunner(endpoint, self.loop, self._transmit, on_messages, tlog, epoch_offset_s)
         self.local_address: tuple[str, int] | None = None
 
     async def _open(self) -> None:
@@ -79,7 +83,7 @@ class MavlinkLink:
             transport, _ = await self.loop.create_datagram_endpoint(lambda: _Datagrams(self), local_addr=spec.address)
         else:
             transport, _ = await self.loop.create_datagram_endpoint(
-                lambda: _Datagrams(self), local_addr=spec.bind or ("0.0.0.0", 0), remote_addr=None)
+                lambda: _Datagrams(self), local_addr=spec.bind or ("0.0.0.0", 0))
         self._transport = transport
         self.local_address = transport.get_extra_info("sockname")[:2]
 
@@ -105,7 +109,7 @@ class MavlinkLink:
 
         self.loop.create_task(attempt())
 
-    # datagram plumbing: endpoint -> out_path -> socket; socket -> in_path -> endpoint
+    # datagram plumbing: receiver -> out_path -> socket; socket -> in_path -> receiver
     def _transmit(self, data: bytes, dst: Address) -> None:
         self.out_path.push(data, self._local_for(dst), dst)
 
@@ -116,29 +120,54 @@ class MavlinkLink:
             return (peer[0], local[1])
         return local
 
-    def _sendto(self, data: bytes, src: Address, dst: Address) -> None:
+    def _sendto(self, data: bytes, src: Address, dst: Address) -> bool:
         transport = self._transport
         if transport is None or transport.is_closing():
-            return
+            return False  # reconnecting: counted as not sent, not recorded as delivered
         if self.spec.kind == "tcp":
             transport.write(data)
-        else:
-            try:
-                transport.sendto(data, dst)
-            except OSError:
-                self.socket_errors += 1
+            return True
+        try:
+            transport.sendto(data, dst)
+        except OSError:
+            self.socket_errors += 1
+            return False
+        return True
 
     def _received(self, data: bytes, addr: Address, stream: bool = False) -> None:
+        if self.runner is None:
+            return
         if stream:
             # A byte stream has no datagram boundaries to drop or delay as units: deliver as is.
             self.runner.deliver(data, addr, stream=True)
             return
         self.in_path.push(data, addr, self._local_for(addr))
 
-    def _to_endpoint(self, data: bytes, src: Address, dst: Address) -> None:
+    def _to_receiver(self, data: bytes, src: Address, dst: Address) -> bool:
         self.runner.deliver(data, src)
+        return True
 
-    # application API
+    def close(self) -> None:
+        self._closed = True
+        if self.runner is not None:
+            self.runner.close()
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+
+
+class MavlinkLink(_SocketLink):
+    """One endpoint on one connection. Create with `await open_link(...)`."""
+
+    def __init__(self, endpoint: Endpoint, spec: ConnectionSpec, **options: Any) -> None:
+        super().__init__(spec, **options)
+        self.endpoint = endpoint
+
+    def _start(self, on_messages: MessagesHandler | None, tlog: PacketLog | None) -> None:
+        # Only once the socket exists: the first heartbeat is due at once and must not be lost.
+        self.runner = EndpointRunner(self.endpoint, self.loop, self._transmit, on_messages, tlog,
+                                     self.epoch_offset_s)
+
     def send(self, msg, target_system: int | None = None) -> None:
         self.runner.send(msg, target_system)
 
@@ -161,20 +190,49 @@ class MavlinkLink:
                                                        x, y, z, timeout_s))
 
     def close(self) -> None:
-        self._closed = True
-        self.runner.close()
+        super().close()
         self.endpoint.commands.cancel_all(self.loop.time())
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+
+
+class SharedMavlinkLink(_SocketLink):
+    """Many systems on one socket. Create with `await open_shared_link(...)`, then `add()` endpoints."""
+
+    def _start(self) -> None:
+        self.runner = SharedLinkRunner(self.loop, self._transmit, self.epoch_offset_s)
+
+    def add(self, endpoint: Endpoint, on_messages: MessagesHandler | None = None,
+            tlog: PacketLog | None = None) -> EndpointRunner:
+        if self.spec.kind in ("udpout", "tcp"):
+            endpoint.add_remote(self.spec.address)
+        return self.runner.add(endpoint, on_messages, tlog)
+
+
+async def _resolved(spec: ConnectionSpec) -> ConnectionSpec:
+    """Destinations as IPv4 literals, so replies (which come from an IP) match the fixed remote."""
+    if spec.kind == "udpin":
+        return spec
+    infos = await asyncio.get_running_loop().getaddrinfo(spec.host, spec.port, family=socket.AF_INET,
+                                                         type=socket.SOCK_DGRAM)
+    if not infos:
+        raise OSError(f"cannot resolve {spec.host!r}")
+    return ConnectionSpec(spec.kind, infos[0][4][0], spec.port, spec.bind)
 
 
 async def open_link(connection: str | ConnectionSpec, endpoint: Endpoint, on_messages: MessagesHandler | None = None,
-                    **options: Any) -> MavlinkLink:
+                    *, tlog: PacketLog | None = None, **options: Any) -> MavlinkLink:
     """Open `connection` for `endpoint`. Options: faults_out, faults_in, rng, tlog, pcap, run_start_s."""
-    spec = parse_connection(connection) if isinstance(connection, str) else connection
-    link = MavlinkLink(endpoint, spec, on_messages, **options)
+    spec = await _resolved(parse_connection(connection) if isinstance(connection, str) else connection)
+    link = MavlinkLink(endpoint, spec, **options)
     if spec.kind in ("udpout", "tcp"):
         endpoint.add_remote(spec.address)
     await link._open()
+    link._start(on_messages, tlog)
+    return link
+
+
+async def open_shared_link(connection: str | ConnectionSpec, **options: Any) -> SharedMavlinkLink:
+    spec = await _resolved(parse_connection(connection) if isinstance(connection, str) else connection)
+    link = SharedMavlinkLink(spec, **options)
+    await link._open()
+    link._start()
     return link

@@ -1,0 +1,38 @@
+"""UDP port layout of a fleet, shared by the simulator and the ground station.
+
+Vehicle i (0-based) is MAVLink system i + 1, component 1. For i < 40 the ports are PX4 SITL's:
+the vehicle listens on 14580 + i and sends to 14540 + i, where the ground station listens. PX4's
+two ranges collide from i = 40 on (14540 + 40 = 14580), so vehicles 40..254 use two ranges of
+their own, clear of each other, of PX4's and of Linux's ephemeral ports (32768-60999):
+
+    ground station side: 20000 + i        vehicle side: 30000 + i
+
+A shared link (QGroundControl style) carries every sysid on one port instead, 14550 by default.
+"""
+from __future__ import annotations
+
+MAX_VEHICLES = 254  # sysids 1..254; 255 is the ground station
+PX4_RANGE = 40
+SHARED_LINK_PORT = 14550
+
+
+def _check(index: int) -> None:
+    if not 0 <= index < MAX_VEHICLES:
+        raise ValueError(f"vehicle index must be 0..{MAX_VEHICLES - 1}, got {index}")
+
+
+def system_id(index: int) -> int:
+    _check(index)
+    return index + 1
+
+
+def gcs_port(index: int) -> int:
+    """Where the ground station listens for vehicle `index` (the vehicle sends here)."""
+    _check(index)
+    return 14540 + index if index < PX4_RANGE else 20000 + index
+
+
+def vehicle_port(index: int) -> int:
+    """Where vehicle `index` listens (its API/offboard link)."""
+    _check(index)
+    return 14580 + index if index < PX4_RANGE else 30000 + index
