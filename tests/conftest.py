@@ -1,5 +1,38 @@
+import os
 import sys
+
+import pytest
 from pathlib import Path
 
 # Tests import the repository's packages and tests.helpers without installation tricks.
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+@pytest.fixture
+def read_with_mavutil():
+    """Read a tlog with pymavlink.mavutil, undoing the process-wide state that reading changes.
+
+    On a MAVLink 2 tlog mavutil sets os.environ["MAVLINK20"] and swaps its module-global
+    dialect; left behind, that would change how later tests in this process decode.
+    """
+    from pymavlink import mavutil
+
+    saved_env = os.environ.get("MAVLINK20")
+    saved_dialect = (mavutil.mavlink, mavutil.current_dialect)
+
+    def read(path: Path) -> list:
+        conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
+        try:
+            msgs = []
+            while (msg := conn.recv_match(blocking=False)) is not None:
+                msgs.append(msg)
+            return msgs
+        finally:
+            conn.close()
+
+    yield read
+    mavutil.mavlink, mavutil.current_dialect = saved_dialect
+    if saved_env is None:
+        os.environ.pop("MAVLINK20", None)
+    else:
+        os.environ["MAVLINK20"] = saved_env

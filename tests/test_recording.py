@@ -132,36 +132,6 @@ def test_sample_timestamps_tell_rounding_from_truncation():
     assert [int(t * 1_000_000) != exact_us(t) for t in TIMESTAMPS_S] == [i % 2 == 1 for i in range(7)]
 
 
-@pytest.fixture
-def read_with_mavutil():
-    """Read a tlog with pymavlink.mavutil, undoing the process-wide state that reading changes.
-
-    On a MAVLink 2 tlog mavutil sets os.environ["MAVLINK20"] and swaps its module-global
-    dialect; left behind, that would change how later tests in this process decode.
-    """
-    from pymavlink import mavutil
-
-    saved_env = os.environ.get("MAVLINK20")
-    saved_dialect = (mavutil.mavlink, mavutil.current_dialect)
-
-    def read(path: Path) -> list:
-        conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
-        try:
-            msgs = []
-            while (msg := conn.recv_match(blocking=False)) is not None:
-                msgs.append(msg)
-            return msgs
-        finally:
-            conn.close()
-
-    yield read
-    mavutil.mavlink, mavutil.current_dialect = saved_dialect
-    if saved_env is None:
-        os.environ.pop("MAVLINK20", None)
-    else:
-        os.environ["MAVLINK20"] = saved_env
-
-
 # --- tlog ------------------------------------------------------------------------------------
 
 def test_tlog_is_read_back_by_mavutil_with_types_fields_order_and_timestamps(tmp_path, read_with_mavutil):

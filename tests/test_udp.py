@@ -751,32 +751,6 @@ async def test_tcp_client_split_frame_heartbeats_command_and_reconnect(monkeypat
 
 # --------------------------------------------------------------------------------------------- 8. recording
 
-@pytest.fixture
-def read_tlog_with_mavutil():
-    """mavutil on a MAVLink 2 tlog sets os.environ["MAVLINK20"] and swaps its global dialect: undo it."""
-    from pymavlink import mavutil
-
-    saved_env = os.environ.get("MAVLINK20")
-    saved_dialect = (mavutil.mavlink, mavutil.current_dialect)
-
-    def read(path: Path) -> list:
-        conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
-        try:
-            msgs = []
-            while (msg := conn.recv_match(blocking=False)) is not None:
-                msgs.append(msg)
-            return msgs
-        finally:
-            conn.close()
-
-    yield read
-    mavutil.mavlink, mavutil.current_dialect = saved_dialect
-    if saved_env is None:
-        os.environ.pop("MAVLINK20", None)
-    else:
-        os.environ["MAVLINK20"] = saved_env
-
-
 def tshark_udp_records(path: Path) -> list[dict[str, str]]:
     exe = shutil.which("tshark")
     if exe is None:
@@ -790,7 +764,7 @@ def tshark_udp_records(path: Path) -> list[dict[str, str]]:
     return [dict(zip(fields, line.split(","))) for line in proc.stdout.splitlines()]
 
 
-def test_tlog_and_pcap_recorded_by_the_real_driver(tmp_path, read_tlog_with_mavutil):
+def test_tlog_and_pcap_recorded_by_the_real_driver(tmp_path, read_with_mavutil):
     tlog_path, pcap_path = tmp_path / "gcs.tlog", tmp_path / "gcs.pcap"
     info: dict[str, Any] = {}
 
@@ -825,7 +799,7 @@ def test_tlog_and_pcap_recorded_by_the_real_driver(tmp_path, read_tlog_with_mavu
     assert info["gcs_addr"][0] == info["vehicle_addr"][0] == "127.0.0.1"
 
     # tlog: every heartbeat the GCS sent and every packet it received, in time order.
-    msgs = read_tlog_with_mavutil(tlog_path)
+    msgs = read_with_mavutil(tlog_path)
     assert msgs and {m.get_type() for m in msgs} == {"HEARTBEAT"}
     sent = [bytes(m.get_msgbuf()) for m in msgs if (m.get_srcSystem(), m.get_srcComponent()) == GCS_ID]
     received = [bytes(m.get_msgbuf()) for m in msgs if (m.get_srcSystem(), m.get_srcComponent()) == VEHICLE_ID]
