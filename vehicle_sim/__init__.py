@@ -1,0 +1,1 @@
+"""Simulated quadrotor autopilots: fleet physics and control, PX4/ArduPilot MAVLink behaviour, hosts."""
