@@ -51,6 +51,13 @@ class VirtualNetwork:
         self.nodes[address] = shared
         return shared
 
+    def alias(self, address: Address, target: Address) -> None:
+        """Datagrams sent to `address` arrive at the node at `target` (one socket bound to many
+        ports, as a ground station listening for each vehicle on its own port)."""
+        if address in self.nodes:
+            raise ValueError(f"address {address} is already in use on this network")
+        self.nodes[address] = self.nodes[target]
+
     def detach(self, address: Address) -> None:
         runner = self.nodes.pop(address, None)
         if runner is not None:

@@ -1,0 +1,441 @@
+"""One simulated vehicle's autopilot at the MAVLink level: commands, modes, setpoints, telemetry,
+parameters and failsafes, on top of its row of the fleet arrays.
+
+The autopilot-specific rules (PX4 or ArduPilot: mode encoding, which mode takes external setpoints,
+takeoff semantics, failsafe parameters) live in a profile (`px4.py`, `ardupilot.py`); this module is
+what both share. Navigation is a small set of behaviours the profiles map their modes onto:
+
+    idle      on the ground, motors stopped or at idle
+    takeoff   climb to a target altitude above the takeoff point, then hold
+    hold      hold a captured position
+    external  follow the ground station's setpoints (PX4 OFFBOARD, ArduPilot GUIDED)
+    land      descend at the landing speed; disarm once landed
+    rtl       fly to home at the current altitude, then land
+"""
+from __future__ import annotations
+
+import math
+from collections import Counter
+from typing import Callable
+
+import numpy as np
+
+from protocol.clock import Clock
+from protocol.codec import mavlink
+from protocol.endpoint import Endpoint
+from protocol.geo import GeoOrigin
+from protocol.params import ParamServer
+
+from .setpoints import Setpoint, parse_local_ned
+
+NAV_IDLE, NAV_TAKEOFF, NAV_HOLD, NAV_EXTERNAL, NAV_LAND, NAV_RTL = "idle", "takeoff", "hold", "external", "land", "rtl"
+
+LANDED_CONFIRM_S = 0.3  # ground contact this long = landed (PX4's land detector waits similarly)
+TAKEOFF_DONE_M = 0.2  # within this of the takeoff altitude = takeoff complete
+RTL_ARRIVED_M = 0.5
+FORCE_DISARM_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: disarm even in flight
+STATUSTEXT_MAX = 50
+
+
+class Autopilot:
+    """Vehicle `index` of `fleet`, speaking MAVLink through `endpoint`."""
+
+    def __init__(self, index: int, fleet, endpoint: Endpoint, clock: Clock, profile_cls,
+                 geo_origin: GeoOrigin = GeoOrigin(), param_overrides: dict[str, float] | None = None) -> None:
+        self.i = index
+        self.fleet = fleet
+        self.ep = endpoint
+        self.clock = clock
+        self.boot_s = clock.time()
+        # Geodetic origin of this vehicle's local frame: where it was spawned (its EKF origin).
+        north, east, down = (float(v) for v in fleet.spawn_ned[index])
+        self.origin = GeoOrigin(*geo_origin.to_geodetic(north, east, down))
+        self.armed = False
+        self.nav = NAV_IDLE
+        self.hold_local = np.zeros(3)
+        self.yaw_sp_rad = float(fleet.euler_rad[index, 2])
+        self.takeoff_z_local = 0.0
+        self.takeoff_start_s = 0.0
+        self.took_off = False
+        self.on_ground_since_s: float | None = self.boot_s if fleet.on_ground[index] else None
+        self.armed_since_s = 0.0
+        self.setpoint: Setpoint | None = None
+        self.last_setpoint_s = -math.inf
+        self.stream_start_s = -math.inf
+        self.last_gcs_heartbeat_s: float | None = None
+        self.failsafe: str | None = None  # why the vehicle is in a failsafe, for the heartbeat/statustext
+        self.counters: Counter[str] = Counter()
+        self.statustexts: list[tuple[float, int, str]] = []
+        self._said_at: dict[str, float] = {}
+        self.profile = profile_cls(self)
+        self.params = ParamServer(self.profile.param_specs(), self.profile.param_encoding, self._send,
+                                  self._param_changed)
+        for name, value in (param_overrides or {}).items():
+            if name not in self.params.specs:
+                raise ValueError(f"unknown parameter {name!r} for {self.profile.name}")
+            self.params.set_local(name, value)
+        self._register_streams()
+        self._commands: dict[int, Callable] = {
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
+            mavlink.MAV_CMD_NAV_TAKEOFF: self.profile.cmd_takeoff,
+            mavlink.MAV_CMD_NAV_LAND: self._cmd_land,
+            mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: self._cmd_rtl,
+            mavlink.MAV_CMD_DO_SET_MODE: self.profile.cmd_set_mode,
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_capabilities,
+        }
+        self._handlers: dict[str, Callable] = {
+            "COMMAND_LONG": self._on_command,
+            "COMMAND_INT": self._on_command,
+            "SET_POSITION_TARGET_LOCAL_NED": self._on_setpoint,
+            "HEARTBEAT": self._on_heartbeat,
+            "SET_MODE": self._on_set_mode,
+            "TIMESYNC": self._on_timesync,
+            "REQUEST_DATA_STREAM": self._on_request_data_stream,
+            "PARAM_REQUEST_LIST": self._on_param,
+            "PARAM_REQUEST_READ": self._on_param,
+            "PARAM_SET": self._on_param,
+        }
+
+    # ------------------------------------------------------------------ small helpers
+    @property
+    def system_id(self) -> int:
+        return self.ep.system_id
+
+    def now(self) -> float:
+        return self.clock.time()
+
+    def time_boot_ms(self, now: float) -> int:
+        return int((now - self.boot_s) * 1000) & 0xFFFFFFFF
+
+    def _send(self, msg, target_system: int | None = None) -> None:
+        self.ep.send(msg, target_system)
+
+    def say(self, severity: int, text: str) -> None:
+        """STATUSTEXT to everyone on the link (and kept for tests and logs)."""
+        self.statustexts.append((self.now(), severity, text))
+        self._send(mavlink.MAVLink_statustext_message(severity, text[:STATUSTEXT_MAX].encode("ascii", "replace")))
+
+    def p_local(self) -> np.ndarray:
+        return self.fleet.p_local_ned[self.i]
+
+    @property
+    def on_ground(self) -> bool:
+        return bool(self.fleet.on_ground[self.i])
+
+    def landed(self, now: float) -> bool:
+        return self.on_ground_since_s is not None and now - self.on_ground_since_s >= LANDED_CONFIRM_S
+
+    def setpoint_stream_ok(self, now: float) -> bool:
+        """Setpoints arriving above 2 Hz for at least a second (PX4's condition to enter offboard)."""
+        return now - self.last_setpoint_s <= 0.5 and now - self.stream_start_s >= 1.0
+
+    def _param_changed(self, name: str, value: float) -> None:
+        self.profile.param_changed(name, value)
+
+    # ------------------------------------------------------------------ navigation
+    def set_nav(self, nav: str, now: float) -> None:
+        """Enter a behaviour; hold and land capture the current position as their target."""
+        if nav in (NAV_HOLD, NAV_LAND, NAV_RTL, NAV_TAKEOFF) or nav != self.nav:
+            self.hold_local = self.p_local().copy()
+            self.yaw_sp_rad = float(self.fleet.euler_rad[self.i, 2])
+        self.nav = nav
+
+    def start_takeoff(self, altitude_above_ground_m: float, now: float) -> None:
+        self.set_nav(NAV_TAKEOFF, now)
+        self.takeoff_z_local = float(self.p_local()[2]) - altitude_above_ground_m
+        self.takeoff_start_s = now
+
+    def arm(self, now: float) -> None:
+        if not self.armed:
+            self.armed = True
+            self.armed_since_s = now
+            self.took_off = False
+            self.say(mavlink.MAV_SEVERITY_INFO, "Armed")
+            self.profile.on_armed(now)
+
+    def disarm(self, now: float, reason: str = "") -> None:
+        if self.armed:
+            self.armed = False
+            self.say(mavlink.MAV_SEVERITY_INFO, f"Disarmed{': ' + reason if reason else ''}")
+        if self.on_ground:
+            self.nav = NAV_IDLE
+
+    def apply_failsafe(self, action: str, reason: str, now: float) -> None:
+        """action: hold, land, rtl, terminate, disarm."""
+        self.failsafe = reason
+        self.counters[f"failsafe_{action}"] += 1
+        self.say(mavlink.MAV_SEVERITY_CRITICAL, f"Failsafe: {reason}, {action}")
+        if action == "terminate" or action == "disarm":
+            self.armed = False
+            self.nav = NAV_IDLE
+        else:
+            self.profile.enter_failsafe_mode(action, now)
+
+    def update(self, now: float) -> None:
+        """Periodic logic (the host calls this at its control rate): land detection, behaviour
+        progress, failsafes, and the setpoint written into the fleet arrays."""
+        on_ground = self.on_ground
+        if on_ground:
+            if self.on_ground_since_s is None:
+                self.on_ground_since_s = now
+        else:
+            self.on_ground_since_s = None
+            if self.armed:
+                self.took_off = True
+        self.profile.update(now)
+        if self.armed:
+            self._auto_disarm(now)
+        self._progress_nav(now)
+        self._write_fleet_setpoint(now)
+
+    def _auto_disarm(self, now: float) -> None:
+        landed = self.landed(now)
+        if self.nav == NAV_LAND and landed and self.took_off:
+            if now - self.on_ground_since_s >= self.profile.disarm_after_land_s():
+                self.disarm(now, "landed")
+            return
+        if landed and not self.took_off and self.nav != NAV_TAKEOFF and self.nav != NAV_EXTERNAL:
+            if now - self.armed_since_s >= self.profile.disarm_preflight_s():
+                self.disarm(now, "no takeoff")
+        if landed and self.took_off and self.nav in (NAV_HOLD, NAV_IDLE):
+            if now - self.on_ground_since_s >= self.profile.disarm_after_land_s():
+                self.disarm(now, "landed")
+
+    def _progress_nav(self, now: float) -> None:
+        if self.nav == NAV_TAKEOFF and self.armed:
+            if abs(float(self.p_local()[2]) - self.takeoff_z_local) < TAKEOFF_DONE_M:
+                self.profile.takeoff_complete(now)
+        elif self.nav == NAV_RTL:
+            if np.hypot(*self.p_local()[:2]) < RTL_ARRIVED_M:
+                self.set_nav(NAV_LAND, now)
+
+    def _write_fleet_setpoint(self, now: float) -> None:
+        f, i = self.fleet, self.i
+        nan3 = np.full(3, np.nan)
+        motors = self.armed and not (self.on_ground and self.nav in (NAV_IDLE, NAV_HOLD)) \
+            and not (self.nav == NAV_LAND and self.landed(now))
+        f.armed[i] = motors
+        pos, vel, acc = nan3, nan3, nan3
+        if self.nav == NAV_TAKEOFF:
+            speed = self.profile.takeoff_speed_m_s()
+            z_ramp = max(self.takeoff_z_local, self.hold_local[2] - speed * (now - self.takeoff_start_s))
+            pos = np.array([self.hold_local[0], self.hold_local[1], z_ramp])
+            vel = np.array([0.0, 0.0, -speed if z_ramp > self.takeoff_z_local else 0.0])
+        elif self.nav == NAV_HOLD or self.nav == NAV_IDLE:
+            pos = self.hold_local
+        elif self.nav == NAV_LAND:
+            pos = np.array([self.hold_local[0], self.hold_local[1], np.nan])
+            vel = np.array([0.0, 0.0, self.profile.land_speed_m_s()])
+        elif self.nav == NAV_RTL:
+            pos = np.array([0.0, 0.0, self.hold_local[2]])
+        elif self.nav == NAV_EXTERNAL:
+            sp = self.profile.active_setpoint(now)
+            if sp is None:
+                pos = self.hold_local
+            else:
+                pos, vel, acc = sp.pos_ned, sp.vel_ned, sp.acc_ned
+                if math.isfinite(sp.yaw_rad):
+                    self.yaw_sp_rad = sp.yaw_rad
+                elif math.isfinite(sp.yaw_rate_rad_s):
+                    self.yaw_sp_rad = _wrap(self.yaw_sp_rad + sp.yaw_rate_rad_s * self.profile.update_period_s)
+        f.sp_pos_ned[i] = pos
+        f.sp_vel_ned[i] = vel
+        f.sp_acc_ned[i] = acc
+        f.sp_yaw_rad[i] = self.yaw_sp_rad
+
+    # ------------------------------------------------------------------ MAVLink in
+    def on_messages(self, msgs, source) -> None:
+        for m in msgs:
+            handler = self._handlers.get(m.get_type())
+            if handler is not None:
+                handler(m)
+
+    def _on_heartbeat(self, m) -> None:
+        if m.type == mavlink.MAV_TYPE_GCS:
+            self.last_gcs_heartbeat_s = self.now()
+
+    def _on_command(self, cmd) -> None:
+        now = self.now()
+        handler = self._commands.get(cmd.command)
+        if handler is not None:
+            result = handler(cmd, now)
+        else:
+            result = self.ep.handle_stream_command(cmd, now)
+            if result is None:
+                result = mavlink.MAV_RESULT_UNSUPPORTED
+                self.counters["unsupported_command"] += 1
+        self.ep.ack(cmd, result)
+
+    def _on_setpoint(self, m) -> None:
+        now = self.now()
+        if m.target_system != self.system_id:
+            self.counters["setpoint_not_for_us"] += 1  # PX4 takes setpoints addressed to it only
+            return
+        parsed = parse_local_ned(m, self.profile.setpoint_frames)
+        if isinstance(parsed, str):
+            self.counters["setpoint_refused"] += 1
+            if now - self._said_at.get(parsed, -math.inf) >= 1.0:  # each reason at most once a second
+                self._said_at[parsed] = now
+                self.say(mavlink.MAV_SEVERITY_WARNING, parsed)
+            return
+        if now - self.last_setpoint_s > 0.5:
+            self.stream_start_s = now  # the stream (re)starts: PX4 needs > 2 Hz
+        self.last_setpoint_s = now
+        self.setpoint = parsed
+        self.counters["setpoints"] += 1
+        self.profile.on_setpoint(parsed, now)
+        if self.nav == NAV_EXTERNAL:
+            self._write_fleet_setpoint(now)  # act on it now, not at the next control tick
+
+    def _on_set_mode(self, m) -> None:
+        if m.target_system != self.system_id:
+            return
+        self.profile.set_mode_message(m.base_mode, m.custom_mode, self.now())
+
+    def _on_timesync(self, m) -> None:
+        if m.tc1 == 0:  # a request: answer with our clock, echoing theirs
+            now_ns = int(self.now() * 1e9)
+            self._send(mavlink.MAVLink_timesync_message(now_ns, m.ts1), m.get_srcSystem())
+
+    def _on_request_data_stream(self, m) -> None:
+        if m.target_system != self.system_id:
+            return
+        self.profile.request_data_stream(m.req_stream_id, m.req_message_rate, m.start_stop, self.now())
+
+    def _on_param(self, m) -> None:
+        if getattr(m, "target_system", self.system_id) not in (0, self.system_id):
+            return
+        before = len(self.params.refusals)
+        self.params.handle(m)
+        for text in self.params.refusals[before:]:
+            self.say(mavlink.MAV_SEVERITY_WARNING, text)
+
+    # ------------------------------------------------------------------ commands
+    def _cmd_arm_disarm(self, cmd, now: float) -> int:
+        if not math.isfinite(cmd.param1):
+            return mavlink.MAV_RESULT_DENIED
+        if cmd.param1 >= 0.5:
+            if self.armed:
+                return mavlink.MAV_RESULT_ACCEPTED
+            problem = self.profile.prearm_problem(now)
+            if problem:
+                self.say(mavlink.MAV_SEVERITY_CRITICAL, f"Arming denied: {problem}")
+                return mavlink.MAV_RESULT_DENIED
+            self.arm(now)
+            return mavlink.MAV_RESULT_ACCEPTED
+        if self.armed and not self.landed(now) and int(cmd.param2) != FORCE_DISARM_MAGIC:
+            self.say(mavlink.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
+            return mavlink.MAV_RESULT_DENIED
+        self.disarm(now, "command")
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _cmd_land(self, cmd, now: float) -> int:
+        return self.profile.enter_mode_named("land", now)
+
+    def _cmd_rtl(self, cmd, now: float) -> int:
+        return self.profile.enter_mode_named("rtl", now)
+
+    def _cmd_capabilities(self, cmd, now: float) -> int:
+        self._send(self.autopilot_version(now), cmd.get_srcSystem())
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    # ------------------------------------------------------------------ telemetry
+    def _register_streams(self) -> None:
+        rates = self.profile.default_rates_hz()
+        providers = {
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self.heartbeat,
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: self.sys_status,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: self.attitude,
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self.local_position_ned,
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self.global_position_int,
+            mavlink.MAVLINK_MSG_ID_HOME_POSITION: self.home_position,
+            mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: self.gps_global_origin,
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self.extended_sys_state,
+            mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self.position_target_local_ned,
+            mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.autopilot_version,
+        }
+        now = self.boot_s
+        for msg_id, provider in providers.items():
+            hz = rates.get(msg_id)
+            self.ep.register_stream(msg_id, provider, None if not hz else 1.0 / hz, now)
+
+    def heartbeat(self, now: float):
+        mav_type, base_mode, custom_mode, status = self.profile.heartbeat_fields(now)
+        return mavlink.MAVLink_heartbeat_message(mav_type, self.profile.mav_autopilot, base_mode, custom_mode,
+                                                 status, 3)
+
+    def sys_status(self, now: float):
+        sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                   | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE)
+        return mavlink.MAVLink_sys_status_message(sensors, sensors, sensors, 100, 16200, -1, -1, 0, 0, 0, 0, 0, 0)
+
+    def attitude(self, now: float):
+        roll, pitch, yaw = (float(v) for v in self.fleet.euler_rad[self.i])
+        p, q, r = (float(v) for v in self.fleet.omega_body_rad_s[self.i])
+        return mavlink.MAVLink_attitude_message(self.time_boot_ms(now), roll, pitch, yaw, p, q, r)
+
+    def local_position_ned(self, now: float):
+        x, y, z = (float(v) for v in self.fleet.p_local_ned[self.i])
+        vx, vy, vz = (float(v) for v in self.fleet.v_ned[self.i])
+        return mavlink.MAVLink_local_position_ned_message(self.time_boot_ms(now), x, y, z, vx, vy, vz)
+
+    def global_position_int(self, now: float):
+        x, y, z = (float(v) for v in self.fleet.p_local_ned[self.i])
+        lat, lon, alt = self.origin.to_geodetic(x, y, z)
+        vx, vy, vz = (float(v) for v in self.fleet.v_ned[self.i])
+        hdg = int(round(math.degrees(float(self.fleet.euler_rad[self.i, 2])) * 100)) % 36000
+        return mavlink.MAVLink_global_position_int_message(
+            self.time_boot_ms(now), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+            int(round(-z * 1000)), _cm(vx), _cm(vy), _cm(vz), hdg)
+
+    def home_position(self, now: float):
+        o = self.origin
+        return mavlink.MAVLink_home_position_message(
+            int(round(o.lat_deg * 1e7)), int(round(o.lon_deg * 1e7)), int(round(o.alt_amsl_m * 1000)),
+            0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int((now - self.boot_s) * 1e6))
+
+    def gps_global_origin(self, now: float):
+        o = self.origin
+        return mavlink.MAVLink_gps_global_origin_message(int(round(o.lat_deg * 1e7)), int(round(o.lon_deg * 1e7)),
+                                                         int(round(o.alt_amsl_m * 1000)),
+                                                         int((now - self.boot_s) * 1e6))
+
+    def extended_sys_state(self, now: float):
+        return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, self.landed_state(now))
+
+    def landed_state(self, now: float) -> int:
+        if self.on_ground:
+            return mavlink.MAV_LANDED_STATE_ON_GROUND
+        if self.nav == NAV_TAKEOFF:
+            return mavlink.MAV_LANDED_STATE_TAKEOFF
+        if self.nav == NAV_LAND:
+            return mavlink.MAV_LANDED_STATE_LANDING
+        return mavlink.MAV_LANDED_STATE_IN_AIR
+
+    def position_target_local_ned(self, now: float):
+        f, i = self.fleet, self.i
+        pos, vel, acc = f.sp_pos_ned[i], f.sp_vel_ned[i], f.sp_acc_ned[i]
+        mask = 0
+        for first_bit, values in ((0, pos), (3, vel), (6, acc)):
+            for k in range(3):
+                if not math.isfinite(values[k]):
+                    mask |= 1 << (first_bit + k)
+        mask |= 1 << 11  # yaw rate not part of the active setpoint
+        clean = [0.0 if not math.isfinite(v) else float(v) for v in (*pos, *vel, *acc)]
+        return mavlink.MAVLink_position_target_local_ned_message(
+            self.time_boot_ms(now), mavlink.MAV_FRAME_LOCAL_NED, mask, *clean, float(f.sp_yaw_rad[i]), 0.0)
+
+    def autopilot_version(self, now: float):
+        caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | self.profile.param_capability)
+        return mavlink.MAVLink_autopilot_version_message(
+            caps, self.profile.sw_version, 0, 0, 0, b"\0" * 8, b"\0" * 8, b"\0" * 8, 0x1209, 0x5741,
+            0x5349_4D00_0000_0000 | self.system_id)
+
+
+def _cm(v_m_s: float) -> int:
+    return max(-32768, min(32767, int(round(v_m_s * 100))))
+
+
+def _wrap(angle_rad: float) -> float:
+    return (angle_rad + math.pi) % (2 * math.pi) - math.pi

@@ -1,0 +1,159 @@
+"""`vehicle-sim`: run N simulated quadrotors, each a MAVLink endpoint on UDP, in real time.
+
+    vehicle-sim --count 4                      # PX4 SITL ports: vehicle i listens on 14580+i,
+                                               # sends to the ground station on 14540+i
+    vehicle-sim --count 4 --autopilot ardupilot
+    vehicle-sim --count 20 --shared udpout:127.0.0.1:14550   # all on one link (QGroundControl)
+    vehicle-sim --count 100 --first-index 100  # a second host serving vehicles 100..199
+
+Ctrl-C stops cleanly. Port layout for more than 40 vehicles: see protocol/layout.py.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import signal
+import sys
+
+from protocol import layout
+from protocol.geo import GeoOrigin
+from protocol.udp import open_link, open_shared_link
+
+from .host import HostConfig, VehicleHost, grid_spawn
+
+
+def parse_spawn(text: str) -> list[list[float]]:
+    """'x,y;x,y;...' or 'x,y,z;...' in world NED metres."""
+    points = []
+    for k, item in enumerate(filter(None, (p.strip() for p in text.split(";")))):
+        try:
+            values = [float(v) for v in item.split(",")]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"--spawn point {k + 1} {item!r}: not numbers") from None
+        if len(values) not in (2, 3):
+            raise argparse.ArgumentTypeError(f"--spawn point {k + 1} {item!r}: give x,y or x,y,z")
+        points.append(values + [0.0] * (3 - len(values)))
+    return points
+
+
+def parse_param(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    try:
+        if not sep:
+            raise ValueError
+        return name.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--param {text!r}: use NAME=VALUE, e.g. COM_OF_LOSS_T=1.0") from None
+
+
+def parse_origin(text: str) -> GeoOrigin:
+    try:
+        lat, lon, alt = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--origin {text!r}: use LAT,LON,ALT_AMSL") from None
+    return GeoOrigin(lat, lon, alt)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="vehicle-sim", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--count", type=int, required=True, help="number of vehicles on this host")
+    ap.add_argument("--first-index", type=int, default=0,
+                    help="index of the first vehicle (sysid = index + 1); for several hosts per fleet")
+    ap.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4", help="MAVLink behaviour")
+    ap.add_argument("--spawn", type=parse_spawn, help="world NED spawn points 'x,y;x,y;...' (default: 3 m grid)")
+    ap.add_argument("--gcs-host", default="127.0.0.1", help="where the ground station listens")
+    ap.add_argument("--bind-host", default="127.0.0.1", help="address the vehicles bind to")
+    ap.add_argument("--vehicle-port", type=int,
+                    help="port of vehicle 0, consecutive for the others (default: PX4 layout)")
+    ap.add_argument("--gcs-port", type=int,
+                    help="ground-station port for vehicle 0, consecutive for the others (default: PX4 layout)")
+    ap.add_argument("--shared", metavar="CONN", help="put every vehicle on this one link, e.g. udpout:127.0.0.1:14550")
+    ap.add_argument("--param", type=parse_param, action="append", default=[], metavar="NAME=VALUE",
+                    help="autopilot parameter for every vehicle (repeatable)")
+    ap.add_argument("--origin", type=parse_origin, default=GeoOrigin(), help="LAT,LON,ALT of the world origin")
+    ap.add_argument("--physics-rate", type=float, default=500.0, help="physics rate, Hz (default 500)")
+    ap.add_argument("--control-rate", type=float, default=100.0, help="autopilot tick, Hz (default 100)")
+    ap.add_argument("--duration", type=float, help="stop after this many seconds (default: run until Ctrl-C)")
+    ap.add_argument("--quiet", action="store_true", help="no status lines")
+    return ap
+
+
+def ports(args, index: int) -> tuple[int, int]:
+    offset = index - args.first_index
+    vehicle = args.vehicle_port + offset if args.vehicle_port else layout.vehicle_port(index)
+    gcs = args.gcs_port + offset if args.gcs_port else layout.gcs_port(index)
+    return vehicle, gcs
+
+
+async def run(args) -> int:
+    loop = asyncio.get_running_loop()
+    config = HostConfig(count=args.count, first_index=args.first_index, autopilot=args.autopilot,
+                        spawn_ned=args.spawn or grid_spawn(args.count), physics_rate_hz=args.physics_rate,
+                        control_rate_hz=args.control_rate, geo_origin=args.origin, params=dict(args.param))
+    host = VehicleHost(config, loop)
+    links = []
+    try:
+        if args.shared:
+            shared = await open_shared_link(args.shared)
+            links.append(shared)
+            for ep, ap in zip(host.endpoints, host.autopilots):
+                host.add_runner(shared.add(ep, ap.on_messages))
+        else:
+            for k, (ep, ap) in enumerate(zip(host.endpoints, host.autopilots)):
+                vport, gport = ports(args, host.index_of(k))
+                link = await open_link(f"udpout:{args.gcs_host}:{gport}?bind={args.bind_host}:{vport}", ep,
+                                       ap.on_messages)
+                links.append(link)
+                host.add_runner(link.runner)
+    except OSError as exc:
+        for link in links:
+            link.close()
+        print(f"vehicle-sim: cannot open the vehicle ports: {exc}", file=sys.stderr)
+        return 2
+    first_v, first_g = ports(args, args.first_index)
+    if not args.quiet:
+        where = args.shared or f"vehicle 0 on {args.bind_host}:{first_v} -> {args.gcs_host}:{first_g}"
+        print(f"vehicle-sim: {args.count} {args.autopilot} vehicles, sysids {args.first_index + 1}.."
+              f"{args.first_index + args.count}, {where}", flush=True)
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    if args.duration:
+        loop.call_later(args.duration, stop.set)
+    host.start()
+
+    async def status() -> None:
+        while True:
+            await asyncio.sleep(10.0)
+            armed = sum(ap.armed for ap in host.autopilots)
+            print(f"vehicle-sim: t={host.sim_time_s:7.1f} s  armed {armed}/{args.count}  "
+                  f"late ticks {host.late_ticks}", flush=True)
+
+    reporter = None if args.quiet else loop.create_task(status())
+    await stop.wait()
+    host.stop()
+    if reporter:
+        reporter.cancel()
+    for link in links:
+        link.close()
+    if not args.quiet:
+        print(f"vehicle-sim: stopped after {host.sim_time_s:.1f} s simulated, {host.late_ticks} late ticks",
+              flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if not 1 <= args.count <= layout.MAX_VEHICLES:
+        print(f"vehicle-sim: --count must be 1..{layout.MAX_VEHICLES}", file=sys.stderr)
+        return 2
+    try:
+        return asyncio.run(run(args))
+    except ValueError as exc:  # configuration errors: say what is wrong, no traceback
+        print(f"vehicle-sim: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

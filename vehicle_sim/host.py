@@ -1,0 +1,167 @@
+"""A host for many simulated vehicles: one Fleet stepped together, one autopilot and one MAVLink
+endpoint per vehicle, on a virtual or a real-time scheduler.
+
+Tick order, written down once: at every control tick (default 100 Hz) the host (1) integrates the
+physics up to the tick's time in fixed steps (500 Hz by default; the fleet runs its position and
+attitude loops at their own rates inside those steps), then (2) runs every autopilot's update
+(land detection, behaviours, failsafes, setpoints into the fleet arrays). Telemetry leaves through
+each endpoint's own stream timers; incoming MAVLink is handled as it arrives.
+
+Several hosts can serve one fleet: each takes a contiguous block of vehicle indices
+(`first_index`), so sysids and ports stay those of the whole fleet's layout.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from protocol import layout
+from protocol.clock import Scheduler
+from protocol.codec import mavlink
+from protocol.endpoint import Endpoint, EndpointConfig
+from protocol.geo import GeoOrigin
+
+from .ardupilot import ArduPilotProfile
+from .autopilot import Autopilot
+from .fleet import Fleet
+from .params import ControlGains, QuadParams
+from .px4 import PX4Profile
+
+PROFILES = {"px4": PX4Profile, "ardupilot": ArduPilotProfile}
+
+
+def grid_spawn(count: int, spacing_m: float = 3.0) -> np.ndarray:
+    """Default spawn points: a square grid on the ground, north-east of the origin."""
+    side = max(1, math.ceil(math.sqrt(count)))
+    return np.array([[(k // side) * spacing_m, (k % side) * spacing_m, 0.0] for k in range(count)])
+
+
+@dataclass(frozen=True)
+class HostConfig:
+    count: int
+    """Vehicles on this host."""
+    first_index: int = 0
+    """Index of this host's first vehicle in the whole fleet (sysid = index + 1)."""
+    autopilot: str = "px4"
+    """'px4' or 'ardupilot' behaviour."""
+    spawn_ned: Sequence[Sequence[float]] | None = None
+    """World NED spawn points (m), one per vehicle; default `grid_spawn`."""
+    physics_rate_hz: float = 500.0
+    control_rate_hz: float = 100.0
+    """Host tick: autopilot logic and the rate physics is caught up at."""
+    geo_origin: GeoOrigin = GeoOrigin()
+    """Geodetic position of the world frame's origin."""
+    params: dict[str, float] = field(default_factory=dict)
+    """Autopilot parameter overrides applied to every vehicle (e.g. {'COM_OF_LOSS_T': 1.0})."""
+    quad: QuadParams = QuadParams()
+    gains: ControlGains = ControlGains()
+
+    def __post_init__(self) -> None:
+        if self.count < 1:
+            raise ValueError(f"count must be at least 1, got {self.count}")
+        if self.first_index < 0 or self.first_index + self.count > layout.MAX_VEHICLES:
+            raise ValueError(f"vehicles {self.first_index}..{self.first_index + self.count - 1} exceed "
+                             f"the {layout.MAX_VEHICLES} a MAVLink network can address")
+        if self.autopilot not in PROFILES:
+            raise ValueError(f"autopilot must be one of {sorted(PROFILES)}, got {self.autopilot!r}")
+        if self.spawn_ned is not None and len(self.spawn_ned) != self.count:
+            raise ValueError(f"{len(self.spawn_ned)} spawn points given for {self.count} vehicles")
+        ratio = self.physics_rate_hz / self.control_rate_hz
+        if abs(ratio - round(ratio)) > 1e-9 or ratio < 1:
+            raise ValueError("physics_rate_hz must be a whole multiple of control_rate_hz")
+
+
+class VehicleHost:
+    def __init__(self, config: HostConfig, scheduler: Scheduler) -> None:
+        self.config = config
+        self.scheduler = scheduler
+        spawn = np.asarray(config.spawn_ned if config.spawn_ned is not None else grid_spawn(config.count), float)
+        if spawn.shape[1] == 2:
+            spawn = np.column_stack([spawn, np.zeros(len(spawn))])
+        self.fleet = Fleet(config.count, params=config.quad, gains=config.gains, spawn_ned=spawn,
+                           physics_rate_hz=config.physics_rate_hz)
+        profile = PROFILES[config.autopilot]
+        self.endpoints: list[Endpoint] = []
+        self.autopilots: list[Autopilot] = []
+        now = scheduler.time()
+        for k in range(config.count):
+            index = config.first_index + k
+            ep = Endpoint(EndpointConfig(layout.system_id(index), mavlink.MAV_COMP_ID_AUTOPILOT1,
+                                         heartbeat_interval_s=None, mav_type=mavlink.MAV_TYPE_QUADROTOR,
+                                         autopilot=profile.mav_autopilot), now)
+            ap = Autopilot(k, self.fleet, ep, scheduler, profile, config.geo_origin, config.params)
+            ap.profile.update_period_s = 1.0 / config.control_rate_hz
+            self.endpoints.append(ep)
+            self.autopilots.append(ap)
+        self.runners: list = []
+        self._steps_per_tick = int(round(config.physics_rate_hz / config.control_rate_hz))
+        self._tick_s = 1.0 / config.control_rate_hz
+        self._start_s = now
+        self._ticks = 0
+        self.physics_steps = 0
+        self.late_ticks = 0
+        self._timer = None
+        self._running = False
+
+    def index_of(self, k: int) -> int:
+        return self.config.first_index + k
+
+    # ------------------------------------------------------------------ attaching links
+    def attach_virtual(self, network, host: str = "127.0.0.1", gcs_host: str = "127.0.0.1") -> None:
+        """Each vehicle on its own address of a VirtualNetwork, PX4 SITL port layout."""
+        for k, (ep, ap) in enumerate(zip(self.endpoints, self.autopilots)):
+            index = self.index_of(k)
+            ep.add_remote((gcs_host, layout.gcs_port(index)))
+            self.runners.append(network.attach(ep, (host, layout.vehicle_port(index)), ap.on_messages))
+
+    def attach_virtual_shared(self, network, address, gcs_address) -> None:
+        """Every vehicle on one address (shared link), sending to `gcs_address`."""
+        shared = network.attach_shared(address)
+        for ep, ap in zip(self.endpoints, self.autopilots):
+            ep.add_remote(gcs_address)
+            self.runners.append(shared.add(ep, ap.on_messages))
+
+    def add_runner(self, runner) -> None:
+        self.runners.append(runner)
+
+    # ------------------------------------------------------------------ running
+    def start(self) -> None:
+        self._running = True
+        self._start_s = self.scheduler.time()
+        self._ticks = 0
+        self._schedule()
+
+    def stop(self) -> None:
+        self._running = False
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+
+    def _schedule(self) -> None:
+        self._timer = self.scheduler.call_at(self._start_s + (self._ticks + 1) * self._tick_s, self._tick)
+
+    def _tick(self) -> None:
+        if not self._running:
+            return
+        self._ticks += 1
+        now = self.scheduler.time()
+        due_s = self._start_s + self._ticks * self._tick_s
+        if now - due_s > self._tick_s:
+            self.late_ticks += 1
+        # Physics catches up to the tick's due time (real time may wake us late).
+        target_steps = self._ticks * self._steps_per_tick
+        if target_steps > self.physics_steps:
+            self.fleet.step(target_steps - self.physics_steps)
+            self.physics_steps = target_steps
+        for ap in self.autopilots:
+            ap.update(now)
+        for runner in self.runners:
+            runner.flush()
+        self._schedule()
+
+    @property
+    def sim_time_s(self) -> float:
+        return self.physics_steps / self.config.physics_rate_hz
