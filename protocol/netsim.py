@@ -35,11 +35,11 @@ class VirtualNetwork:
         self.drops: Counter[str] = Counter()
 
     def attach(self, endpoint: Endpoint, address: Address, on_messages: MessagesHandler | None = None,
-               tlog: PacketLog | None = None) -> EndpointRunner:
+               tlog: PacketLog | None = None, timers: bool = True) -> EndpointRunner:
         if address in self.nodes:
             raise ValueError(f"address {address} is already in use on this network")
         runner = EndpointRunner(endpoint, self.scheduler, lambda data, dst: self._send(address, dst, data),
-                                on_messages, tlog, self.epoch_s)
+                                on_messages, tlog, self.epoch_s, timers)
         self.nodes[address] = runner
         return runner
 

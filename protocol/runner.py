@@ -105,11 +105,14 @@ MessagesHandler = Callable[[list, Address], None]
 
 class EndpointRunner:
     """Keeps one endpoint's timer armed, hands its received messages to the application, and
-    flushes what it queues to `transmit(datagram, dst)`. Optionally logs valid packets to a .tlog."""
+    flushes what it queues to `transmit(datagram, dst)`. Optionally logs valid packets to a .tlog.
+
+    `timers=False` leaves the timers to the owner, who calls `poll(now)` from its own tick: a host
+    of hundreds of vehicles then wakes once per tick instead of once per message stream."""
 
     def __init__(self, endpoint: Endpoint, scheduler: Scheduler, transmit: Callable[[bytes, Address], None],
                  on_messages: MessagesHandler | None = None, tlog: PacketLog | None = None,
-                 epoch_offset_s: float = 0.0) -> None:
+                 epoch_offset_s: float = 0.0, timers: bool = True) -> None:
         self.endpoint = endpoint
         self.scheduler = scheduler
         self.transmit = transmit
@@ -119,6 +122,7 @@ class EndpointRunner:
         self._timer = None
         self._timer_at: float | None = None
         self._closed = False
+        self._self_timed = timers
         if tlog is not None:
             endpoint.on_valid_packet = lambda packet: tlog.write(self.scheduler.time() + self.epoch_offset_s, packet)
         self._rearm()
@@ -175,7 +179,16 @@ class EndpointRunner:
                 transmit(data, dst)
         self._rearm()
 
+    def poll(self, now: float) -> None:
+        """Run the endpoint's due timers and flush (for owners that drive the timers)."""
+        deadline = self.endpoint.next_deadline()
+        if deadline is not None and deadline <= now and not self._closed:
+            self.endpoint.handle_timers(now)
+        self.flush()
+
     def _rearm(self) -> None:
+        if not self._self_timed:
+            return
         deadline = self.endpoint.next_deadline()
         if deadline is None or self._closed:
             return
@@ -221,10 +234,11 @@ class SharedLinkRunner:
         self.addresses: dict[Address, Any] = {}
 
     def add(self, endpoint: Endpoint, on_messages: MessagesHandler | None = None,
-            tlog: PacketLog | None = None) -> EndpointRunner:
+            tlog: PacketLog | None = None, timers: bool = True) -> EndpointRunner:
         if endpoint.system_id in self.runners:
             raise ValueError(f"system {endpoint.system_id} is already on this shared link")
-        runner = EndpointRunner(endpoint, self.scheduler, self.transmit, on_messages, tlog, self.epoch_offset_s)
+        runner = EndpointRunner(endpoint, self.scheduler, self.transmit, on_messages, tlog, self.epoch_offset_s,
+                                timers)
         self.runners[endpoint.system_id] = runner
         return runner
 

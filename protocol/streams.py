@@ -6,6 +6,7 @@ from typing import Callable, Optional
 
 from .codec import mavlink
 
+CATCH_UP_SLOTS = 3
 MessageProvider = Callable[[float], Optional[mavlink.MAVLink_message]]
 
 
@@ -23,10 +24,13 @@ class StreamTable:
 
     def __init__(self) -> None:
         self._streams: dict[int, Stream] = {}
+        self._next: float | None = None  # cached earliest next_due_s (polled every tick)
+        self._next_valid = False
 
     def register(self, msg_id: int, provider: MessageProvider, default_interval_s: float | None, now: float) -> None:
         self._streams[msg_id] = Stream(msg_id, provider, default_interval_s, default_interval_s,
                                        None if default_interval_s is None else now)
+        self._next_valid = False
 
     def provider(self, msg_id: int) -> MessageProvider | None:
         s = self._streams.get(msg_id)
@@ -45,23 +49,45 @@ class StreamTable:
             s.interval_s = s.default_interval_s
         else:
             s.interval_s = interval_us * 1e-6
+        old_due = s.next_due_s
         s.next_due_s = None if s.interval_s is None else now
+        if old_due is not None and s.interval_s is not None and old_due > now:
+            s.next_due_s = now + (old_due - now) % s.interval_s  # keep the stream's phase
+        self._next_valid = False
         return True
+
+    def stagger(self, fraction: float) -> None:
+        """Shift every stream's phase by `fraction` of its interval, so that many endpoints on one
+        host do not all send in the same tick (as independent vehicles would not)."""
+        for s in self._streams.values():
+            if s.next_due_s is not None and s.interval_s:
+                s.next_due_s += (fraction % 1.0) * s.interval_s
+        self._next_valid = False
 
     def interval_s(self, msg_id: int) -> float | None:
         s = self._streams.get(msg_id)
         return s.interval_s if s else None
 
     def next_deadline(self) -> float | None:
-        due = [s.next_due_s for s in self._streams.values() if s.next_due_s is not None]
-        return min(due) if due else None
+        if not self._next_valid:
+            due = [s.next_due_s for s in self._streams.values() if s.next_due_s is not None]
+            self._next = min(due) if due else None
+            self._next_valid = True
+        return self._next
 
     def due(self, now: float) -> list[Stream]:
-        """Streams due at `now`, each advanced by one interval (skipping missed slots, no bursts)."""
+        """Streams due at `now`, each advanced by one interval.
+
+        At most one message per stream per call. A stream less than CATCH_UP_SLOTS behind keeps its
+        schedule, so it catches up one slot per call and the average rate stays exact when the
+        caller polls late; further behind, it restarts from now instead of bursting."""
         out = []
+        if self._next is not None and self._next_valid and self._next > now:
+            return out
+        self._next_valid = False
         for s in self._streams.values():
             if s.next_due_s is not None and s.next_due_s <= now:
                 out.append(s)
                 nxt = s.next_due_s + s.interval_s
-                s.next_due_s = nxt if nxt > now else now + s.interval_s
+                s.next_due_s = nxt if nxt > now - CATCH_UP_SLOTS * s.interval_s else now + s.interval_s
         return out

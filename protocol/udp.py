@@ -163,10 +163,10 @@ class MavlinkLink(_SocketLink):
         super().__init__(spec, **options)
         self.endpoint = endpoint
 
-    def _start(self, on_messages: MessagesHandler | None, tlog: PacketLog | None) -> None:
+    def _start(self, on_messages: MessagesHandler | None, tlog: PacketLog | None, timers: bool) -> None:
         # Only once the socket exists: the first heartbeat is due at once and must not be lost.
         self.runner = EndpointRunner(self.endpoint, self.loop, self._transmit, on_messages, tlog,
-                                     self.epoch_offset_s)
+                                     self.epoch_offset_s, timers)
 
     def send(self, msg, target_system: int | None = None) -> None:
         self.runner.send(msg, target_system)
@@ -201,10 +201,10 @@ class SharedMavlinkLink(_SocketLink):
         self.runner = SharedLinkRunner(self.loop, self._transmit, self.epoch_offset_s)
 
     def add(self, endpoint: Endpoint, on_messages: MessagesHandler | None = None,
-            tlog: PacketLog | None = None) -> EndpointRunner:
+            tlog: PacketLog | None = None, timers: bool = True) -> EndpointRunner:
         if self.spec.kind in ("udpout", "tcp"):
             endpoint.add_remote(self.spec.address)
-        return self.runner.add(endpoint, on_messages, tlog)
+        return self.runner.add(endpoint, on_messages, tlog, timers)
 
 
 async def _resolved(spec: ConnectionSpec) -> ConnectionSpec:
@@ -219,14 +219,15 @@ async def _resolved(spec: ConnectionSpec) -> ConnectionSpec:
 
 
 async def open_link(connection: str | ConnectionSpec, endpoint: Endpoint, on_messages: MessagesHandler | None = None,
-                    *, tlog: PacketLog | None = None, **options: Any) -> MavlinkLink:
-    """Open `connection` for `endpoint`. Options: faults_out, faults_in, rng, tlog, pcap, run_start_s."""
+                    *, tlog: PacketLog | None = None, timers: bool = True, **options: Any) -> MavlinkLink:
+    """Open `connection` for `endpoint`. Options: faults_out, faults_in, rng, tlog, pcap, run_start_s;
+    timers=False when the caller drives the endpoint's timers (EndpointRunner.poll)."""
     spec = await _resolved(parse_connection(connection) if isinstance(connection, str) else connection)
     link = MavlinkLink(endpoint, spec, **options)
     if spec.kind in ("udpout", "tcp"):
         endpoint.add_remote(spec.address)
     await link._open()
-    link._start(on_messages, tlog)
+    link._start(on_messages, tlog, timers)
     return link
 
 

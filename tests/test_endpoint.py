@@ -30,9 +30,15 @@ def test_heartbeat_stream_follows_its_interval_and_deadline():
             ep.handle_timers(t)
         sent.append(len(ep.datagrams_to_send()))
     assert sent == [1, 0, 1, 0, 1, 1]
-    assert ep.next_deadline() == pytest.approx(4.0)  # a late tick keeps the phase and sends no burst
-    ep.handle_timers(7.5)  # slots 4, 5, 6, 7 were missed: one heartbeat, not four
-    assert len(ep.datagrams_to_send()) == 1 and ep.next_deadline() == pytest.approx(8.5)
+    assert ep.next_deadline() == pytest.approx(4.0)  # a late tick keeps the phase
+    # Slots 4-7 missed at 7.5 s: one heartbeat per poll (no burst) until the schedule is caught up.
+    sent = []
+    for _ in range(5):
+        ep.handle_timers(7.5)
+        sent.append(len(ep.datagrams_to_send()))
+    assert sent == [1, 1, 1, 1, 0] and ep.next_deadline() == pytest.approx(8.0)
+    ep.handle_timers(20.0)  # far behind (more than 3 slots): restart from now
+    assert len(ep.datagrams_to_send()) == 1 and ep.next_deadline() == pytest.approx(21.0)
 
 
 def test_gcs_heartbeat_content():

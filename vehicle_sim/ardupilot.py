@@ -95,7 +95,6 @@ class ArduPilotProfile(ProfileBase):
         if mode == GUIDED:
             ap.setpoint = None  # GUIDED starts by holding where it is
             ap.set_nav(NAV_EXTERNAL if not ap.on_ground else ap.nav, now)
-            ap.hold_local = ap.p_local().copy()
         elif mode == LAND:
             ap.set_nav(NAV_LAND, now)
         elif mode == RTL:
@@ -166,9 +165,10 @@ class ArduPilotProfile(ProfileBase):
         if (action and ap.armed and not ap.on_ground and ap.last_gcs_heartbeat_s is not None
                 and now - ap.last_gcs_heartbeat_s > self.p("FS_GCS_TIMEOUT") and ap.failsafe != "GCS lost"):
             ap.apply_failsafe(action, "GCS lost", now)
-        if ap.nav == NAV_EXTERNAL and self.active_setpoint(now) is None and ap.setpoint is not None:
-            ap.hold_local = ap.p_local().copy() if ap.setpoint is not None else ap.hold_local
+        if ap.nav == NAV_EXTERNAL and ap.setpoint is not None and self.active_setpoint(now) is None:
+            ap.hold_local = ap.p_local()  # GUID_TIMEOUT: stop where it is
             ap.setpoint = None
+            ap.setpoint_dirty = True
 
     def enter_failsafe_mode(self, action: str, now: float) -> None:
         self._enter({"hold": LOITER, "land": LAND, "rtl": RTL}[action], now)

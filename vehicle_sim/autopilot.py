@@ -64,6 +64,7 @@ class Autopilot:
         self.stream_start_s = -math.inf
         self.last_gcs_heartbeat_s: float | None = None
         self.failsafe: str | None = None  # why the vehicle is in a failsafe, for the heartbeat/statustext
+        self.setpoint_dirty = True  # the fleet arrays need rewriting (behaviour or target changed)
         self.counters: Counter[str] = Counter()
         self.statustexts: list[tuple[float, int, str]] = []
         self._said_at: dict[str, float] = {}
@@ -116,7 +117,8 @@ class Autopilot:
         self._send(mavlink.MAVLink_statustext_message(severity, text[:STATUSTEXT_MAX].encode("ascii", "replace")))
 
     def p_local(self) -> np.ndarray:
-        return self.fleet.p_local_ned[self.i]
+        """This vehicle's position in its own local frame (a fresh (3,) array)."""
+        return self.fleet.p_ned[self.i] - self.fleet.spawn_ned[self.i]
 
     @property
     def on_ground(self) -> bool:
@@ -136,12 +138,14 @@ class Autopilot:
     def set_nav(self, nav: str, now: float) -> None:
         """Enter a behaviour; hold and land capture the current position as their target."""
         if nav in (NAV_HOLD, NAV_LAND, NAV_RTL, NAV_TAKEOFF) or nav != self.nav:
-            self.hold_local = self.p_local().copy()
+            self.hold_local = self.p_local()
             self.yaw_sp_rad = float(self.fleet.euler_rad[self.i, 2])
         self.nav = nav
+        self.setpoint_dirty = True
 
     def start_takeoff(self, altitude_above_ground_m: float, now: float) -> None:
         self.set_nav(NAV_TAKEOFF, now)
+        self.setpoint_dirty = True
         self.takeoff_z_local = float(self.p_local()[2]) - altitude_above_ground_m
         self.takeoff_start_s = now
 
@@ -211,10 +215,15 @@ class Autopilot:
 
     def _write_fleet_setpoint(self, now: float) -> None:
         f, i = self.fleet, self.i
-        nan3 = np.full(3, np.nan)
-        motors = self.armed and not (self.on_ground and self.nav in (NAV_IDLE, NAV_HOLD)) \
+        f.armed[i] = self.armed and not (self.on_ground and self.nav in (NAV_IDLE, NAV_HOLD)) \
             and not (self.nav == NAV_LAND and self.landed(now))
-        f.armed[i] = motors
+        # Static targets are written once; moving ones (takeoff ramp, yaw rate) every tick.
+        sp = self.setpoint if self.nav == NAV_EXTERNAL else None
+        moving = self.nav == NAV_TAKEOFF or (sp is not None and math.isfinite(sp.yaw_rate_rad_s))
+        if not (self.setpoint_dirty or moving):
+            return
+        self.setpoint_dirty = False
+        nan3 = _NAN3
         pos, vel, acc = nan3, nan3, nan3
         if self.nav == NAV_TAKEOFF:
             speed = self.profile.takeoff_speed_m_s()
@@ -282,6 +291,7 @@ class Autopilot:
             self.stream_start_s = now  # the stream (re)starts: PX4 needs > 2 Hz
         self.last_setpoint_s = now
         self.setpoint = parsed
+        self.setpoint_dirty = True
         self.counters["setpoints"] += 1
         self.profile.on_setpoint(parsed, now)
         if self.nav == NAV_EXTERNAL:
@@ -370,19 +380,19 @@ class Autopilot:
         return mavlink.MAVLink_sys_status_message(sensors, sensors, sensors, 100, 16200, -1, -1, 0, 0, 0, 0, 0, 0)
 
     def attitude(self, now: float):
-        roll, pitch, yaw = (float(v) for v in self.fleet.euler_rad[self.i])
-        p, q, r = (float(v) for v in self.fleet.omega_body_rad_s[self.i])
+        roll, pitch, yaw = self.fleet.euler_rad[self.i].tolist()
+        p, q, r = self.fleet.omega_body_rad_s[self.i].tolist()
         return mavlink.MAVLink_attitude_message(self.time_boot_ms(now), roll, pitch, yaw, p, q, r)
 
     def local_position_ned(self, now: float):
-        x, y, z = (float(v) for v in self.fleet.p_local_ned[self.i])
-        vx, vy, vz = (float(v) for v in self.fleet.v_ned[self.i])
+        x, y, z = self.p_local().tolist()
+        vx, vy, vz = self.fleet.v_ned[self.i].tolist()
         return mavlink.MAVLink_local_position_ned_message(self.time_boot_ms(now), x, y, z, vx, vy, vz)
 
     def global_position_int(self, now: float):
-        x, y, z = (float(v) for v in self.fleet.p_local_ned[self.i])
+        x, y, z = self.p_local().tolist()
         lat, lon, alt = self.origin.to_geodetic(x, y, z)
-        vx, vy, vz = (float(v) for v in self.fleet.v_ned[self.i])
+        vx, vy, vz = self.fleet.v_ned[self.i].tolist()
         hdg = int(round(math.degrees(float(self.fleet.euler_rad[self.i, 2])) * 100)) % 36000
         return mavlink.MAVLink_global_position_int_message(
             self.time_boot_ms(now), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
@@ -431,6 +441,10 @@ class Autopilot:
         return mavlink.MAVLink_autopilot_version_message(
             caps, self.profile.sw_version, 0, 0, 0, b"\0" * 8, b"\0" * 8, b"\0" * 8, 0x1209, 0x5741,
             0x5349_4D00_0000_0000 | self.system_id)
+
+
+_NAN3 = np.full(3, np.nan)
+_NAN3.flags.writeable = False
 
 
 def _cm(v_m_s: float) -> int:

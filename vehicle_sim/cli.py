@@ -46,6 +46,16 @@ def parse_param(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"--param {text!r}: use NAME=VALUE, e.g. COM_OF_LOSS_T=1.0") from None
 
 
+def parse_rate(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    try:
+        if not sep:
+            raise ValueError
+        return name.strip().upper(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--rate {text!r}: use MESSAGE=HZ, e.g. LOCAL_POSITION_NED=50") from None
+
+
 def parse_origin(text: str) -> GeoOrigin:
     try:
         lat, lon, alt = (float(v) for v in text.split(","))
@@ -71,6 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--shared", metavar="CONN", help="put every vehicle on this one link, e.g. udpout:127.0.0.1:14550")
     ap.add_argument("--param", type=parse_param, action="append", default=[], metavar="NAME=VALUE",
                     help="autopilot parameter for every vehicle (repeatable)")
+    ap.add_argument("--rate", type=parse_rate, action="append", default=[], metavar="MESSAGE=HZ",
+                    help="default telemetry rate, e.g. LOCAL_POSITION_NED=50 (repeatable; 0 disables)")
     ap.add_argument("--origin", type=parse_origin, default=GeoOrigin(), help="LAT,LON,ALT of the world origin")
     ap.add_argument("--physics-rate", type=float, default=500.0, help="physics rate, Hz (default 500)")
     ap.add_argument("--control-rate", type=float, default=100.0, help="autopilot tick, Hz (default 100)")
@@ -90,7 +102,8 @@ async def run(args) -> int:
     loop = asyncio.get_running_loop()
     config = HostConfig(count=args.count, first_index=args.first_index, autopilot=args.autopilot,
                         spawn_ned=args.spawn or grid_spawn(args.count), physics_rate_hz=args.physics_rate,
-                        control_rate_hz=args.control_rate, geo_origin=args.origin, params=dict(args.param))
+                        control_rate_hz=args.control_rate, geo_origin=args.origin, params=dict(args.param),
+                        rates_hz=dict(args.rate))
     host = VehicleHost(config, loop)
     links = []
     try:
@@ -98,12 +111,12 @@ async def run(args) -> int:
             shared = await open_shared_link(args.shared)
             links.append(shared)
             for ep, ap in zip(host.endpoints, host.autopilots):
-                host.add_runner(shared.add(ep, ap.on_messages))
+                host.add_runner(shared.add(ep, ap.on_messages, timers=False))
         else:
             for k, (ep, ap) in enumerate(zip(host.endpoints, host.autopilots)):
                 vport, gport = ports(args, host.index_of(k))
                 link = await open_link(f"udpout:{args.gcs_host}:{gport}?bind={args.bind_host}:{vport}", ep,
-                                       ap.on_messages)
+                                       ap.on_messages, timers=False)
                 links.append(link)
                 host.add_runner(link.runner)
     except OSError as exc:

@@ -4,8 +4,9 @@ endpoint per vehicle, on a virtual or a real-time scheduler.
 Tick order, written down once: at every control tick (default 100 Hz) the host (1) integrates the
 physics up to the tick's time in fixed steps (500 Hz by default; the fleet runs its position and
 attitude loops at their own rates inside those steps), then (2) runs every autopilot's update
-(land detection, behaviours, failsafes, setpoints into the fleet arrays). Telemetry leaves through
-each endpoint's own stream timers; incoming MAVLink is handled as it arrives.
+(land detection, behaviours, failsafes, setpoints into the fleet arrays), then (3) polls every
+endpoint's timers (telemetry streams, heartbeats) and flushes. Incoming MAVLink is handled as it
+arrives.
 
 Several hosts can serve one fleet: each takes a contiguous block of vehicle indices
 (`first_index`), so sysids and ports stay those of the whole fleet's layout.
@@ -56,6 +57,8 @@ class HostConfig:
     """Geodetic position of the world frame's origin."""
     params: dict[str, float] = field(default_factory=dict)
     """Autopilot parameter overrides applied to every vehicle (e.g. {'COM_OF_LOSS_T': 1.0})."""
+    rates_hz: dict[str, float] = field(default_factory=dict)
+    """Default telemetry rates by message name (e.g. {'LOCAL_POSITION_NED': 50}); 0 disables."""
     quad: QuadParams = QuadParams()
     gains: ControlGains = ControlGains()
 
@@ -69,6 +72,11 @@ class HostConfig:
             raise ValueError(f"autopilot must be one of {sorted(PROFILES)}, got {self.autopilot!r}")
         if self.spawn_ned is not None and len(self.spawn_ned) != self.count:
             raise ValueError(f"{len(self.spawn_ned)} spawn points given for {self.count} vehicles")
+        for name, hz in self.rates_hz.items():
+            if not hasattr(mavlink, f"MAVLINK_MSG_ID_{name}"):
+                raise ValueError(f"rates: no MAVLink message called {name!r}")
+            if not (isinstance(hz, (int, float)) and 0 <= hz <= 1000):
+                raise ValueError(f"rates: {name} must be 0..1000 Hz, got {hz!r}")
         ratio = self.physics_rate_hz / self.control_rate_hz
         if abs(ratio - round(ratio)) > 1e-9 or ratio < 1:
             raise ValueError("physics_rate_hz must be a whole multiple of control_rate_hz")
@@ -94,6 +102,9 @@ class VehicleHost:
                                          autopilot=profile.mav_autopilot), now)
             ap = Autopilot(k, self.fleet, ep, scheduler, profile, config.geo_origin, config.params)
             ap.profile.update_period_s = 1.0 / config.control_rate_hz
+            for name, hz in config.rates_hz.items():
+                ep.set_message_interval(getattr(mavlink, f"MAVLINK_MSG_ID_{name}"), 1e6 / hz if hz > 0 else -1, now)
+            ep.streams.stagger(k / config.count)  # spread the fleet's telemetry over the ticks
             self.endpoints.append(ep)
             self.autopilots.append(ap)
         self.runners: list = []
@@ -115,16 +126,18 @@ class VehicleHost:
         for k, (ep, ap) in enumerate(zip(self.endpoints, self.autopilots)):
             index = self.index_of(k)
             ep.add_remote((gcs_host, layout.gcs_port(index)))
-            self.runners.append(network.attach(ep, (host, layout.vehicle_port(index)), ap.on_messages))
+            self.runners.append(network.attach(ep, (host, layout.vehicle_port(index)), ap.on_messages,
+                                               timers=False))
 
     def attach_virtual_shared(self, network, address, gcs_address) -> None:
         """Every vehicle on one address (shared link), sending to `gcs_address`."""
         shared = network.attach_shared(address)
         for ep, ap in zip(self.endpoints, self.autopilots):
             ep.add_remote(gcs_address)
-            self.runners.append(shared.add(ep, ap.on_messages))
+            self.runners.append(shared.add(ep, ap.on_messages, timers=False))
 
     def add_runner(self, runner) -> None:
+        """A runner opened with timers=False: the host's tick drives its timers."""
         self.runners.append(runner)
 
     # ------------------------------------------------------------------ running
@@ -159,7 +172,7 @@ class VehicleHost:
         for ap in self.autopilots:
             ap.update(now)
         for runner in self.runners:
-            runner.flush()
+            runner.poll(now)
         self._schedule()
 
     @property

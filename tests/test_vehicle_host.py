@@ -1,0 +1,114 @@
+"""The multi-vehicle host: layout, several hosts per fleet, the command line, clean shutdown."""
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from protocol import layout
+from protocol.clock import VirtualScheduler
+from protocol.endpoint import Endpoint, EndpointConfig
+from protocol.netsim import VirtualNetwork
+from vehicle_sim.host import HostConfig, VehicleHost
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_port_layout_never_collides_for_a_full_network():
+    gcs = [layout.gcs_port(i) for i in range(layout.MAX_VEHICLES)]
+    veh = [layout.vehicle_port(i) for i in range(layout.MAX_VEHICLES)]
+    assert len(set(gcs + veh)) == 2 * layout.MAX_VEHICLES
+    assert (gcs[0], veh[0], gcs[39], veh[39]) == (14540, 14580, 14579, 14619)  # PX4 SITL's own
+    assert max(gcs + veh) < 32768  # below Linux's ephemeral range
+    with pytest.raises(ValueError, match="0..253"):
+        layout.gcs_port(254)
+
+
+def test_two_hosts_serve_one_fleet_with_distinct_ids():
+    sched = VirtualScheduler()
+    net = VirtualNetwork(sched)
+    hosts = [VehicleHost(HostConfig(count=2, first_index=0), sched),
+             VehicleHost(HostConfig(count=2, first_index=2, spawn_ned=[[10, 0, 0], [10, 3, 0]]), sched)]
+    gcs = Endpoint(EndpointConfig(255, 190))
+    first = ("127.0.0.1", layout.gcs_port(0))
+    net.attach(gcs, first)
+    for i in range(1, 4):
+        net.alias(("127.0.0.1", layout.gcs_port(i)), first)
+    for h in hosts:
+        h.attach_virtual(net)
+        h.start()
+    sched.run_until(2.0)
+    assert sorted(gcs.peers) == [(1, 1), (2, 1), (3, 1), (4, 1)]
+    assert gcs.peers[(3, 1)].address == ("127.0.0.1", layout.vehicle_port(2))
+
+
+def test_host_config_errors_are_clear():
+    with pytest.raises(ValueError, match="exceed the 254"):
+        HostConfig(count=10, first_index=250)
+    with pytest.raises(ValueError, match="autopilot must be one of"):
+        HostConfig(count=1, autopilot="inav")
+    with pytest.raises(ValueError, match="2 spawn points given for 3"):
+        HostConfig(count=3, spawn_ned=[[0, 0, 0], [1, 0, 0]])
+    with pytest.raises(ValueError, match="no MAVLink message called 'LOCAL_POS'"):
+        HostConfig(count=1, rates_hz={"LOCAL_POS": 5})
+
+
+def run_cli(*args, timeout=30):
+    return subprocess.run([sys.executable, "-m", "vehicle_sim", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_cli_help_and_errors():
+    help_text = run_cli("--help").stdout
+    assert "--count" in help_text and "14580" in help_text and "--shared" in help_text
+    bad = run_cli("--count", "300")
+    assert bad.returncode == 2 and "--count must be 1..254" in bad.stderr
+    bad = run_cli("--count", "2", "--spawn", "0,0;1")
+    assert bad.returncode == 2 and "--spawn point 2" in bad.stderr
+    bad = run_cli("--count", "1", "--param", "NO_SUCH_PARAM=1", "--duration", "1")
+    assert bad.returncode == 2 and "unknown parameter 'NO_SUCH_PARAM'" in bad.stderr
+
+
+def test_cli_port_in_use_is_a_clear_error():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        bad = run_cli("--count", "1", "--vehicle-port", str(port), "--duration", "1")
+    assert bad.returncode == 2 and "cannot open the vehicle ports" in bad.stderr
+
+
+@pytest.mark.realtime
+def test_ctrl_c_stops_cleanly():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gcs:
+        gcs.bind(("127.0.0.1", 0))
+        gcs.settimeout(10)
+        port = gcs.getsockname()[1]
+        vport = _free_consecutive_ports(1)
+        proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim", "--count", "1", "--gcs-port", str(port),
+                                 "--vehicle-port", str(vport)], cwd=ROOT, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        data, _ = gcs.recvfrom(2048)  # it runs: its heartbeat arrives
+        assert data[0] == 0xFD
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert "stopped after" in out and "Traceback" not in err
+
+
+def _free_consecutive_ports(n: int) -> int:
+    for base in range(36000, 40000, n):
+        socks = []
+        try:
+            for k in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free ports")
