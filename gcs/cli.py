@@ -1,0 +1,65 @@
+"""`gcs SCENARIO`: fly a scenario's formation with vehicles that are already running.
+
+    gcs scenarios/paper_4_circle.toml                      # vehicles on the PX4 layout (udpin 14540+i)
+    gcs scenarios/paper_4_circle.toml --connect udpin:0.0.0.0:14550       # all on one shared link
+    gcs scenarios/paper_4_circle.toml --connect udpin:0.0.0.0:14540 --connect udpin:0.0.0.0:14541 ...
+    gcs scenarios/paper_4_circle.toml --connect tcp:127.0.0.1:5760        # ArduPilot SITL
+
+Start the vehicles first (e.g. `vehicle-sim --count 4`, PX4 SITL, ArduPilot SITL, real ones).
+Ctrl-C lands the fleet; a second Ctrl-C stops at once. Logs are closed either way.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+
+from .progress import ProgressPrinter, print_summary
+from .realtime import RealtimeRun, default_connections
+from .rundir import RunDirError, make_run_dir
+from .scenario import ScenarioError, load
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="gcs", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("scenario", help="scenario file (TOML), e.g. scenarios/paper_4_circle.toml")
+    ap.add_argument("--connect", action="append", metavar="CONN",
+                    help="connection string: once for a shared link, or once per vehicle in sysid order "
+                         "(default: udpin:0.0.0.0:14540+i per vehicle)")
+    ap.add_argument("--out", help="run directory (default runs/<scenario>-<UTC time>)")
+    ap.add_argument("--duration", type=float, help="formation phase length, s (overrides the scenario)")
+    ap.add_argument("--pcap", action="store_true", help="also write flight.pcap")
+    ap.add_argument("--no-spawn-offsets", action="store_true",
+                    help="place each vehicle's local frame from its GPS origin/home instead of the scenario's "
+                         "spawn points (real vehicles)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        scenario = load(args.scenario)
+        if args.duration is not None:
+            if args.duration <= 0:
+                raise ScenarioError("--duration: must be > 0")
+            scenario = scenario.with_overrides(duration_s=args.duration)
+        run_dir = make_run_dir(args.out, scenario.name)
+    except (ScenarioError, RunDirError) as exc:
+        print(f"gcs: {exc}", file=sys.stderr)
+        return 2
+    for warning in scenario.warnings:
+        print(f"gcs: warning: {warning}", file=sys.stderr)
+    run = RealtimeRun(scenario, args.connect or default_connections(scenario), run_dir, pcap=args.pcap,
+                      spawn_offsets=not args.no_spawn_offsets)
+    run.on_cycle.append(ProgressPrinter(prefix="gcs"))
+    try:
+        summary = asyncio.run(run.run())
+    except (OSError, ValueError) as exc:
+        print(f"gcs: {exc}", file=sys.stderr)
+        return 2
+    print_summary(summary, run_dir)
+    return 0 if summary.get("mission", {}).get("phase") == "done" else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

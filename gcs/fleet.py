@@ -1,0 +1,220 @@
+"""What the ground station knows about each vehicle, from the MAVLink it receives.
+
+One `VehicleTrack` per system id: identity and autopilot profile (from HEARTBEAT.autopilot), mode,
+armed and landed state, position and velocity in the vehicle's own local NED frame and in the
+common frame the formation is computed in, attitude, home/origin, link health, and the runner
+(link) to reach it through. `Fleet.handle` is the `on_messages` callback of every GCS link.
+
+Common frame: each vehicle reports LOCAL_POSITION_NED from its own origin (where its EKF started,
+as on a real PX4/ArduPilot). Its offset into the common frame comes from a known spawn offset
+(simulation, surveyed pads) or, when none is given, from its GPS origin/home relative to the
+common frame's geodetic origin.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from protocol import modes
+from protocol.codec import mavlink
+from protocol.geo import GeoOrigin
+
+PX4, ARDUPILOT, UNKNOWN = "px4", "ardupilot", "unknown"
+
+
+def profile_of(autopilot: int) -> str:
+    if autopilot == mavlink.MAV_AUTOPILOT_PX4:
+        return PX4
+    if autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
+        return ARDUPILOT
+    return UNKNOWN
+
+
+@dataclass
+class VehicleTrack:
+    system_id: int
+    component_id: int = 1
+    runner: Any = None  # the EndpointRunner (link) this vehicle was heard on
+    profile: str = UNKNOWN
+    mav_type: int = 0
+    base_mode: int = 0
+    custom_mode: int = 0
+    system_status: int = 0
+    landed_state: int = mavlink.MAV_LANDED_STATE_UNDEFINED
+    first_heard_s: float = math.nan
+    last_heard_s: float = -math.inf
+    last_position_s: float = -math.inf
+    p_local_ned_m: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    v_ned_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    attitude_rad: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    offset_ned_m: np.ndarray | None = None  # local origin in the common frame
+    offset_source: str | None = None  # "spawn", "gps_origin", "home"
+    origin_geo: tuple[float, float, float] | None = None  # (lat, lon, alt AMSL) of its local origin
+    home_geo: tuple[float, float, float] | None = None
+    global_geo: tuple[float, float, float] | None = None
+    rtt_s: float = math.nan  # last TIMESYNC round trip
+    statustexts: deque = field(default_factory=lambda: deque(maxlen=20))
+    mode_history: list = field(default_factory=list)  # (t, mode name) on every change
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def mode(self) -> str:
+        autopilot = {PX4: mavlink.MAV_AUTOPILOT_PX4, ARDUPILOT: mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA}.get(self.profile, 0)
+        return modes.mode_name(autopilot, self.custom_mode)
+
+    @property
+    def p_common_ned_m(self) -> np.ndarray:
+        if self.offset_ned_m is None:
+            return np.full(3, np.nan)
+        return self.p_local_ned_m + self.offset_ned_m
+
+    def telemetry_age_s(self, now: float) -> float:
+        return now - self.last_position_s
+
+    def link_stats(self):
+        """The endpoint's record of this vehicle (packets, loss from sequence gaps)."""
+        if self.runner is None:
+            return None
+        return self.runner.endpoint.peers.get((self.system_id, self.component_id))
+
+
+class Fleet:
+    """Tracks every vehicle heard on any of the ground station's links."""
+
+    def __init__(self, clock, geo_origin: GeoOrigin = GeoOrigin(),
+                 spawn_offsets_ned_m: dict[int, np.ndarray] | None = None) -> None:
+        self.clock = clock
+        self.geo_origin = geo_origin
+        self.spawn_offsets = {k: np.asarray(v, float) for k, v in (spawn_offsets_ned_m or {}).items()}
+        self.vehicles: dict[int, VehicleTrack] = {}
+        self.on_new_vehicle: Callable[[VehicleTrack], None] | None = None
+        self.duplicate_sysid_warnings: list[str] = []
+        self._handlers = {
+            "HEARTBEAT": self._heartbeat,
+            "LOCAL_POSITION_NED": self._local_position,
+            "ATTITUDE": self._attitude,
+            "EXTENDED_SYS_STATE": self._extended_sys_state,
+            "GLOBAL_POSITION_INT": self._global_position,
+            "HOME_POSITION": self._home_position,
+            "GPS_GLOBAL_ORIGIN": self._gps_origin,
+            "STATUSTEXT": self._statustext,
+            "TIMESYNC": self._timesync,
+        }
+
+    def runner_handler(self, runner) -> Callable[[list, Any], None]:
+        """The on_messages callback for one link."""
+        def handle(msgs, source) -> None:
+            self.handle(msgs, source, runner)
+        return handle
+
+    def handle(self, msgs, source, runner) -> None:
+        now = self.clock.time()
+        for m in msgs:
+            sysid = m.get_srcSystem()
+            if m.get_srcComponent() != mavlink.MAV_COMP_ID_AUTOPILOT1 and m.get_type() != "HEARTBEAT":
+                continue
+            track = self.vehicles.get(sysid)
+            if track is None:
+                if m.get_type() != "HEARTBEAT" or m.type == mavlink.MAV_TYPE_GCS:
+                    continue  # vehicles are discovered by their autopilot's heartbeat
+                if m.get_srcComponent() != mavlink.MAV_COMP_ID_AUTOPILOT1:
+                    continue
+                track = self._discover(sysid, m, runner, now)
+            elif runner is not None and track.runner is not runner and m.get_type() == "HEARTBEAT":
+                self._check_duplicate(track, runner, source)
+            track.last_heard_s = now
+            handler = self._handlers.get(m.get_type())
+            if handler is not None:
+                handler(track, m, now)
+
+    def _discover(self, sysid, hb, runner, now) -> VehicleTrack:
+        track = VehicleTrack(sysid, hb.get_srcComponent(), runner, profile_of(hb.autopilot), first_heard_s=now)
+        if sysid in self.spawn_offsets:
+            track.offset_ned_m = self.spawn_offsets[sysid].copy()
+            track.offset_source = "spawn"
+        self.vehicles[sysid] = track
+        if self.on_new_vehicle is not None:
+            self.on_new_vehicle(track)
+        return track
+
+    def _check_duplicate(self, track, runner, source) -> None:
+        # The same sysid heard on two links: two vehicles claim one id (or a routing loop).
+        text = f"sysid {track.system_id} heard on two links ({source})"
+        if text not in self.duplicate_sysid_warnings:
+            self.duplicate_sysid_warnings.append(text)
+
+    # ------------------------------------------------------------------ message handlers
+    def _heartbeat(self, t: VehicleTrack, m, now) -> None:
+        if m.type == mavlink.MAV_TYPE_GCS:
+            return
+        old_mode = t.mode if t.mode_history else None
+        t.profile = profile_of(m.autopilot)
+        t.mav_type, t.base_mode, t.custom_mode, t.system_status = m.type, m.base_mode, m.custom_mode, m.system_status
+        if t.mode != old_mode:
+            t.mode_history.append((now, t.mode))
+
+    def _local_position(self, t: VehicleTrack, m, now) -> None:
+        t.p_local_ned_m = np.array([m.x, m.y, m.z], float)
+        t.v_ned_m_s = np.array([m.vx, m.vy, m.vz], float)
+        t.last_position_s = now
+
+    def _attitude(self, t: VehicleTrack, m, now) -> None:
+        t.attitude_rad = np.array([m.roll, m.pitch, m.yaw], float)
+
+    def _extended_sys_state(self, t: VehicleTrack, m, now) -> None:
+        t.landed_state = m.landed_state
+
+    def _global_position(self, t: VehicleTrack, m, now) -> None:
+        t.global_geo = (m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3)
+
+    def _home_position(self, t: VehicleTrack, m, now) -> None:
+        t.home_geo = (m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
+        # HOME_POSITION also gives home's local coordinates: origin = home - local(home).
+        if t.offset_source not in ("spawn", "gps_origin"):
+            n, e, d = self.geo_origin.to_ned(*t.home_geo)
+            t.offset_ned_m = np.array([n - m.x, e - m.y, d - m.z])
+            t.offset_source = "home"
+
+    def _gps_origin(self, t: VehicleTrack, m, now) -> None:
+        t.origin_geo = (m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
+        if t.offset_source != "spawn":
+            t.offset_ned_m = np.array(self.geo_origin.to_ned(*t.origin_geo))
+            t.offset_source = "gps_origin"
+
+    def _statustext(self, t: VehicleTrack, m, now) -> None:
+        t.statustexts.append((now, m.severity, m.text))
+
+    def _timesync(self, t: VehicleTrack, m, now) -> None:
+        if m.tc1 != 0:  # the vehicle's answer to our request: ts1 is our send time
+            t.rtt_s = now - m.ts1 * 1e-9
+
+    # ------------------------------------------------------------------ views for the formation law
+    def tracks(self, sysids) -> list[VehicleTrack | None]:
+        return [self.vehicles.get(s) for s in sysids]
+
+    def snapshot(self, sysids, now: float):
+        """Common-frame planar positions, velocities, altitudes and data ages for `sysids`.
+
+        Vehicles never heard, or without a position or frame offset, get NaN and infinite age."""
+        n = len(sysids)
+        p = np.full((n, 2), np.nan)
+        v = np.zeros((n, 2))
+        z = np.full(n, np.nan)
+        age = np.full(n, np.inf)
+        for k, sysid in enumerate(sysids):
+            t = self.vehicles.get(sysid)
+            if t is None or t.offset_ned_m is None or not np.isfinite(t.p_local_ned_m).all():
+                continue
+            pc = t.p_common_ned_m
+            p[k] = pc[:2]
+            z[k] = pc[2]
+            v[k] = t.v_ned_m_s[:2]
+            age[k] = now - t.last_position_s
+        return p, v, z, age

@@ -1,0 +1,624 @@
+"""The neighbour-based trajectory generation law (Ibrahim & Noura, eq. 3 and eq. 4), fleet-vectorised.
+
+Everything is a pure function of arrays across the fleet, in one common planar frame (NED x north,
+y east, metres; the paper's (X, Y) are written as (x, y)):
+
+    p_ne_m (N, 2)        positions the ground station holds
+    v_ne_m_s (N, 2)      velocities
+    biases (N, 2)        d_i0, the desired offset of vehicle i from the reference r(t)
+    leaders (N,) bool    V_L, the vehicles that are given r(t) (one or more; none is allowed)
+
+Per cycle: `neighbor_sets` (eq. 3, optionally with hysteresis or from the desired geometry), then
+`generate` (eq. 4, plus an optional velocity feed-forward), or `formation_step` for both plus metrics.
+
+    follower: x̄_i = (1/|N_i|) Σ_{j∈N_i} (x_j + d_ij)                      d_ij = d_i0 - d_j0
+    leader:   x̄_i = (1/(|N_i|+1)) (Σ_{j∈N_i} (x_j + d_ij) + r(t) + d_i0)
+
+A follower with no neighbours has no defined target: `has_target` is False, it should hold.
+
+`LawParams.paper()` is the literal law. `LawParams.default()` adds hysteresis on the neighbour set and
+a velocity feed-forward: with realistic position-loop gains the literal law tears the paper's own
+formations apart (tests/test_formation.py pins both findings in closed loop).
+
+`reference_generate` is a plain-Python loop implementation of the same maths, the yardstick the
+vectorised code is tested against.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+from functools import cached_property
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from gcs import graph_metrics
+
+NEIGHBOR_MODES = ("sensing", "hysteresis", "fixed")
+FEEDFORWARD_MODES = ("none", "neighbors")
+
+NAIVE_MAX_N = 24
+"""`neighbor_sets(method="auto")` uses the O(N^2) distance matrix up to this many vehicles (it is as
+fast as building a k-d tree there) and scipy's cKDTree above it."""
+
+# cKDTree compares squared distances with its own rounding; it is asked for a slightly larger radius
+# and every candidate is then decided by the same expression the naive path uses, so both paths
+# agree bit for bit, ties at exactly d included.
+_KDTREE_RADIUS_SLACK = 1e-9
+
+
+# --------------------------------------------------------------------------- parameters
+
+
+@dataclass(frozen=True)
+class LawParams:
+    """Which variant of the formation law runs. Report it with `as_dict()` in every run."""
+
+    sensing_range_m: float = 3.0
+    """d of eq. 3: vehicles at most this far apart are neighbours (metres)."""
+
+    neighbor_mode: str = "hysteresis"
+    """How neighbour sets are formed. "sensing": eq. 3 literally, from the current positions.
+    "hysteresis": a new edge needs distance <= d, an existing edge (in the previous cycle's adjacency)
+    is kept until distance > d + hysteresis_margin_m. "fixed": from the desired geometry, an edge if
+    ||d_i0 - d_j0|| <= d, whatever the positions."""
+
+    hysteresis_margin_m: float = 1.0
+    """Extra distance beyond d for which an existing edge survives in "hysteresis" mode (metres)."""
+
+    feedforward: str = "neighbors"
+    """Velocity in the setpoint. "none": position only, as the paper (v_target = 0). "neighbors":
+    follower v_target = mean of its neighbours' velocities; leader v_target =
+    (Σ_{j∈N_i} v_j + ṙ) / (|N_i| + 1); plus bias rates when biases change (the time derivative of
+    eq. 4 with the neighbour set held)."""
+
+    stale_after_s: float = 1.0
+    """A neighbour whose data is older than this is left out of eq. 4 (seconds; math.inf: never)."""
+
+    extrapolate: bool = False
+    """Use x_j + v_j * age_j instead of x_j for a neighbour that is not stale (constant-velocity
+    prediction of where it is now). Helps at moderate delay, can destabilise at large delay."""
+
+    def __post_init__(self) -> None:
+        def number(name: str) -> float:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise ValueError(f"LawParams.{name} must be a number, got {value!r}")
+            return float(value)
+
+        d = number("sensing_range_m")
+        if not (math.isfinite(d) and d > 0):
+            raise ValueError(f"LawParams.sensing_range_m must be a positive finite distance, got {d!r}")
+        if self.neighbor_mode not in NEIGHBOR_MODES:
+            raise ValueError(f"LawParams.neighbor_mode must be one of {NEIGHBOR_MODES}, got {self.neighbor_mode!r}")
+        margin = number("hysteresis_margin_m")
+        if not (math.isfinite(margin) and margin >= 0):
+            raise ValueError(f"LawParams.hysteresis_margin_m must be a finite distance >= 0, got {margin!r}")
+        if self.feedforward not in FEEDFORWARD_MODES:
+            raise ValueError(f"LawParams.feedforward must be one of {FEEDFORWARD_MODES}, got {self.feedforward!r}")
+        stale = number("stale_after_s")
+        if not (stale > 0):  # also rejects NaN; inf means "never stale"
+            raise ValueError(f"LawParams.stale_after_s must be > 0 (math.inf: never), got {stale!r}")
+        if not isinstance(self.extrapolate, (bool, np.bool_)):
+            raise ValueError(f"LawParams.extrapolate must be a bool, got {self.extrapolate!r}")
+
+    @classmethod
+    def paper(cls, sensing_range_m: float = 3.0) -> "LawParams":
+        """The literal law of the paper: eq. 3 from the current positions, position-only setpoints,
+        no ageing of neighbour data."""
+        return cls(sensing_range_m=sensing_range_m, neighbor_mode="sensing", hysteresis_margin_m=0.0,
+                   feedforward="none", stale_after_s=math.inf, extrapolate=False)
+
+    @classmethod
+    def default(cls, sensing_range_m: float = 3.0) -> "LawParams":
+        """The improved law that holds the paper's formations in closed loop: hysteresis 1 m beyond d
+        and the neighbours' velocity feed-forward; neighbour data older than 1 s is dropped."""
+        return cls(sensing_range_m=sensing_range_m)
+
+    @property
+    def preset(self) -> str:
+        """"paper" or "default" if these are that preset's settings (for this d), else "custom"."""
+        if self == LawParams.paper(self.sensing_range_m):
+            return "paper"
+        if self == LawParams.default(self.sensing_range_m):
+            return "default"
+        return "custom"
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain, JSON/TOML-safe dict of the settings plus "preset"; a stale_after_s of inf is None."""
+        out: dict[str, Any] = {"preset": self.preset}
+        out.update(asdict(self))
+        out["sensing_range_m"] = float(self.sensing_range_m)
+        out["hysteresis_margin_m"] = float(self.hysteresis_margin_m)
+        out["stale_after_s"] = None if math.isinf(self.stale_after_s) else float(self.stale_after_s)
+        out["extrapolate"] = bool(self.extrapolate)
+        return out
+
+    @classmethod
+    def from_dict(cls, config: Mapping[str, Any], where: str = "law") -> "LawParams":
+        """Build from the TOML shape `{preset = "default", sensing_range_m = 3, ...}`: the preset
+        ("paper" or "default", default "default") with the given fields overriding it. Unknown keys
+        are errors; stale_after_s = None (as `as_dict` writes it) means never."""
+        config = dict(config)
+        preset = config.pop("preset", "default")
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(config) - names)
+        if unknown:
+            raise ValueError(f"{where}: unknown key(s) {unknown} (known: preset, {', '.join(sorted(names))})")
+        if preset not in ("paper", "default", "custom"):  # "custom" (as as_dict writes it): default + fields
+            raise ValueError(f"{where}.preset: must be 'paper', 'default' or 'custom', got {preset!r}")
+        d = config.get("sensing_range_m", 3.0)
+        base = cls.paper(d) if preset == "paper" else cls.default(d)
+        if config.get("stale_after_s", 0.0) is None:
+            config["stale_after_s"] = math.inf
+        try:
+            return cls(**{**asdict(base), **config})
+        except ValueError as exc:
+            raise ValueError(f"{where}: {exc}") from None
+
+
+# --------------------------------------------------------------------------- adjacency
+
+
+@dataclass(frozen=True, eq=False)
+class Adjacency:
+    """Neighbour sets as directed pairs i <- j ("j is in N_i"), sorted by (dst, src), no self-loops.
+
+    `dst[k]` is the vehicle whose set it is, `src[k]` the neighbour. All neighbour modes produce
+    symmetric graphs, but nothing here requires it. Build one with the `from_*` constructors; the
+    raw constructor trusts its pairs to be sorted and unique (it is the hot path).
+    """
+
+    n: int
+    dst: np.ndarray
+    src: np.ndarray
+
+    def __post_init__(self) -> None:
+        dst = np.asarray(self.dst, dtype=np.intp)
+        src = np.asarray(self.src, dtype=np.intp)
+        if dst.shape != src.shape or dst.ndim != 1:
+            raise ValueError(f"Adjacency: dst and src must be equal-length 1-D arrays, got {dst.shape} and {src.shape}")
+        object.__setattr__(self, "dst", dst)
+        object.__setattr__(self, "src", src)
+
+    @classmethod
+    def from_pairs(cls, n: int, dst: Iterable[int], src: Iterable[int]) -> "Adjacency":
+        """From any directed pairs (duplicates and order do not matter; self-loops are errors)."""
+        dst = np.asarray(list(dst) if not isinstance(dst, np.ndarray) else dst, dtype=np.intp)
+        src = np.asarray(list(src) if not isinstance(src, np.ndarray) else src, dtype=np.intp)
+        if dst.shape != src.shape:
+            raise ValueError(f"Adjacency.from_pairs: {len(dst)} dst but {len(src)} src")
+        if len(dst) and (dst.min() < 0 or src.min() < 0 or dst.max() >= n or src.max() >= n):
+            raise ValueError(f"Adjacency.from_pairs: vehicle index outside 0..{n - 1}")
+        if np.any(dst == src):
+            raise ValueError("Adjacency.from_pairs: a vehicle cannot be its own neighbour")
+        keys = np.unique(dst * n + src)
+        return cls(n, keys // n, keys % n)
+
+    @classmethod
+    def from_undirected(cls, n: int, i: np.ndarray, j: np.ndarray) -> "Adjacency":
+        """Both directions of each undirected edge (i, j), i != j, no duplicates among the edges."""
+        dst = np.concatenate([i, j])
+        src = np.concatenate([j, i])
+        keys = np.sort(dst * n + src)
+        return cls(n, keys // n, keys % n)
+
+    @classmethod
+    def from_dense(cls, matrix: np.ndarray) -> "Adjacency":
+        """From an (N, N) boolean matrix with matrix[i, j] = (j in N_i); the diagonal must be False."""
+        matrix = np.asarray(matrix, dtype=bool)
+        if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1]:
+            raise ValueError(f"Adjacency.from_dense: need a square matrix, got shape {matrix.shape}")
+        dst, src = np.nonzero(matrix)
+        return cls.from_pairs(matrix.shape[0], dst, src)
+
+    @classmethod
+    def from_neighbor_lists(cls, lists: Sequence[Iterable[int]]) -> "Adjacency":
+        """From N_i given as a list per vehicle."""
+        dst = [i for i, js in enumerate(lists) for _ in js]
+        src = [j for js in lists for j in js]
+        return cls.from_pairs(len(lists), dst, src)
+
+    @classmethod
+    def empty(cls, n: int) -> "Adjacency":
+        return cls(n, np.empty(0, np.intp), np.empty(0, np.intp))
+
+    def to_dense(self) -> np.ndarray:
+        """(N, N) bool, [i, j] True when j is in N_i. For small N and tests."""
+        out = np.zeros((self.n, self.n), dtype=bool)
+        out[self.dst, self.src] = True
+        return out
+
+    def to_lists(self) -> list[list[int]]:
+        """N_i as sorted Python lists."""
+        return [self.src[a:b].tolist() for a, b in zip(self.indptr[:-1], self.indptr[1:])]
+
+    @cached_property
+    def indptr(self) -> np.ndarray:
+        """CSR row pointer: N_i is src[indptr[i]:indptr[i+1]] (pairs are sorted by dst)."""
+        return np.concatenate([[0], np.cumsum(np.bincount(self.dst, minlength=self.n))])
+
+    @cached_property
+    def degree(self) -> np.ndarray:
+        """|N_i| for each vehicle, (N,) int."""
+        return np.bincount(self.dst, minlength=self.n)
+
+    @cached_property
+    def undirected_keys(self) -> np.ndarray:
+        """Sorted unique i * n + j (i < j) for every linked pair, either direction present."""
+        lo = np.minimum(self.dst, self.src)
+        hi = np.maximum(self.dst, self.src)
+        return np.unique(lo * self.n + hi)
+
+    def undirected_pairs(self) -> np.ndarray:
+        """(E, 2) int, each linked pair once as (i, j) with i < j, sorted."""
+        keys = self.undirected_keys
+        return np.column_stack([keys // self.n, keys % self.n])
+
+    @property
+    def n_edges(self) -> int:
+        """Number of linked pairs (undirected)."""
+        return len(self.undirected_keys)
+
+    def neighbors(self, i: int) -> np.ndarray:
+        return self.src[self.indptr[i]:self.indptr[i + 1]]
+
+    def has_undirected(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """Vectorised: is the pair (i[k], j[k]) linked in either direction?"""
+        keys = self.undirected_keys
+        q = np.minimum(i, j) * self.n + np.maximum(i, j)
+        pos = np.searchsorted(keys, q)
+        found = pos < len(keys)
+        found[found] = keys[pos[found]] == q[found]
+        return found
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Adjacency):
+            return NotImplemented
+        return (self.n == other.n and np.array_equal(self.dst, other.dst)
+                and np.array_equal(self.src, other.src))
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __repr__(self) -> str:
+        return f"Adjacency(n={self.n}, directed_pairs={len(self.dst)})"
+
+
+# --------------------------------------------------------------------------- input checking
+
+
+def _points(name: str, value: Any, n: int | None = None) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim != 2 or arr.shape[1] != 2 or (n is not None and arr.shape[0] != n):
+        want = "(N, 2)" if n is None else f"({n}, 2)"
+        raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
+    return arr
+
+
+def _vector2(name: str, value: Any) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (2,):
+        raise ValueError(f"{name} must be a planar vector of shape (2,), got {arr.shape}")
+    return arr
+
+
+def _mask(name: str, value: Any, n: int) -> np.ndarray:
+    arr = np.asarray(value)
+    if arr.shape != (n,) or arr.dtype != bool:
+        raise ValueError(f"{name} must be a boolean array of shape ({n},), got {arr.dtype} {arr.shape}")
+    return arr
+
+
+def _ages(value: Any, n: int) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (n,):
+        raise ValueError(f"ages_s must have shape ({n},), got {arr.shape}")
+    if np.any(arr < 0):
+        raise ValueError(f"ages_s must be >= 0 (data from the future?), got min {arr.min():g} s")
+    return arr
+
+
+def _usable(p_ne_m: np.ndarray, valid: Any) -> np.ndarray:
+    usable = np.isfinite(p_ne_m).all(axis=1)
+    if valid is not None:
+        usable &= _mask("valid", valid, len(p_ne_m))
+    return usable
+
+
+def _pair_distance(pts: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    # The one expression that decides "<= d" on both the k-d tree and the naive path.
+    x, y = pts[:, 0], pts[:, 1]
+    dx = x.take(i) - x.take(j)
+    dy = y.take(i) - y.take(j)
+    return np.sqrt(dx * dx + dy * dy)
+
+
+# np.take along axis 0 is several times faster than fancy indexing rows of an (N, 2) array.
+def _rows(a: np.ndarray, index: np.ndarray) -> np.ndarray:
+    return np.take(a, index, axis=0)
+
+
+# --------------------------------------------------------------------------- eq. 3
+
+
+def neighbor_sets(p_ne_m: np.ndarray, biases: np.ndarray, params: LawParams,
+                  previous_adjacency: Adjacency | None = None, valid: np.ndarray | None = None,
+                  *, method: str = "auto") -> Adjacency:
+    """Neighbour sets N_i for every vehicle (eq. 3 and its variants, see `LawParams.neighbor_mode`).
+
+    valid: (N,) bool; a vehicle marked False (no usable data: stale or absent) is in nobody's set and
+    has an empty set itself (its distance to anyone is unknown). Vehicles with a non-finite position
+    are treated as invalid.
+    previous_adjacency: last cycle's result, used by "hysteresis" (None: behaves as "sensing").
+    method: "kdtree" (scipy cKDTree query_pairs, no O(N^2) step), "naive" (O(N^2) distance matrix; the
+    baseline for benchmarks and tests) or "auto" (naive up to NAIVE_MAX_N vehicles).
+    """
+    p_ne_m = _points("p_ne_m", p_ne_m)
+    n = len(p_ne_m)
+    biases = _points("biases", biases, n)
+    if method not in ("auto", "kdtree", "naive"):
+        raise ValueError(f"method must be 'auto', 'kdtree' or 'naive', got {method!r}")
+    if previous_adjacency is not None and previous_adjacency.n != n:
+        raise ValueError(f"previous_adjacency is for {previous_adjacency.n} vehicles, positions for {n}")
+    usable = _usable(p_ne_m, valid)
+    pts = biases if params.neighbor_mode == "fixed" else p_ne_m
+    if params.neighbor_mode == "fixed":
+        usable &= np.isfinite(biases).all(axis=1)
+    d = float(params.sensing_range_m)
+    hysteresis = params.neighbor_mode == "hysteresis" and previous_adjacency is not None
+    radius = d + float(params.hysteresis_margin_m) if hysteresis else d
+
+    everyone = bool(usable.all())
+    idx = np.arange(n) if everyone else np.flatnonzero(usable)
+    if method == "auto":
+        method = "naive" if len(idx) <= NAIVE_MAX_N else "kdtree"
+    if len(idx) < 2:
+        return Adjacency.empty(n)
+    sub = pts if everyone else _rows(pts, idx)
+    if method == "kdtree":
+        # Pairs come as (i, j) with i < j in sub's numbering; idx is increasing, so also globally.
+        # A sliding-midpoint tree with small leaves builds and answers fastest for a few neighbours each
+        # (about 2x the default at N = 1000; tools/bench_formation.py).
+        tree = cKDTree(sub, leafsize=8, balanced_tree=False, compact_nodes=False)
+        local = tree.query_pairs(radius * (1.0 + _KDTREE_RADIUS_SLACK), output_type="ndarray")
+        li, lj = local[:, 0], local[:, 1]
+    else:
+        dx = sub[:, None, 0] - sub[None, :, 0]
+        dy = sub[:, None, 1] - sub[None, :, 1]
+        li, lj = np.nonzero(np.triu(np.sqrt(dx * dx + dy * dy) <= radius, k=1))
+    i, j = (li, lj) if everyone else (idx.take(li), idx.take(lj))
+
+    dist = _pair_distance(pts, i, j)
+    keep = dist <= d
+    if hysteresis:
+        keep |= (dist <= radius) & previous_adjacency.has_undirected(i, j)
+    return Adjacency.from_undirected(n, i[keep], j[keep])
+
+
+def neighbor_sets_naive(p_ne_m: np.ndarray, biases: np.ndarray, params: LawParams,
+                        previous_adjacency: Adjacency | None = None,
+                        valid: np.ndarray | None = None) -> Adjacency:
+    """`neighbor_sets` with the O(N^2) distance matrix (benchmark baseline)."""
+    return neighbor_sets(p_ne_m, biases, params, previous_adjacency, valid, method="naive")
+
+
+# --------------------------------------------------------------------------- eq. 4
+
+
+@dataclass(frozen=True, eq=False)
+class Targets:
+    """Generated setpoints for one cycle."""
+
+    p_target_ne_m: np.ndarray
+    """(N, 2) generated position x̄_i. For a vehicle without a target: its own current position (a
+    fallback only: the caller should hold, i.e. latch, where it was)."""
+    v_target_ne_m_s: np.ndarray
+    """(N, 2) velocity feed-forward; zeros when feedforward == "none" or without a target."""
+    has_target: np.ndarray
+    """(N,) bool; False for a follower with no (fresh) neighbours: it holds and is reported."""
+    n_neighbors: np.ndarray
+    """(N,) int, |N_i| actually used (after dropping stale neighbours)."""
+
+
+def generate(p_ne_m: np.ndarray, v_ne_m_s: np.ndarray | None, biases: np.ndarray, leaders: np.ndarray,
+             r_ne_m: np.ndarray, r_dot_ne_m_s: np.ndarray, adjacency: Adjacency, params: LawParams,
+             ages_s: np.ndarray | None = None, *,
+             bias_rates_ne_m_s: np.ndarray | None = None) -> Targets:
+    """Eq. 4 for every vehicle, vectorised over the neighbour pairs.
+
+    ages_s: (N,) age of the data held for each vehicle, seconds (None: all fresh). A neighbour j with
+    ages_s[j] > stale_after_s (or NaN) is left out; with params.extrapolate a fresh one contributes
+    x_j + v_j * ages_s[j].
+    bias_rates_ne_m_s: (N, 2) ḋ_i0 while biases change (gcs.biases.BiasSchedule); only used by the
+    feed-forward, which is then the exact time derivative of eq. 4 for the current neighbour sets.
+    v_ne_m_s may be None when neither the feed-forward nor extrapolation needs it.
+    """
+    p_ne_m = _points("p_ne_m", p_ne_m)
+    n = len(p_ne_m)
+    biases = _points("biases", biases, n)
+    leaders = _mask("leaders", leaders, n)
+    r_ne_m = _vector2("r_ne_m", r_ne_m)
+    feedforward = params.feedforward == "neighbors"
+    need_v = feedforward or (params.extrapolate and ages_s is not None)
+    if need_v:
+        if v_ne_m_s is None:
+            raise ValueError("v_ne_m_s is needed for the velocity feed-forward and for extrapolation")
+        v_ne_m_s = _points("v_ne_m_s", v_ne_m_s, n)
+    if adjacency.n != n:
+        raise ValueError(f"adjacency is for {adjacency.n} vehicles, positions for {n}")
+
+    dst, src = adjacency.dst, adjacency.src
+    if ages_s is not None:
+        ages_s = _ages(ages_s, n)
+        fresh = ages_s.take(src) <= params.stale_after_s  # NaN age compares False: dropped
+        if not fresh.all():
+            dst, src = dst[fresh], src[fresh]
+    x_src = _rows(p_ne_m, src)
+    if ages_s is not None and params.extrapolate:
+        x_src = x_src + _rows(v_ne_m_s, src) * ages_s.take(src)[:, None]
+
+    count = np.bincount(dst, minlength=n)
+    contrib = x_src + _rows(biases, dst) - _rows(biases, src)  # x_j + d_ij
+    sum_x = np.column_stack([np.bincount(dst, weights=contrib[:, 0], minlength=n),
+                             np.bincount(dst, weights=contrib[:, 1], minlength=n)])
+    leader_col = leaders[:, None]
+    numerator = np.where(leader_col, sum_x + r_ne_m + biases, sum_x)
+    denominator = (count + leaders)[:, None]  # |N_i| + 1 for a leader
+    has_target = leaders | (count > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        p_target = np.where(has_target[:, None], numerator / denominator, p_ne_m)
+
+    v_target = np.zeros_like(p_ne_m)
+    if feedforward:
+        r_dot = _vector2("r_dot_ne_m_s", r_dot_ne_m_s)
+        v_contrib = _rows(v_ne_m_s, src)
+        v_own = np.broadcast_to(r_dot, (n, 2))
+        if bias_rates_ne_m_s is not None:
+            rates = _points("bias_rates_ne_m_s", bias_rates_ne_m_s, n)
+            v_contrib = v_contrib + _rows(rates, dst) - _rows(rates, src)
+            v_own = v_own + rates
+        sum_v = np.column_stack([np.bincount(dst, weights=v_contrib[:, 0], minlength=n),
+                                 np.bincount(dst, weights=v_contrib[:, 1], minlength=n)])
+        numerator_v = np.where(leader_col, sum_v + v_own, sum_v)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            v_target = np.where(has_target[:, None], numerator_v / denominator, 0.0)
+    return Targets(p_target_ne_m=p_target, v_target_ne_m_s=v_target, has_target=has_target, n_neighbors=count)
+
+
+# --------------------------------------------------------------------------- reference implementation
+
+
+def reference_generate(p_ne_m, v_ne_m_s, biases, leaders, r_ne_m, r_dot_ne_m_s, params: LawParams,
+                       previous_adjacency: Adjacency | None = None, valid=None, ages_s=None,
+                       bias_rates_ne_m_s=None) -> tuple[list[list[int]], Targets]:
+    """Neighbour sets and eq. 4 written as plainly as possible, one vehicle at a time in Python.
+
+    Same meaning of every argument as `neighbor_sets` + `generate`; returns (N_i lists, Targets).
+    Slow; for tests only.
+    """
+    n = len(p_ne_m)
+    pos = [(float(p_ne_m[i][0]), float(p_ne_m[i][1])) for i in range(n)]
+    bias = [(float(biases[i][0]), float(biases[i][1])) for i in range(n)]
+    vel = [(float(v_ne_m_s[i][0]), float(v_ne_m_s[i][1])) for i in range(n)] if v_ne_m_s is not None else None
+    rates = ([(float(b[0]), float(b[1])) for b in bias_rates_ne_m_s] if bias_rates_ne_m_s is not None
+             else [(0.0, 0.0)] * n)
+    prev = previous_adjacency.to_dense() if previous_adjacency is not None else None
+    d = params.sensing_range_m
+
+    def usable(i: int) -> bool:
+        ok = math.isfinite(pos[i][0]) and math.isfinite(pos[i][1])
+        if valid is not None:
+            ok = ok and bool(valid[i])
+        return ok
+
+    def distance(a, b) -> float:
+        dx, dy = a[0] - b[0], a[1] - b[1]
+        return math.sqrt(dx * dx + dy * dy)
+
+    neighbor_lists: list[list[int]] = []
+    for i in range(n):
+        members = []
+        for j in range(n):
+            if j == i or not usable(i) or not usable(j):
+                continue
+            if params.neighbor_mode == "fixed":
+                linked = distance(bias[i], bias[j]) <= d
+            else:
+                dist = distance(pos[i], pos[j])
+                linked = dist <= d
+                if params.neighbor_mode == "hysteresis" and prev is not None and (prev[i][j] or prev[j][i]):
+                    linked = dist <= d + params.hysteresis_margin_m
+            if linked:
+                members.append(j)
+        neighbor_lists.append(members)
+
+    p_target, v_target, has_target, n_used = [], [], [], []
+    for i in range(n):
+        sx = sy = svx = svy = 0.0
+        count = 0
+        for j in neighbor_lists[i]:
+            xj, yj = pos[j]
+            if ages_s is not None:
+                age = float(ages_s[j])
+                if not age <= params.stale_after_s:
+                    continue
+                if params.extrapolate:
+                    xj, yj = xj + vel[j][0] * age, yj + vel[j][1] * age
+            sx += xj + (bias[i][0] - bias[j][0])
+            sy += yj + (bias[i][1] - bias[j][1])
+            if params.feedforward == "neighbors":
+                svx += vel[j][0] + rates[i][0] - rates[j][0]
+                svy += vel[j][1] + rates[i][1] - rates[j][1]
+            count += 1
+        if leaders[i]:
+            tx = (sx + float(r_ne_m[0]) + bias[i][0]) / (count + 1)
+            ty = (sy + float(r_ne_m[1]) + bias[i][1]) / (count + 1)
+            if params.feedforward == "neighbors":
+                vx = (svx + float(r_dot_ne_m_s[0]) + rates[i][0]) / (count + 1)
+                vy = (svy + float(r_dot_ne_m_s[1]) + rates[i][1]) / (count + 1)
+            else:
+                vx = vy = 0.0
+            ok = True
+        elif count > 0:
+            tx, ty = sx / count, sy / count
+            vx, vy = (svx / count, svy / count) if params.feedforward == "neighbors" else (0.0, 0.0)
+            ok = True
+        else:
+            tx, ty = pos[i]
+            vx = vy = 0.0
+            ok = False
+        p_target.append((tx, ty))
+        v_target.append((vx, vy))
+        has_target.append(ok)
+        n_used.append(count)
+    targets = Targets(p_target_ne_m=np.array(p_target, dtype=float).reshape(n, 2),
+                      v_target_ne_m_s=np.array(v_target, dtype=float).reshape(n, 2),
+                      has_target=np.array(has_target, dtype=bool),
+                      n_neighbors=np.array(n_used, dtype=np.intp))
+    return neighbor_lists, targets
+
+
+# --------------------------------------------------------------------------- one cycle
+
+
+@dataclass(frozen=True, eq=False)
+class FormationCycle:
+    """Everything one cycle of the law produces. Keep `adjacency` for the next cycle."""
+
+    adjacency: Adjacency
+    targets: Targets
+    valid: np.ndarray
+    """(N,) bool, the vehicles whose data was used (given mask, finite position, not stale)."""
+    metrics: graph_metrics.CycleMetrics | None
+    params: LawParams = field(repr=False)
+
+
+def formation_step(p_ne_m: np.ndarray, v_ne_m_s: np.ndarray | None, biases: np.ndarray, leaders: np.ndarray,
+                   r_ne_m: np.ndarray, r_dot_ne_m_s: np.ndarray, params: LawParams, *,
+                   previous_adjacency: Adjacency | None = None, ages_s: np.ndarray | None = None,
+                   valid: np.ndarray | None = None, bias_rates_ne_m_s: np.ndarray | None = None,
+                   with_metrics: bool = True, spectral_max_n: int = graph_metrics.SPECTRAL_MAX_N,
+                   method: str = "auto") -> FormationCycle:
+    """Neighbour sets + eq. 4 (+ per-cycle metrics) in one call.
+
+    A vehicle whose data is older than params.stale_after_s is marked invalid for the neighbour sets
+    (so hysteresis does not keep an edge to it) as well as left out of eq. 4. Metrics compare with
+    previous_adjacency for edge additions/breaks (none are reported on the first cycle). `method` is
+    passed to `neighbor_sets`.
+    """
+    p_ne_m = _points("p_ne_m", p_ne_m)
+    n = len(p_ne_m)
+    usable = _usable(p_ne_m, valid)
+    if ages_s is not None:
+        ages_s = _ages(ages_s, n)
+        usable &= ages_s <= params.stale_after_s
+    adjacency = neighbor_sets(p_ne_m, biases, params, previous_adjacency, usable, method=method)
+    targets = generate(p_ne_m, v_ne_m_s, biases, leaders, r_ne_m, r_dot_ne_m_s, adjacency, params, ages_s,
+                       bias_rates_ne_m_s=bias_rates_ne_m_s)
+    metrics = None
+    if with_metrics:
+        metrics = graph_metrics.cycle_metrics(p_ne_m, biases, leaders, r_ne_m, adjacency, targets.has_target,
+                                              previous_adjacency=previous_adjacency, valid=usable,
+                                              spectral_max_n=spectral_max_n)
+    return FormationCycle(adjacency=adjacency, targets=targets, valid=usable, metrics=metrics, params=params)

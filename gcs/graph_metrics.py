@@ -1,0 +1,306 @@
+"""Per-cycle metrics of the formation and its neighbour graph. Pure functions of arrays.
+
+A graph argument is anything with `.n`, `.dst`, `.src` (directed pairs i <- j, as
+`gcs.formation.Adjacency`); spectral quantities use the undirected graph (i ~ j if either direction
+is present).
+
+Spectral sizes: up to DENSE_MAX_N (100) vehicles the Laplacian's spectrum comes from numpy's dense
+`eigvalsh`; above that from scipy.sparse.linalg.eigsh (ARPACK with a deterministic start vector;
+shift-invert for λ_2) up to SPECTRAL_MAX_N (5000, about 40 ms per cycle there on a 2-core machine);
+above SPECTRAL_MAX_N the spectral metrics are NaN (skipped).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components as _csgraph_components
+from scipy.sparse.linalg import eigsh
+from scipy.spatial import cKDTree
+
+DENSE_MAX_N = 100
+"""Largest fleet whose Laplacian spectrum is computed densely (numpy eigvalsh)."""
+
+SPECTRAL_MAX_N = 5000
+"""Largest fleet for which algebraic connectivity and lambda_max are computed; NaN above."""
+
+_NAIVE_SEPARATION_MAX_N = 64
+
+
+# --------------------------------------------------------------------------- formation error
+
+
+def formation_errors(p_ne_m: np.ndarray, r_ne_m: np.ndarray, biases: np.ndarray) -> np.ndarray:
+    """(N,) ||x_i - r(t) - d_i0||, metres: each vehicle's distance from its place in the formation."""
+    p_ne_m = np.asarray(p_ne_m, dtype=float)
+    delta = p_ne_m - np.asarray(r_ne_m, dtype=float) - np.asarray(biases, dtype=float)
+    return np.hypot(delta[:, 0], delta[:, 1])
+
+
+def rms_error(errors_m: np.ndarray) -> float:
+    """Root mean square of the finite errors (vehicles with no known position are left out); NaN if none."""
+    errors_m = np.asarray(errors_m, dtype=float)
+    finite = errors_m[np.isfinite(errors_m)]
+    return float(np.sqrt(np.mean(finite * finite))) if len(finite) else math.nan
+
+
+# --------------------------------------------------------------------------- graph structure
+
+
+def _undirected_keys(graph: Any) -> np.ndarray:
+    keys = getattr(graph, "undirected_keys", None)  # gcs.formation.Adjacency caches them
+    if keys is not None:
+        return keys
+    lo = np.minimum(graph.dst, graph.src)
+    hi = np.maximum(graph.dst, graph.src)
+    return np.unique(lo.astype(np.int64) * graph.n + hi)
+
+
+def _undirected_edges(graph: Any) -> tuple[np.ndarray, np.ndarray]:
+    keys = _undirected_keys(graph)
+    return keys // graph.n, keys % graph.n
+
+
+def _adjacency_csr(graph: Any) -> sp.csr_matrix:
+    """Symmetric 0/1 adjacency matrix, built straight into CSR (cheaper than COO conversions)."""
+    n = graph.n
+    i, j = _undirected_edges(graph)
+    rows = np.concatenate([i, j])
+    cols = np.concatenate([j, i])
+    order = np.argsort(rows * n + cols, kind="stable")
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))])
+    return sp.csr_matrix((np.ones(len(rows)), cols[order], indptr), shape=(n, n))
+
+
+def connected_components(graph: Any) -> tuple[int, np.ndarray]:
+    """(count, labels (N,) int) of the undirected graph; an isolated vehicle is a component."""
+    if graph.n == 0:
+        return 0, np.empty(0, dtype=np.int32)
+    count, labels = _csgraph_components(_adjacency_csr(graph), directed=False)
+    return int(count), labels
+
+
+def leaderless_components(labels: np.ndarray, leaders: np.ndarray) -> int:
+    """Number of components with no leader in them (nothing anchors them to r(t): they drift)."""
+    labels = np.asarray(labels)
+    if len(labels) == 0:
+        return 0
+    n_comp = int(labels.max()) + 1
+    anchored = np.zeros(n_comp, dtype=bool)
+    anchored[labels[np.asarray(leaders, dtype=bool)]] = True
+    return int(n_comp - anchored.sum())
+
+
+def _laplacian_parts(graph: Any, kind: str):
+    if kind not in ("combinatorial", "normalized"):
+        raise ValueError(f"kind must be 'combinatorial' or 'normalized', got {kind!r}")
+    n = graph.n
+    i, j = _undirected_edges(graph)
+    deg = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
+    if kind == "combinatorial":
+        weights = np.ones(len(i))
+        diag = deg.astype(float)
+    else:
+        inv_sqrt = np.zeros(n)
+        inv_sqrt[deg > 0] = 1.0 / np.sqrt(deg[deg > 0])
+        weights = inv_sqrt[i] * inv_sqrt[j]
+        diag = (deg > 0).astype(float)
+    return i, j, weights, diag
+
+
+def laplacian(graph: Any, kind: str = "combinatorial") -> sp.csr_matrix:
+    """Undirected Laplacian, sparse. kind "combinatorial": L = D - A. "normalized": I - D^-1/2 A D^-1/2
+    (same spectrum as the random-walk D^-1 L, the matrix of an averaging law such as eq. 4; an
+    isolated vehicle has a zero row)."""
+    n = graph.n
+    i, j, w, diag = _laplacian_parts(graph, kind)
+    rows = np.concatenate([i, j, np.arange(n)])
+    cols = np.concatenate([j, i, np.arange(n)])
+    return sp.csr_matrix((np.concatenate([-w, -w, diag]), (rows, cols)), shape=(n, n))
+
+
+def _dense_laplacian(graph: Any, kind: str) -> np.ndarray:
+    n = graph.n
+    i, j, w, diag = _laplacian_parts(graph, kind)
+    lap = np.diag(diag)
+    lap[i, j] = -w
+    lap[j, i] = -w
+    return lap
+
+
+def _start_vector(n: int) -> np.ndarray:
+    # ARPACK otherwise draws its own random start; a fixed, non-degenerate vector keeps runs identical.
+    return np.cos(np.arange(n) * 0.7548776662466927) + 1.5
+
+
+# Shift-invert about a small negative sigma: L - sigma I is positive definite, and the eigenvalues
+# nearest sigma (0 and λ_2) are well separated after inversion even when λ_2 is small (large sparse
+# fleets); sigma = -1 would make ARPACK crawl.
+_SHIFT = -1e-3
+
+
+def laplacian_extremes(graph: Any, kind: str = "combinatorial", spectral_max_n: int = SPECTRAL_MAX_N,
+                       n_components: int | None = None) -> tuple[float, float]:
+    """(λ_2, λ_max) of the undirected Laplacian in one go (see the two functions below)."""
+    n = graph.n
+    if n == 0 or n > spectral_max_n:
+        return math.nan, math.nan
+    if n_components is None:
+        n_components = connected_components(graph)[0]
+    if len(_undirected_keys(graph)) == 0:
+        return (math.nan if n < 2 else 0.0), 0.0
+    if n <= DENSE_MAX_N:
+        vals = np.linalg.eigvalsh(_dense_laplacian(graph, kind))
+        lambda_2 = float(vals[1]) if n >= 2 else math.nan
+        return (0.0 if n_components > 1 else lambda_2), float(vals[-1])
+    lap = laplacian(graph, kind)
+    v0 = _start_vector(n)
+    lambda_max = float(eigsh(lap, k=1, which="LA", v0=v0, tol=1e-10, return_eigenvectors=False)[0])
+    if n_components > 1:
+        return 0.0, lambda_max
+    vals = eigsh(lap.tocsc(), k=2, sigma=_SHIFT, which="LM", v0=v0, return_eigenvectors=False)
+    return float(np.sort(vals)[1]), lambda_max
+
+
+def algebraic_connectivity(graph: Any, kind: str = "combinatorial", spectral_max_n: int = SPECTRAL_MAX_N) -> float:
+    """Second-smallest eigenvalue λ_2 of the undirected Laplacian (0 when the graph is disconnected).
+
+    NaN for fewer than 2 vehicles or more than spectral_max_n."""
+    if graph.n < 2:
+        return math.nan
+    return laplacian_extremes(graph, kind, spectral_max_n)[0]
+
+
+def laplacian_lambda_max(graph: Any, kind: str = "combinatorial", spectral_max_n: int = SPECTRAL_MAX_N) -> float:
+    """Largest eigenvalue λ_max of the undirected Laplacian (0 with no edges; NaN above spectral_max_n).
+
+    Enters the delay margin of consensus, τ* = π / (2 k λ_max) (see `delay_margin_s`)."""
+    return laplacian_extremes(graph, kind, spectral_max_n)[1]
+
+
+def delay_margin_s(lambda_max: float, gain_per_s: float) -> float:
+    """τ* = π / (2 k λ_max), seconds (Olfati-Saber & Murray 2004: consensus with gain k and uniform
+    delay τ is stable for τ < τ*); inf with no edges."""
+    if lambda_max == 0:
+        return math.inf
+    return math.pi / (2.0 * gain_per_s * lambda_max)
+
+
+@dataclass(frozen=True, eq=False)
+class EdgeChanges:
+    """Undirected edges that appeared and disappeared between two cycles, each (k, 2) with i < j."""
+
+    added: np.ndarray
+    broken: np.ndarray
+
+    @property
+    def n_added(self) -> int:
+        return len(self.added)
+
+    @property
+    def n_broken(self) -> int:
+        return len(self.broken)
+
+
+def edge_changes(previous: Any, current: Any) -> EdgeChanges:
+    """Edges added and broken from `previous` to `current` (same N)."""
+    if previous.n != current.n:
+        raise ValueError(f"edge_changes: graphs for {previous.n} and {current.n} vehicles")
+    n = current.n
+    old, new = _undirected_keys(previous), _undirected_keys(current)
+    added = np.setdiff1d(new, old, assume_unique=True)
+    broken = np.setdiff1d(old, new, assume_unique=True)
+    return EdgeChanges(added=np.column_stack([added // n, added % n]),
+                       broken=np.column_stack([broken // n, broken % n]))
+
+
+# --------------------------------------------------------------------------- separation
+
+
+def min_separation(p_ne_m: np.ndarray, valid: np.ndarray | None = None) -> tuple[float, tuple[int, int]]:
+    """Smallest distance between any two (valid, finite) vehicles and the pair (i, j), i < j.
+
+    (inf, (-1, -1)) with fewer than two. O(N^2) for small fleets, cKDTree nearest neighbour above."""
+    p_ne_m = np.asarray(p_ne_m, dtype=float)
+    usable = np.isfinite(p_ne_m).all(axis=1)
+    if valid is not None:
+        usable &= np.asarray(valid, dtype=bool)
+    idx = np.flatnonzero(usable)
+    if len(idx) < 2:
+        return math.inf, (-1, -1)
+    pts = p_ne_m[idx]
+    if len(idx) <= _NAIVE_SEPARATION_MAX_N:
+        diff = pts[:, None, :] - pts[None, :, :]
+        dist = np.hypot(diff[..., 0], diff[..., 1])
+        dist[np.diag_indices(len(idx))] = np.inf
+        a, b = np.unravel_index(np.argmin(dist), dist.shape)
+        best = float(dist[a, b])
+    else:
+        dist, nearest = cKDTree(pts).query(pts, k=2)
+        a = int(np.argmin(dist[:, 1]))
+        b = int(nearest[a, 1])
+        best = float(dist[a, 1])
+    i, j = sorted((int(idx[a]), int(idx[b])))
+    return best, (i, j)
+
+
+# --------------------------------------------------------------------------- one cycle
+
+
+@dataclass(frozen=True, eq=False)
+class CycleMetrics:
+    """What a run reports every cycle (see DESIGN 5: which law, edge breaks, connectivity)."""
+
+    errors_m: np.ndarray
+    """(N,) ||x_i - r(t) - d_i0||."""
+    rms_error_m: float
+    """RMS of errors_m over vehicles with a known position."""
+    max_error_m: float
+    n_edges: int
+    n_components: int
+    """Connected components of the neighbour graph (an isolated or invalid vehicle counts as one)."""
+    component_labels: np.ndarray
+    n_leaderless_components: int
+    """Components without a leader: nothing ties them to r(t)."""
+    n_without_target: int
+    """Followers with no neighbours (holding)."""
+    algebraic_connectivity: float
+    """λ_2 of the undirected Laplacian (0 if disconnected, NaN if skipped)."""
+    lambda_max: float
+    """λ_max of the undirected Laplacian (NaN if skipped)."""
+    edges_added: np.ndarray
+    edges_broken: np.ndarray
+    min_separation_m: float
+    min_separation_pair: tuple[int, int]
+
+
+def cycle_metrics(p_ne_m: np.ndarray, biases: np.ndarray, leaders: np.ndarray, r_ne_m: np.ndarray,
+                  adjacency: Any, has_target: np.ndarray, *, previous_adjacency: Any = None,
+                  valid: np.ndarray | None = None, spectral_max_n: int = SPECTRAL_MAX_N) -> CycleMetrics:
+    """All per-cycle metrics. Edge changes are empty when previous_adjacency is None."""
+    errors = formation_errors(p_ne_m, r_ne_m, biases)
+    if valid is not None:
+        errors = np.where(valid, errors, np.nan)
+    count, labels = connected_components(adjacency)
+    if previous_adjacency is not None:
+        changes = edge_changes(previous_adjacency, adjacency)
+    else:
+        changes = EdgeChanges(np.empty((0, 2), np.int64), np.empty((0, 2), np.int64))
+    sep, pair = min_separation(p_ne_m, valid)
+    lambda_2, lambda_max = laplacian_extremes(adjacency, spectral_max_n=spectral_max_n, n_components=count)
+    if adjacency.n < 2:
+        lambda_2 = math.nan
+    finite = errors[np.isfinite(errors)]
+    return CycleMetrics(
+        errors_m=errors, rms_error_m=rms_error(errors),
+        max_error_m=float(finite.max()) if len(finite) else math.nan,
+        n_edges=len(_undirected_keys(adjacency)), n_components=count, component_labels=labels,
+        n_leaderless_components=leaderless_components(labels, leaders),
+        n_without_target=int(np.count_nonzero(~np.asarray(has_target, dtype=bool))),
+        algebraic_connectivity=lambda_2, lambda_max=lambda_max,
+        edges_added=changes.added, edges_broken=changes.broken,
+        min_separation_m=sep, min_separation_pair=pair,
+    )

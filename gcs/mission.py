@@ -1,0 +1,253 @@
+"""The mission sequence, per vehicle and for the fleet, as state machines stepped by the ground
+station's cycle (the same code on the virtual clock and in real time).
+
+Fleet phases: waiting (for every expected vehicle) -> takeoff -> formation (the scenario's
+duration) -> landing -> done; or aborted (someone never showed up or never got airborne: the rest
+land).
+
+Per vehicle, PX4: configure telemetry rates -> NAV_TAKEOFF (param7 = home AMSL + altitude) -> arm
+-> climb (hold setpoints already streaming, as PX4 requires for offboard) -> OFFBOARD -> ready.
+ArduPilot: configure -> GUIDED -> arm -> NAV_TAKEOFF (param7 = altitude) -> climb -> ready. A
+ready vehicle that leaves its offboard/guided mode (a failsafe) is asked back while its telemetry
+is fresh. Landing: NAV_LAND, then wait for disarm.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from protocol import modes
+from protocol.codec import mavlink
+
+from .fleet import ARDUPILOT, PX4, VehicleTrack
+
+ALTITUDE_REACHED_M = 0.3
+MODE_RETRY_S = 2.0
+ARDU_GUIDED = 4
+
+# Vehicle states
+ABSENT, CONFIGURING, TAKEOFF_CMD, ARMING, CLIMBING, OFFBOARD_CMD, READY, LANDING, LANDED, FAILED = (
+    "absent", "configuring", "takeoff_cmd", "arming", "climbing", "offboard_cmd", "ready", "landing", "landed",
+    "failed")
+STREAMING_STATES = {TAKEOFF_CMD, ARMING, CLIMBING, OFFBOARD_CMD, READY}
+
+
+@dataclass
+class VehicleMission:
+    sysid: int
+    state: str = ABSENT
+    pending: list = field(default_factory=list)  # PendingCommands of the current step
+    hold_local_ned: list | None = None  # where it holds before formation: takeoff x, y at altitude
+    last_mode_request_s: float = -math.inf
+    events: list = field(default_factory=list)  # (t, text)
+    rejoins: int = 0
+
+    def note(self, now: float, text: str) -> None:
+        self.events.append((round(now, 3), text))
+
+
+class Mission:
+    def __init__(self, sysids, altitude_m: float, rates, timeouts, autopilot_hint: str = PX4) -> None:
+        self.sysids = list(sysids)
+        self.altitude_m = altitude_m
+        self.rates = rates
+        self.timeouts = timeouts
+        self.vehicles = {s: VehicleMission(s) for s in self.sysids}
+        self.phase = "waiting"
+        self.phase_since_s = 0.0
+        self.started_s: float | None = None
+        self.formation_start_s: float | None = None
+        self.abort_reason: str | None = None
+        self.events: list[tuple[float, str]] = []
+        self._land_requested = False
+
+    # ------------------------------------------------------------------ fleet phase
+    def _enter(self, phase: str, now: float, why: str = "") -> None:
+        self.phase, self.phase_since_s = phase, now
+        self.events.append((round(now, 3), f"phase {phase}" + (f": {why}" if why else "")))
+
+    def request_land(self, now: float, why: str = "requested") -> None:
+        if self.phase in ("waiting",):
+            self._enter("done", now, why)
+        elif self.phase not in ("landing", "done", "aborted"):
+            self._land_requested = True
+            self._start_landing(now, why)
+
+    @property
+    def finished(self) -> bool:
+        return self.phase in ("done", "aborted")
+
+    def step(self, now: float, fleet, runner_of, formation_duration_s: float) -> None:
+        if self.started_s is None:
+            self.started_s = now
+            self.phase_since_s = now
+        tracks = {s: fleet.vehicles.get(s) for s in self.sysids}
+        if self.phase == "waiting":
+            missing = [s for s, t in tracks.items() if t is None or not _has_position(t)]
+            if not missing:
+                self._enter("takeoff", now)
+            elif now - self.phase_since_s > self.timeouts.wait_timeout_s:
+                self.abort_reason = (f"vehicles {', '.join(map(str, missing))} not heard within "
+                                     f"{self.timeouts.wait_timeout_s:g} s (no HEARTBEAT + LOCAL_POSITION_NED)")
+                self._enter("aborted", now, self.abort_reason)
+                return
+        for sysid, vm in self.vehicles.items():
+            track = tracks[sysid]
+            if track is not None:
+                self._step_vehicle(vm, track, now, runner_of(track))
+        if self.phase == "takeoff":
+            states = [vm.state for vm in self.vehicles.values()]
+            if all(s == READY for s in states):
+                self.formation_start_s = now
+                self._enter("formation", now)
+            elif FAILED in states or now - self.phase_since_s > self.timeouts.takeoff_timeout_s:
+                stuck = [f"{vm.sysid} ({vm.state})" for vm in self.vehicles.values() if vm.state != READY]
+                self.abort_reason = f"takeoff did not complete for vehicles {', '.join(stuck)}"
+                self._start_landing(now, self.abort_reason)
+        elif self.phase == "formation" and now - self.formation_start_s >= formation_duration_s:
+            self._start_landing(now, "formation phase complete")
+        elif self.phase == "landing":
+            if all(vm.state in (LANDED, FAILED, ABSENT) for vm in self.vehicles.values()):
+                self._enter("aborted" if self.abort_reason else "done", now, self.abort_reason or "all landed")
+            elif now - self.phase_since_s > self.timeouts.land_timeout_s:
+                stuck = [str(vm.sysid) for vm in self.vehicles.values() if vm.state != LANDED]
+                self.abort_reason = self.abort_reason or f"vehicles {', '.join(stuck)} did not land in time"
+                self._enter("aborted", now, self.abort_reason)
+
+    def _start_landing(self, now: float, why: str) -> None:
+        self._enter("landing", now, why)
+        for vm in self.vehicles.values():
+            if vm.state not in (ABSENT, LANDED, FAILED):
+                vm.state = LANDING
+                vm.pending = []
+                vm.note(now, "landing")
+
+    # ------------------------------------------------------------------ one vehicle
+    def _step_vehicle(self, vm: VehicleMission, t: VehicleTrack, now: float, runner) -> None:
+        if runner is None:
+            return
+        done = all(p.done for p in vm.pending)
+        failed = [p.result for p in vm.pending if p.done and not p.result.accepted]
+        px4 = t.profile != ARDUPILOT
+        if vm.state == ABSENT:
+            if t.offset_ned_m is None and now - vm.last_mode_request_s > MODE_RETRY_S:
+                # No known spawn offset: place its local frame from its GPS origin / home.
+                vm.last_mode_request_s = now
+                for msg_id in (mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mavlink.MAVLINK_MSG_ID_HOME_POSITION):
+                    runner.command_long(t.system_id, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, [msg_id])
+            if self.phase == "takeoff" and _has_position(t) and t.offset_ned_m is not None:
+                vm.state = CONFIGURING
+                vm.note(now, f"configuring ({t.profile})")
+                position_us = 1e6 / self.rates.position_hz
+                attitude_us = 1e6 / self.rates.attitude_hz if self.rates.attitude_hz > 0 else -1
+                vm.pending = [
+                    runner.command_long(t.system_id, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                        [mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, position_us]),
+                    runner.command_long(t.system_id, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                        [mavlink.MAVLINK_MSG_ID_ATTITUDE, attitude_us]),
+                ]
+            return
+        if vm.state == CONFIGURING and done:
+            if failed and t.profile == ARDUPILOT:  # older ArduPilot: the legacy stream request
+                runner.send(mavlink.MAVLink_request_data_stream_message(
+                    t.system_id, 1, mavlink.MAV_DATA_STREAM_POSITION, int(self.rates.position_hz), 1), t.system_id)
+                runner.send(mavlink.MAVLink_request_data_stream_message(
+                    t.system_id, 1, mavlink.MAV_DATA_STREAM_EXTRA1, int(self.rates.attitude_hz), 1), t.system_id)
+            x, y, _ = t.p_local_ned_m
+            vm.hold_local_ned = [float(x), float(y), -self.altitude_m]
+            if px4:
+                home_amsl = _home_amsl(t)
+                if home_amsl is None:
+                    return  # wait for GLOBAL_POSITION_INT / HOME_POSITION
+                vm.pending = [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_NAV_TAKEOFF,
+                                                  [0, 0, 0, math.nan, math.nan, math.nan, home_amsl + self.altitude_m])]
+                vm.state = TAKEOFF_CMD
+            else:
+                vm.pending = [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_DO_SET_MODE,
+                                                  [mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, ARDU_GUIDED])]
+                vm.state = TAKEOFF_CMD
+            vm.note(now, "takeoff requested" if px4 else "GUIDED requested")
+            return
+        if vm.state == TAKEOFF_CMD and done:
+            if failed:
+                return self._fail(vm, now, f"{failed[0].outcome} to {'takeoff' if px4 else 'GUIDED'}")
+            vm.pending = [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1])]
+            vm.state = ARMING
+            vm.note(now, "arming")
+            return
+        if vm.state == ARMING and done:
+            if failed:
+                return self._fail(vm, now, f"arming {failed[0].outcome}")
+            vm.pending = [] if px4 else [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_NAV_TAKEOFF,
+                                                             [0, 0, 0, 0, 0, 0, self.altitude_m])]
+            vm.state = CLIMBING
+            vm.note(now, "climbing")
+            return
+        if vm.state == CLIMBING and done:
+            if failed:
+                return self._fail(vm, now, f"takeoff {failed[0].outcome}")
+            if t.p_local_ned_m[2] <= -(self.altitude_m - ALTITUDE_REACHED_M):
+                if px4:
+                    vm.state = OFFBOARD_CMD
+                    self._request_mode(vm, t, now, runner)
+                else:
+                    vm.state = READY
+                    vm.note(now, "ready (GUIDED)")
+            return
+        if vm.state == OFFBOARD_CMD:
+            if _in_external_mode(t):
+                vm.state = READY
+                vm.note(now, "ready (OFFBOARD)")
+            elif done and now - vm.last_mode_request_s > MODE_RETRY_S:
+                self._request_mode(vm, t, now, runner)
+            return
+        if vm.state == READY and self.phase == "formation":
+            fresh = t.telemetry_age_s(now) < 1.0
+            if fresh and not _in_external_mode(t) and done and now - vm.last_mode_request_s > MODE_RETRY_S:
+                vm.rejoins += 1
+                vm.note(now, f"left {'OFFBOARD' if px4 else 'GUIDED'} (now {t.mode}): asking back")
+                self._request_mode(vm, t, now, runner)
+            return
+        if vm.state == LANDING:
+            if not vm.pending and t.armed:
+                vm.pending = [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_NAV_LAND, [])]
+            elif done and not t.armed and t.landed_state in (mavlink.MAV_LANDED_STATE_ON_GROUND,
+                                                             mavlink.MAV_LANDED_STATE_UNDEFINED):
+                vm.state = LANDED
+                vm.note(now, "landed and disarmed")
+            elif done and failed:
+                vm.pending = []  # try again next cycle
+
+    def _request_mode(self, vm: VehicleMission, t: VehicleTrack, now: float, runner) -> None:
+        vm.last_mode_request_s = now
+        if t.profile == ARDUPILOT:
+            params = [mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, ARDU_GUIDED]
+        else:
+            params = [mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, modes.PX4_OFFBOARD, 0]
+        vm.pending = [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_DO_SET_MODE, params)]
+
+    def _fail(self, vm: VehicleMission, now: float, why: str) -> None:
+        vm.state = FAILED
+        vm.note(now, f"failed: {why}")
+
+    def streaming(self, sysid: int) -> bool:
+        """Whether setpoints go to this vehicle now."""
+        return self.vehicles[sysid].state in STREAMING_STATES and self.phase in ("takeoff", "formation")
+
+
+def _has_position(t: VehicleTrack) -> bool:
+    return math.isfinite(t.last_position_s)
+
+
+def _home_amsl(t: VehicleTrack) -> float | None:
+    if t.home_geo is not None:
+        return t.home_geo[2]
+    if t.global_geo is not None and math.isfinite(t.p_local_ned_m[2]):
+        return t.global_geo[2] + float(t.p_local_ned_m[2])  # AMSL minus height above the local origin
+    return None
+
+
+def _in_external_mode(t: VehicleTrack) -> bool:
+    if t.profile == ARDUPILOT:
+        return t.custom_mode == ARDU_GUIDED
+    return modes.px4_decode(t.custom_mode)[0] == modes.PX4_OFFBOARD

@@ -1,0 +1,223 @@
+"""A run's records: per-cycle metrics tables (CSV) and `summary.json`.
+
+    metrics.csv    one row per vehicle per cycle: time, phase, position (common frame), generated
+                   target, error to r(t) + d_i0, neighbours, attitude, mode, telemetry age, link loss
+    formation.csv  one row per cycle: r(t), formation RMS/max error, edges, components, algebraic
+                   connectivity, minimum separation, edge additions/breaks, followers without target
+
+summary.json fields (names are stable; scripts read them):
+    scenario, law, clock, seed, duration_s, n_vehicles,
+    vehicles: [{sysid, role, rms_error_m, final_error_m, max_tilt_deg, max_roll_deg, max_pitch_deg, rejoins}],
+    formation_rms_error_m, steady_window_s, convergence_time_s, min_separation_m, edge_breaks,
+    edge_additions, max_components, links {uplink, downlink: {sent, received, lost, duplicated,
+    mean_latency_ms}}, setpoint_rate_hz, wall_time_s, realtime_factor, mission {phase, abort_reason,
+    events}, warnings
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+VEHICLE_COLUMNS = ["t_s", "phase", "formation_t_s", "sysid", "role", "x_m", "y_m", "z_m", "target_x_m",
+                   "target_y_m", "error_m", "n_neighbors", "neighbors", "roll_deg", "pitch_deg", "mode", "armed",
+                   "telemetry_age_s", "loss_ratio"]
+CYCLE_COLUMNS = ["t_s", "phase", "formation_t_s", "r_x_m", "r_y_m", "rms_error_m", "max_error_m", "n_edges",
+                 "n_components", "n_leaderless_components", "algebraic_connectivity", "min_separation_m",
+                 "edges_added", "edges_broken", "n_without_target"]
+
+
+def _fmt(value, digits: int = 4):
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return "" if not math.isfinite(value) else round(value, digits)
+    return value
+
+
+class RunRecorder:
+    """Writes the metrics tables as the run goes, and builds summary.json at the end."""
+
+    def __init__(self, run_dir: Path | None, scenario, every_n_cycles: int = 1) -> None:
+        self.scenario = scenario
+        self.run_dir = Path(run_dir) if run_dir is not None else None
+        self.every = max(1, every_n_cycles)
+        self._files = []
+        self._vehicle_csv = self._cycle_csv = None
+        if self.run_dir is not None:
+            self._vehicle_csv = self._open("metrics.csv", VEHICLE_COLUMNS)
+            self._cycle_csv = self._open("formation.csv", CYCLE_COLUMNS)
+        n = scenario.n
+        self.t_formation: list[float] = []
+        self.errors: list[np.ndarray] = []
+        self.rms: list[float] = []
+        self.min_sep: list[float] = []
+        self.components: list[int] = []
+        self.edge_breaks = 0
+        self.edge_additions = 0
+        self.max_roll_deg = np.zeros(n)
+        self.max_pitch_deg = np.zeros(n)
+        self.max_tilt_deg = np.zeros(n)
+        self.setpoints_at_formation_start: int | None = None
+        self.setpoints_at_formation_end: int | None = None
+        self._n = 0
+
+    def _open(self, name: str, columns: list[str]):
+        f = open(self.run_dir / name, "w", newline="")
+        self._files.append(f)
+        writer = csv.writer(f)
+        writer.writerow(columns)
+        return writer
+
+    def cycle(self, station, now: float, p, z, age) -> None:
+        self._n += 1
+        mission = station.mission
+        t_run = now - (mission.started_s or now)
+        ft = station.formation_time_s
+        formation = mission.phase == "formation"
+        cyc = station.last_cycle if formation else None
+        metrics = cyc.metrics if cyc is not None else None
+        sysids = station.sysids
+        tracks = station.fleet.tracks(sysids)
+        for k, t in enumerate(tracks):
+            if t is None:
+                continue
+            roll, pitch = (math.degrees(a) for a in t.attitude_rad[:2])
+            if formation:
+                self.max_roll_deg[k] = max(self.max_roll_deg[k], abs(roll))
+                self.max_pitch_deg[k] = max(self.max_pitch_deg[k], abs(pitch))
+                tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(t.attitude_rad[0]) * math.cos(t.attitude_rad[1])))))
+                self.max_tilt_deg[k] = max(self.max_tilt_deg[k], tilt)
+        if formation and metrics is not None:
+            if self.setpoints_at_formation_start is None:
+                self.setpoints_at_formation_start = station.setpoints_sent
+            self.setpoints_at_formation_end = station.setpoints_sent
+            self.t_formation.append(ft)
+            self.errors.append(metrics.errors_m.copy())
+            self.rms.append(metrics.rms_error_m)
+            self.min_sep.append(metrics.min_separation_m)
+            self.components.append(metrics.n_components)
+            self.edge_breaks += len(metrics.edges_broken)
+            self.edge_additions += len(metrics.edges_added)
+        if self._vehicle_csv is None or (self._n - 1) % self.every:
+            return
+        phase = mission.phase
+        ft_out = _fmt(ft) if ft is not None else ""
+        neighbor_lists = cyc.adjacency.to_lists() if cyc is not None else None
+        for k, t in enumerate(tracks):
+            if t is None:
+                continue
+            stats = t.link_stats()
+            neighbors = ";".join(str(sysids[j]) for j in neighbor_lists[k]) if neighbor_lists else ""
+            target = station.targets_common[k] if formation else (np.nan, np.nan)
+            self._vehicle_csv.writerow([
+                _fmt(t_run), phase, ft_out, t.system_id, "leader" if station.leaders[k] else "follower",
+                _fmt(float(p[k, 0])), _fmt(float(p[k, 1])), _fmt(float(z[k])), _fmt(float(target[0])),
+                _fmt(float(target[1])), _fmt(float(metrics.errors_m[k])) if metrics is not None else "",
+                int(cyc.targets.n_neighbors[k]) if cyc is not None else "", neighbors,
+                _fmt(math.degrees(float(t.attitude_rad[0])), 3), _fmt(math.degrees(float(t.attitude_rad[1])), 3),
+                t.mode, int(t.armed), _fmt(float(age[k]), 3), _fmt(stats.loss_ratio if stats else None)])
+        if metrics is not None:
+            self._cycle_csv.writerow([
+                _fmt(t_run), phase, ft_out, _fmt(float(station.r_ne_m[0])), _fmt(float(station.r_ne_m[1])),
+                _fmt(metrics.rms_error_m), _fmt(metrics.max_error_m), metrics.n_edges, metrics.n_components,
+                metrics.n_leaderless_components, _fmt(metrics.algebraic_connectivity),
+                _fmt(metrics.min_separation_m), len(metrics.edges_added), len(metrics.edges_broken),
+                metrics.n_without_target])
+        else:
+            self._cycle_csv.writerow([_fmt(t_run), phase, ft_out] + [""] * (len(CYCLE_COLUMNS) - 3))
+
+    def flush(self) -> None:
+        for f in self._files:
+            f.flush()
+
+    def close(self) -> None:
+        for f in self._files:
+            f.close()
+        self._files = []
+
+    # ------------------------------------------------------------------ summary
+    def summary(self, station, *, wall_time_s: float, clock: str, links: dict | None = None) -> dict:
+        s = self.scenario
+        t = np.array(self.t_formation)
+        errors = np.array(self.errors) if self.errors else np.zeros((0, s.n))
+        rms = np.array(self.rms)
+        window = s.metrics.steady_window_s
+        flown = float(t[-1]) if len(t) else 0.0
+        steady = t >= max(0.0, flown - window) if len(t) else np.zeros(0, bool)
+
+        def rms_of(values):
+            values = values[np.isfinite(values)]
+            return float(np.sqrt(np.mean(values ** 2))) if len(values) else None
+
+        vehicles = []
+        for k, v in enumerate(s.vehicles):
+            col = errors[:, k] if len(errors) else np.zeros(0)
+            vehicles.append({
+                "sysid": v.sysid, "role": "leader" if v.leader else "follower",
+                "rms_error_m": _round(rms_of(col[steady]) if len(col) else None),
+                "final_error_m": _round(float(col[-1]) if len(col) and math.isfinite(col[-1]) else None),
+                "max_tilt_deg": _round(float(self.max_tilt_deg[k])),
+                "max_roll_deg": _round(float(self.max_roll_deg[k])),
+                "max_pitch_deg": _round(float(self.max_pitch_deg[k])),
+                "rejoins": station.mission.vehicles[v.sysid].rejoins,
+            })
+        steady_errors = errors[steady] if len(errors) else errors
+        convergence = None
+        if len(rms):
+            above = np.nonzero(~(rms < s.metrics.converged_m))[0]
+            if len(above) == 0:
+                convergence = 0.0
+            elif above[-1] + 1 < len(rms):
+                convergence = float(t[above[-1] + 1])
+        sent = (self.setpoints_at_formation_end or 0) - (self.setpoints_at_formation_start or 0)
+        setpoint_rate = sent / flown / s.n if flown > 0 else None
+        sim_s = station.scheduler.time() - (station.mission.started_s or 0.0)
+        return {
+            "scenario": s.name,
+            "law": s.law.as_dict(),
+            "clock": clock,
+            "seed": s.seed,
+            "duration_s": _round(flown),
+            "n_vehicles": s.n,
+            "vehicles": vehicles,
+            "formation_rms_error_m": _round(rms_of(steady_errors.ravel()) if len(steady_errors) else None),
+            "steady_window_s": window,
+            "convergence_time_s": _round(convergence),
+            "converged_below_m": s.metrics.converged_m,
+            "min_separation_m": _round(float(np.nanmin(self.min_sep)) if self.min_sep else None),
+            "edge_breaks": self.edge_breaks,
+            "edge_additions": self.edge_additions,
+            "max_components": int(max(self.components)) if self.components else None,
+            "links": links or {},
+            "setpoint_rate_hz": _round(setpoint_rate),
+            "wall_time_s": _round(wall_time_s),
+            "realtime_factor": _round(sim_s / wall_time_s if wall_time_s > 0 else None),
+            "mission": {"phase": station.mission.phase, "abort_reason": station.mission.abort_reason,
+                        "events": station.mission.events,
+                        "vehicles": {str(k): vm.events for k, vm in station.mission.vehicles.items()}},
+            "warnings": list(s.warnings),
+        }
+
+
+def _round(value, digits: int = 4):
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return None
+    return round(float(value), digits)
+
+
+def write_json(path: Path, data: dict) -> None:
+    tmp = Path(str(path) + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+    tmp.replace(path)
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")

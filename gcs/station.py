@@ -1,0 +1,140 @@
+"""The ground station's cycle: fleet snapshot -> formation law -> setpoints -> metrics.
+
+Runs on any scheduler (the asyncio loop or the virtual clock) at the scenario's setpoint rate.
+Each cycle, in this order:
+  1. step the mission state machines (commands, phase changes);
+  2. take the fleet's latest common-frame positions and velocities (with their ages);
+  3. during the formation phase, run the law (eq. 3-4, with r(t) for the leaders and the biases
+     in force at t) and latch a hold target for followers without neighbours;
+  4. send SET_POSITION_TARGET_LOCAL_NED to every streaming vehicle, converted into its local frame;
+  5. record the cycle's metrics.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+
+from protocol.codec import mavlink
+
+from . import formation as law
+from .fleet import Fleet
+from .mission import Mission
+from .scenario import Scenario
+
+MASK_POSITION = 0x0DF8
+MASK_POSITION_VELOCITY = 0x0DC0
+
+
+class GroundStation:
+    def __init__(self, scenario: Scenario, scheduler, fleet: Fleet, runner_of: Callable,
+                 recorder=None, clock_label: str = "virtual") -> None:
+        self.scenario = scenario
+        self.scheduler = scheduler
+        self.fleet = fleet
+        self.runner_of = runner_of  # VehicleTrack -> the runner (link) to reach it
+        self.recorder = recorder  # gcs.runlog.RunRecorder or None
+        self.sysids = scenario.sysids
+        self.mission = Mission(self.sysids, scenario.altitude_m, scenario.rates, scenario.mission)
+        self.reference = scenario.reference()
+        self.biases = scenario.bias_schedule()
+        self.leaders = scenario.leaders
+        self.period_s = 1.0 / scenario.rates.setpoint_hz
+        self.adjacency: law.Adjacency | None = None
+        self.last_cycle: law.FormationCycle | None = None
+        self.targets_common = np.full((scenario.n, 2), np.nan)
+        self.target_vel = np.zeros((scenario.n, 2))
+        self.r_ne_m = np.full(2, np.nan)
+        self.cycles = 0
+        self.setpoints_sent = 0
+        self.on_cycle: list[Callable[["GroundStation", float], None]] = []  # dashboard hooks
+        self._timer = None
+        self._start_s = None
+        self._running = False
+
+    # ------------------------------------------------------------------ running
+    def start(self) -> None:
+        self._running = True
+        self._start_s = self.scheduler.time()
+        self._schedule()
+
+    def stop(self) -> None:
+        self._running = False
+        if self._timer is not None:
+            self._timer.cancel()
+
+    def _schedule(self) -> None:
+        self._timer = self.scheduler.call_at(self._start_s + (self.cycles + 1) * self.period_s, self._cycle)
+
+    @property
+    def formation_time_s(self) -> float | None:
+        start = self.mission.formation_start_s
+        return None if start is None else self.scheduler.time() - start
+
+    def _cycle(self) -> None:
+        if not self._running:
+            return
+        now = self.scheduler.time()
+        self.cycles += 1
+        self.mission.step(now, self.fleet, self.runner_of, self.scenario.duration_s)
+        p, v, z, age = self.fleet.snapshot(self.sysids, now)
+        if self.mission.phase == "formation":
+            self._formation(p, v, age)
+        self._send_setpoints(now)
+        if self.recorder is not None:
+            self.recorder.cycle(self, now, p, z, age)
+        for hook in self.on_cycle:
+            hook(self, now)
+        if self.mission.finished:
+            self._running = False
+            return
+        self._schedule()
+
+    def _formation(self, p, v, age) -> None:
+        t = self.formation_time_s
+        r, r_dot = self.reference.at(t)
+        d, d_dot = self.biases.at(t)
+        self.r_ne_m = np.asarray(r, float)
+        cycle = law.formation_step(p, v, d, self.leaders, r, r_dot, self.scenario.law,
+                                   previous_adjacency=self.adjacency, ages_s=age, bias_rates_ne_m_s=d_dot)
+        self.adjacency = cycle.adjacency
+        self.last_cycle = cycle
+        targets = cycle.targets
+        for k in range(self.scenario.n):
+            if targets.has_target[k]:
+                self.targets_common[k] = targets.p_target_ne_m[k]
+                self.target_vel[k] = targets.v_target_ne_m_s[k]
+            else:
+                # A follower with no neighbours holds: keep its last target (or where it is now).
+                if not np.isfinite(self.targets_common[k]).all():
+                    self.targets_common[k] = p[k]
+                self.target_vel[k] = 0.0
+
+    def _send_setpoints(self, now: float) -> None:
+        feedforward = self.scenario.law.feedforward != "none"
+        yaw = self.scenario.mission.yaw_rad
+        t_ms = int(now * 1000) & 0xFFFFFFFF
+        formation = self.mission.phase == "formation"
+        for k, sysid in enumerate(self.sysids):
+            if not self.mission.streaming(sysid):
+                continue
+            track = self.fleet.vehicles.get(sysid)
+            vm = self.mission.vehicles[sysid]
+            runner = self.runner_of(track) if track is not None else None
+            if runner is None or track.offset_ned_m is None or vm.hold_local_ned is None:
+                continue
+            if formation and np.isfinite(self.targets_common[k]).all():
+                local = self.targets_common[k] - track.offset_ned_m[:2]
+                x, y = float(local[0]), float(local[1])
+                vx, vy = (float(self.target_vel[k, 0]), float(self.target_vel[k, 1])) if feedforward else (0.0, 0.0)
+                mask = MASK_POSITION_VELOCITY if feedforward else MASK_POSITION
+            else:
+                x, y, _ = vm.hold_local_ned
+                vx = vy = 0.0
+                mask = MASK_POSITION
+            z = -self.scenario.altitude_m - float(track.offset_ned_m[2])
+            runner.send(mavlink.MAVLink_set_position_target_local_ned_message(
+                t_ms, sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, mask, x, y, z, vx, vy, 0.0, 0.0, 0.0, 0.0, yaw, 0.0),
+                sysid)
+            self.setpoints_sent += 1

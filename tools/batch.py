@@ -1,0 +1,123 @@
+"""Batch runs: the simulated fleet and the ground station in one process, on the virtual clock,
+over the in-memory network with full MAVLink encoding and decoding, as fast as the machine allows.
+
+`run_batch(scenario, ...)` is what `formation batch` and the tests call. Links: for vehicle i the
+ground station listens on the PX4 layout's GCS port and the vehicle on its own port, exactly as in
+a real-time run; the scenario's fault models sit on the uplink (GCS -> vehicle) and the downlink
+(vehicle -> GCS), each direction with its own seeded generator.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from gcs.fleet import Fleet
+from gcs.runlog import RunRecorder, write_json
+from gcs.rundir import make_run_dir, write_resolved_scenario
+from gcs.scenario import Scenario
+from gcs.station import GroundStation
+from protocol import layout
+from protocol.clock import VirtualScheduler
+from protocol.endpoint import Endpoint, EndpointConfig
+from protocol.faults import build_link
+from protocol.netsim import DEFAULT_EPOCH_S, VirtualNetwork
+from protocol.recording import PcapWriter, TlogWriter
+from vehicle_sim.host import HostConfig, VehicleHost
+
+HOST = "127.0.0.1"
+GCS_SYSID, GCS_COMPID = 255, 190
+
+
+@dataclass
+class BatchResult:
+    summary: dict
+    run_dir: Path | None
+    station: GroundStation
+    host: VehicleHost
+    network: VirtualNetwork
+
+
+def _model_factory(scenario: Scenario):
+    """Fault models per directed link, from links.default + links.vehicle.<sysid>."""
+    by_address = {}
+    for i, v in enumerate(scenario.vehicles):
+        gcs_addr, veh_addr = (HOST, layout.gcs_port(i)), (HOST, layout.vehicle_port(i))
+        uplink, downlink = build_link(scenario.link_config(v.sysid), f"links (vehicle {v.sysid})")
+        by_address[(gcs_addr, veh_addr)] = uplink
+        by_address[(veh_addr, gcs_addr)] = downlink
+    return lambda src, dst: by_address.get((src, dst))
+
+
+def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool = True, pcap: bool = False,
+              progress: Callable[[float, float, str], None] | None = None, chunk_s: float = 1.0) -> BatchResult:
+    """Fly `scenario` on the virtual clock; returns the summary (and the run directory if written)."""
+    wall0 = time.perf_counter()
+    run_dir = make_run_dir(out, scenario.name, now_unix_s=DEFAULT_EPOCH_S) if write or out else None
+    if out is None and write:
+        pass
+    sched = VirtualScheduler()
+    tlog = TlogWriter(run_dir / "flight.tlog") if run_dir else None
+    pcap_writer = PcapWriter(run_dir / "flight.pcap") if (run_dir and pcap) else None
+    recorder = RunRecorder(run_dir, scenario)
+    try:
+        net = VirtualNetwork(sched, seed=scenario.seed, pcap=pcap_writer, model_factory=_model_factory(scenario))
+        spawns = np.column_stack([scenario.spawns, np.zeros(scenario.n)])
+        host = VehicleHost(HostConfig(count=scenario.n, autopilot=scenario.mission.autopilot, spawn_ned=spawns,
+                                      geo_origin=scenario.geo_origin, params=dict(scenario.vehicle_params)), sched)
+        host.attach_virtual(net, HOST, HOST)
+        fleet = Fleet(sched, scenario.geo_origin, {v.sysid: spawns[k] for k, v in enumerate(scenario.vehicles)})
+        for i in range(scenario.n):
+            ep = Endpoint(EndpointConfig(GCS_SYSID, GCS_COMPID))
+            runner = net.attach(ep, (HOST, layout.gcs_port(i)), tlog=tlog)
+            runner.on_messages = fleet.runner_handler(runner)
+        station = GroundStation(scenario, sched, fleet, lambda track: track.runner if track else None, recorder)
+        if run_dir:
+            write_resolved_scenario(run_dir, scenario.as_dict())
+        host.start()
+        station.start()
+        limit_s = (scenario.mission.wait_timeout_s + scenario.mission.takeoff_timeout_s + scenario.duration_s
+                   + scenario.mission.land_timeout_s + 5.0)
+        while not station.mission.finished and sched.time() < limit_s:
+            sched.run_for(chunk_s)
+            if progress is not None:
+                progress(sched.time(), limit_s, station.mission.phase)
+        station.stop()
+        host.stop()
+        summary = recorder.summary(station, wall_time_s=time.perf_counter() - wall0, clock="virtual",
+                                   links=_link_stats(net, scenario))
+        if run_dir:
+            write_json(run_dir / "summary.json", summary)
+        return BatchResult(summary, run_dir, station, host, net)
+    finally:
+        recorder.close()
+        if tlog is not None:
+            tlog.close()
+        if pcap_writer is not None:
+            pcap_writer.close()
+
+
+def _link_stats(net: VirtualNetwork, scenario: Scenario) -> dict:
+    """Per direction, summed over the vehicles: sent, received, lost, duplicated, mean latency."""
+    out = {}
+    for direction, pick in (("uplink", lambda i: ((HOST, layout.gcs_port(i)), (HOST, layout.vehicle_port(i)))),
+                            ("downlink", lambda i: ((HOST, layout.vehicle_port(i)), (HOST, layout.gcs_port(i))))):
+        total = {"sent": 0, "received": 0, "lost": 0, "duplicated": 0}
+        delay_sum, delivered = 0.0, 0
+        for i in range(scenario.n):
+            path = net.paths.get(pick(i))
+            if path is None:
+                continue
+            st = path.stats
+            total["sent"] += st.sent
+            total["received"] += st.delivered
+            total["lost"] += st.lost
+            total["duplicated"] += st.duplicated
+            delay_sum += st.delay_sum_s
+            delivered += st.delivered
+        total["mean_latency_ms"] = round(delay_sum / delivered * 1e3, 3) if delivered else 0.0
+        out[direction] = total
+    return out
