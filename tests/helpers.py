@@ -1,6 +1,8 @@
 """Small builders shared by the tests: real MAVLink bytes from pymavlink used as a codec."""
 from __future__ import annotations
 
+import socket
+
 from protocol.codec import mavlink, new_mav
 
 
@@ -26,3 +28,22 @@ def heartbeat_msg(mav_type: int = mavlink.MAV_TYPE_QUADROTOR, autopilot: int = m
 def command_long_msg(target_system: int, command: int, *params: float, target_component: int = 0):
     p = list(params) + [0.0] * (7 - len(params))
     return mavlink.MAVLink_command_long_message(target_system, target_component, command, 0, *p)
+
+
+def free_consecutive_ports(n: int) -> int:
+    """A base port with n free consecutive UDP ports on 127.0.0.1 above it (tests of processes that
+    take a base port and count up)."""
+    for base in range(36000, 40000, n):
+        socks = []
+        try:
+            for k in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free ports")

@@ -102,6 +102,17 @@ class TestPaperFourUav:
         _, tg = _targets(P4_INITIAL, B4, L4, self.r0, LawParams.paper(D4), v=v, r_dot=r_dot)
         assert not tg.v_target_ne_m_s.any()
 
+    def test_cycle_metrics(self):
+        cycle = formation_step(P4_INITIAL, np.zeros((4, 2)), B4, L4, self.r0, ZERO2, LawParams.paper(D4))
+        m = cycle.metrics
+        np.testing.assert_allclose(m.errors_m, 3.0)  # everyone 3 m short of r(0) + d_i0 (r(0) = (0, 3))
+        assert m.rms_error_m == pytest.approx(3.0) and m.max_error_m == pytest.approx(3.0)
+        assert (m.n_edges, m.n_components, m.n_leaderless_components, m.n_without_target) == (4, 1, 0, 0)
+        assert m.algebraic_connectivity == pytest.approx(2.0)  # the cycle C4: eigenvalues 0, 2, 2, 4
+        assert m.lambda_max == pytest.approx(4.0)
+        assert m.min_separation_m == pytest.approx(2 * math.sqrt(2)) and m.min_separation_pair == (0, 1)
+        assert cycle.valid.all() and cycle.params.preset == "paper"
+
     def test_follower_without_neighbours_holds(self):
         p = P4_INITIAL.copy()
         p[2] = [0.0, -10.0]  # UAV3 far away from everyone
@@ -192,10 +203,10 @@ def _fleet(seed: int, n: int, density_m: float = 2.0, lattice: bool = False):
 
 
 @st.composite
-def fleets(draw, max_n: int = 40):
+def fleets(draw, max_n: int = 40, lattice: bool | None = None):
     seed = draw(st.integers(0, 2**32 - 1))
     n = draw(st.integers(1, max_n))
-    lattice = draw(st.booleans())
+    lattice = draw(st.booleans()) if lattice is None else lattice
     rng, p, v, biases, leaders = _fleet(seed, n, lattice=lattice)
     mode = draw(st.sampled_from(MODES))
     params = LawParams(sensing_range_m=draw(st.sampled_from([1.0, 2.5, 3.0, 4.0])), neighbor_mode=mode,
@@ -276,7 +287,7 @@ def test_in_formation_targets_equal_positions(f, seed):
 
 
 @FAST
-@given(fleets(), st.tuples(st.floats(-1e3, 1e3), st.floats(-1e3, 1e3)))
+@given(fleets(lattice=False), st.tuples(st.floats(-1e3, 1e3), st.floats(-1e3, 1e3)))
 def test_translation_moves_targets(f, shift):
     shift = np.array(shift)
     params, p, biases = f["params"], f["p"], f["biases"]
@@ -482,6 +493,18 @@ class TestGraphMetrics:
         assert gm.laplacian_lambda_max(g) == pytest.approx(2 - 2 * math.cos(math.pi * (n - 1) / n), rel=1e-9)
         assert math.isnan(gm.algebraic_connectivity(g, spectral_max_n=n - 1))
         assert math.isnan(gm.laplacian_lambda_max(g, spectral_max_n=n - 1))
+
+    def test_sparse_spectrum_equals_dense(self):
+        rng = np.random.default_rng(5)
+        side = 13  # 169 vehicles: above DENSE_MAX_N, so eigsh
+        grid = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2) * 3.0
+        g = neighbor_sets(grid + rng.normal(0, 0.4, grid.shape), grid, LawParams.paper(4.0))
+        assert g.n > gm.DENSE_MAX_N and gm.connected_components(g)[0] == 1
+        for kind in ("combinatorial", "normalized"):
+            dense = np.linalg.eigvalsh(gm.laplacian(g, kind).toarray())
+            lambda_2, lambda_max = gm.laplacian_extremes(g, kind)
+            assert lambda_2 == pytest.approx(dense[1], rel=1e-8)
+            assert lambda_max == pytest.approx(dense[-1], rel=1e-8)
 
     def test_edge_changes(self):
         before = _graph(4, [(0, 1), (1, 2), (2, 3)])

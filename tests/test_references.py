@@ -222,7 +222,8 @@ class TestFromConfig:
 # --------------------------------------------------------------------------- bias schedules
 
 D_SMALL = np.array([[0.0, 2.0], [-2.0, 0.0], [0.0, -2.0], [2.0, 0.0]])
-D_LARGE = 1.7 * D_SMALL + 0.1  # not dyadic: "exactly" below means exactly
+# Chosen so that D_SMALL + 1.0 * (D_LARGE - D_SMALL) != D_LARGE in floating point: "exactly" below is exact.
+D_LARGE = np.array([[-6.57, 3.99], [0.46, -3.42], [-0.25, 7.01], [7.81, -2.56]])
 
 
 class TestBiasSchedule:
@@ -243,8 +244,8 @@ class TestBiasSchedule:
     def test_smooth_transition(self):
         t = np.linspace(58.0, 72.0, 14001)  # 1 ms steps across the whole blend
         d, d_dot = self.schedule.at(t)
-        assert np.abs(np.diff(d, axis=0)).max() < 1e-3 * 0.5          # continuous d (max rate 0.29 m/s)
-        assert np.abs(np.diff(d_dot, axis=0)).max() < 1e-3 * 0.2      # continuous d_dot
+        assert np.abs(np.diff(d, axis=0)).max() < 1e-3 * 1.8          # continuous d (max rate 1.69 m/s)
+        assert np.abs(np.diff(d_dot, axis=0)).max() < 1e-3 * 0.6      # continuous d_dot (max 0.5 m/s^2)
         h = 1e-5
         inner = t[(t > 58.1) & (t < 71.9)][::50]
         numeric = (self.schedule.at(inner + h)[0] - self.schedule.at(inner - h)[0]) / (2 * h)
@@ -256,7 +257,7 @@ class TestBiasSchedule:
     def test_step_change_and_chaining(self):
         np.testing.assert_array_equal(self.schedule.at(100.0)[0], D_SMALL)  # transition_s = 0: a step
         np.testing.assert_array_equal(self.schedule.at(100.0)[1], 0.0)
-        np.testing.assert_allclose(self.schedule.at(122.5)[0], 2.0 * D_SMALL)  # from D_SMALL to 3 D_SMALL
+        np.testing.assert_allclose(self.schedule.at(122.5)[0], 2.0 * D_SMALL)  # half way from D_SMALL to 3 D_SMALL
         np.testing.assert_array_equal(self.schedule.at(1e6)[0], 3 * D_SMALL)
         assert self.schedule.n == 4
 

@@ -11,6 +11,7 @@ from protocol import layout
 from protocol.clock import VirtualScheduler
 from protocol.endpoint import Endpoint, EndpointConfig
 from protocol.netsim import VirtualNetwork
+from tests.helpers import free_consecutive_ports
 from vehicle_sim.host import HostConfig, VehicleHost
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -85,7 +86,7 @@ def test_ctrl_c_stops_cleanly():
         gcs.bind(("127.0.0.1", 0))
         gcs.settimeout(10)
         port = gcs.getsockname()[1]
-        vport = _free_consecutive_ports(1)
+        vport = free_consecutive_ports(1)
         proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim", "--count", "1", "--gcs-port", str(port),
                                  "--vehicle-port", str(vport)], cwd=ROOT, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
@@ -95,20 +96,3 @@ def test_ctrl_c_stops_cleanly():
         out, err = proc.communicate(timeout=10)
     assert proc.returncode == 0, err
     assert "stopped after" in out and "Traceback" not in err
-
-
-def _free_consecutive_ports(n: int) -> int:
-    for base in range(36000, 40000, n):
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free ports")

@@ -53,12 +53,14 @@ def _model_factory(scenario: Scenario):
 
 
 def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool = True, pcap: bool = False,
-              progress: Callable[[float, float, str], None] | None = None, chunk_s: float = 1.0) -> BatchResult:
-    """Fly `scenario` on the virtual clock; returns the summary (and the run directory if written)."""
+              progress: Callable[[float, float, str], None] | None = None, chunk_s: float = 1.0,
+              spawn_offsets: bool = True) -> BatchResult:
+    """Fly `scenario` on the virtual clock; returns the summary (and the run directory if written).
+
+    spawn_offsets=False makes the ground station place each vehicle's local frame from its GPS
+    origin/home, as it must for real vehicles, instead of from the scenario's spawn points."""
     wall0 = time.perf_counter()
-    run_dir = make_run_dir(out, scenario.name, now_unix_s=DEFAULT_EPOCH_S) if write or out else None
-    if out is None and write:
-        pass
+    run_dir = make_run_dir(out, scenario.name, now_unix_s=DEFAULT_EPOCH_S) if (write or out) else None
     sched = VirtualScheduler()
     tlog = TlogWriter(run_dir / "flight.tlog") if run_dir else None
     pcap_writer = PcapWriter(run_dir / "flight.pcap") if (run_dir and pcap) else None
@@ -69,7 +71,8 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
         host = VehicleHost(HostConfig(count=scenario.n, autopilot=scenario.mission.autopilot, spawn_ned=spawns,
                                       geo_origin=scenario.geo_origin, params=dict(scenario.vehicle_params)), sched)
         host.attach_virtual(net, HOST, HOST)
-        fleet = Fleet(sched, scenario.geo_origin, {v.sysid: spawns[k] for k, v in enumerate(scenario.vehicles)})
+        offsets = {v.sysid: spawns[k] for k, v in enumerate(scenario.vehicles)} if spawn_offsets else None
+        fleet = Fleet(sched, scenario.geo_origin, offsets)
         for i in range(scenario.n):
             ep = Endpoint(EndpointConfig(GCS_SYSID, GCS_COMPID))
             runner = net.attach(ep, (HOST, layout.gcs_port(i)), tlog=tlog)

@@ -1,0 +1,104 @@
+"""End to end on the virtual clock: the simulated fleet and the ground station, full MAVLink in the
+loop over the in-memory network, flying the paper's scenarios."""
+import csv
+import json
+import math
+
+import pytest
+
+from gcs.scenario import load
+from protocol.recording import read_tlog
+from tools.batch import run_batch
+
+
+@pytest.fixture(scope="module")
+def circle(tmp_path_factory):
+    out = tmp_path_factory.mktemp("circle")
+    return run_batch(load("scenarios/paper_4_circle.toml"), out)
+
+
+def test_paper_4_circle_converges_with_the_default_law(circle):
+    s = circle.summary
+    assert s["mission"]["phase"] == "done" and s["mission"]["abort_reason"] is None
+    assert s["duration_s"] == pytest.approx(180.0, abs=0.1)
+    assert s["steady_window_s"] == 60.0
+    assert s["formation_rms_error_m"] <= 0.3
+    assert all(v["rms_error_m"] <= 0.3 for v in s["vehicles"])
+    assert s["edge_breaks"] == 0 and s["max_components"] == 1
+    assert s["min_separation_m"] > 2.0  # nobody collides (neighbours are 2.83 m apart in formation)
+    assert s["setpoint_rate_hz"] == pytest.approx(20.0, rel=0.02)
+    assert s["law"]["preset"] == "default" and s["law"]["neighbor_mode"] == "hysteresis"
+    assert all(v["max_tilt_deg"] < 35 for v in s["vehicles"])
+
+
+def test_uav1_follows_the_reference_like_the_paper(circle):
+    # Paper, section 4: UAV1's x coincides with r_x; its y has amplitude 5 (3 m circle + 2 m bias).
+    rows = [r for r in csv.DictReader(open(circle.run_dir / "metrics.csv"))
+            if r["phase"] == "formation" and r["sysid"] == "1" and float(r["formation_t_s"]) > 60]
+    xs = [float(r["x_m"]) for r in rows]
+    ys = [float(r["y_m"]) for r in rows]
+    ts = [float(r["formation_t_s"]) for r in rows]
+    assert max(abs(x - 3 * math.sin(0.1 * t)) for x, t in zip(xs, ts)) < 0.3
+    assert max(ys) == pytest.approx(5.0, abs=0.3) and min(ys) == pytest.approx(-1.0, abs=0.3)
+
+
+def test_run_directory_contents(circle):
+    d = circle.run_dir
+    for name in ("flight.tlog", "metrics.csv", "formation.csv", "summary.json", "scenario.json"):
+        assert (d / name).stat().st_size > 0, name
+    summary = json.loads((d / "summary.json").read_text())
+    for field in ("scenario", "law", "duration_s", "n_vehicles", "vehicles", "formation_rms_error_m",
+                  "convergence_time_s", "min_separation_m", "edge_breaks", "links", "setpoint_rate_hz",
+                  "wall_time_s", "realtime_factor"):
+        assert field in summary, field
+    for v in summary["vehicles"]:
+        assert set(v) >= {"sysid", "role", "rms_error_m", "final_error_m", "max_tilt_deg"}
+    assert set(summary["links"]) == {"uplink", "downlink"}
+    assert summary["links"]["uplink"]["lost"] == 0 and summary["links"]["uplink"]["sent"] > 10000
+    packets = read_tlog(d / "flight.tlog")
+    assert len(packets) > 50000
+    ids = {int.from_bytes(p[7:10], "little") for _, p in packets}
+    assert {0, 32, 30, 84, 76, 77} <= ids  # heartbeat, positions, attitude, setpoints, commands, acks
+
+
+def test_paper_6_triangle_holds():
+    s = run_batch(load("scenarios/paper_6_triangle.toml"), write=False).summary
+    assert s["mission"]["phase"] == "done"
+    assert s["formation_rms_error_m"] <= 0.5
+    assert s["max_components"] == 1
+
+
+def test_literal_paper_law_outcome_is_reported():
+    scenario = load("scenarios/paper_4_circle.toml")
+    from gcs.formation import LawParams
+    literal = scenario.with_overrides(law=LawParams.paper(3.0))
+    s = run_batch(literal, write=False).summary
+    assert s["law"]["preset"] == "paper" and s["law"]["neighbor_mode"] == "sensing"
+    assert s["mission"]["phase"] == "done"
+    # Finding (DESIGN section 5): taken literally the law does not hold the paper's formation with
+    # these vehicles; it is reported, not hidden. Pinned so that a change in behaviour is noticed.
+    assert s["formation_rms_error_m"] > 1.0 or s["edge_breaks"] > 0
+
+
+def test_frames_from_gps_origin_instead_of_spawn_offsets():
+    scenario = load("scenarios/paper_4_circle.toml").with_overrides(duration_s=60.0)
+    result = run_batch(scenario, write=False, spawn_offsets=False)
+    s = result.summary
+    assert s["mission"]["phase"] == "done"
+    assert {t.offset_source for t in result.station.fleet.vehicles.values()} <= {"gps_origin", "home"}
+    for t in result.station.fleet.vehicles.values():
+        spawn = scenario.vehicles[t.system_id - 1].spawn_ne_m
+        assert t.offset_ned_m[:2] == pytest.approx(spawn, abs=0.02)
+    assert s["formation_rms_error_m"] <= 0.3
+
+
+def test_a_vehicle_that_drops_out_is_left_out_and_rejoins():
+    scenario = load("scenarios/paper_4_circle.toml").with_overrides(
+        duration_s=120.0, links={"default": {}, "vehicle": {"3": {"outages": [[25.0, 29.0]]}}})
+    result = run_batch(scenario, write=False)
+    s = result.summary
+    assert s["mission"]["phase"] == "done"
+    v3 = next(v for v in s["vehicles"] if v["sysid"] == 3)
+    assert v3["rejoins"] >= 1  # its offboard failsafe fired; the ground station asked it back
+    assert s["edge_breaks"] >= 1  # it was dropped from its neighbours' sets while silent
+    assert s["formation_rms_error_m"] <= 0.3  # and the formation re-formed (last 60 s, after the outage)
