@@ -3,7 +3,9 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 
-.PHONY: test bench system-deps clean
+.PHONY: run batch test bench system-deps clean
+
+SCENARIO ?= scenarios/paper_4_circle.toml
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +22,13 @@ system-deps:
 	    DEBIAN_FRONTEND=noninteractive apt-get update -qq && \
 	    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends tshark >/dev/null; \
 	  else echo "tshark missing: run 'sudo make system-deps' (apt-get install tshark)"; exit 1; fi; }
+
+# The main job: the paper's 4-UAV formation, simulated vehicles + ground station over real UDP.
+run: $(VENV)/.installed
+	$(VENV)/bin/formation run $(SCENARIO)
+
+batch: $(VENV)/.installed
+	$(VENV)/bin/formation batch $(SCENARIO)
 
 test: $(VENV)/.installed system-deps
 	$(PY) -m pytest -q

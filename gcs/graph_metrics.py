@@ -4,7 +4,7 @@ A graph argument is anything with `.n`, `.dst`, `.src` (directed pairs i <- j, a
 `gcs.formation.Adjacency`); spectral quantities use the undirected graph (i ~ j if either direction
 is present).
 
-Spectral sizes: up to DENSE_MAX_N (100) vehicles the Laplacian's spectrum comes from numpy's dense
+Spectral sizes: up to DENSE_MAX_N (64) vehicles the Laplacian's spectrum comes from numpy's dense
 `eigvalsh`; above that from scipy.sparse.linalg.eigsh (ARPACK with a deterministic start vector;
 shift-invert for λ_2) up to SPECTRAL_MAX_N (5000, about 40 ms per cycle there on a 2-core machine);
 above SPECTRAL_MAX_N the spectral metrics are NaN (skipped).
@@ -21,8 +21,10 @@ from scipy.sparse.csgraph import connected_components as _csgraph_components
 from scipy.sparse.linalg import eigsh
 from scipy.spatial import cKDTree
 
-DENSE_MAX_N = 100
-"""Largest fleet whose Laplacian spectrum is computed densely (numpy eigvalsh)."""
+DENSE_MAX_N = 64
+"""Largest fleet whose Laplacian spectrum is computed densely (numpy eigvalsh). Above about this size
+OpenBLAS goes multi-threaded and on a busy 2-core machine eigvalsh(100 x 100) took 0.4-30 ms
+(median 4 ms), against a steady 2 ms for the sparse path."""
 
 SPECTRAL_MAX_N = 5000
 """Largest fleet for which algebraic connectivity and lambda_max are computed; NaN above."""

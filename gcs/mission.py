@@ -73,6 +73,14 @@ class Mission:
             self._land_requested = True
             self._start_landing(now, why)
 
+    def abort(self, now: float, reason: str) -> None:
+        """Give up: land whoever is flying (or stop at once if nobody took off)."""
+        self.abort_reason = reason
+        if self.phase in ("waiting",):
+            self._enter("aborted", now, reason)
+        elif not self.finished and self.phase != "landing":
+            self._start_landing(now, reason)
+
     @property
     def finished(self) -> bool:
         return self.phase in ("done", "aborted")

@@ -81,7 +81,7 @@ def test_literal_paper_law_outcome_is_reported():
 
 
 def test_frames_from_gps_origin_instead_of_spawn_offsets():
-    scenario = load("scenarios/paper_4_circle.toml").with_overrides(duration_s=60.0)
+    scenario = load("scenarios/paper_4_circle.toml").with_overrides(duration_s=120.0)  # window after the transient
     result = run_batch(scenario, write=False, spawn_offsets=False)
     s = result.summary
     assert s["mission"]["phase"] == "done"

@@ -1,0 +1,180 @@
+"""`formation`: the main command.
+
+    formation run SCENARIO      simulated vehicles in their own process + the ground station here,
+                                real UDP on loopback, live dashboard; Ctrl-C lands (twice: stop now)
+    formation batch SCENARIO    the same components in one process on the virtual clock, as fast
+                                as the machine allows, progress bar; same run directory
+    formation plot RUN_DIR      the paper's figures for a run
+
+Common options: --out DIR (run directory, default runs/<scenario>-<UTC time>), --duration SECONDS
+(formation phase, overrides the scenario), --seed N. Exit status: 0 when the mission completed,
+1 when it aborted, 2 on bad input.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import errno
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+from gcs.progress import ProgressPrinter, print_summary
+from gcs.realtime import RealtimeRun, default_connections
+from gcs.rundir import RunDirError, make_run_dir
+from gcs.scenario import Scenario, ScenarioError, load
+
+
+DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper_4_circle.toml"
+
+
+def _scenario(args) -> Scenario:
+    scenario = load(args.scenario)
+    changes = {}
+    if args.duration is not None:
+        if args.duration <= 0:
+            raise ScenarioError("--duration: must be > 0")
+        changes["duration_s"] = args.duration
+    if args.seed is not None:
+        changes["seed"] = args.seed
+    return scenario.with_overrides(**changes) if changes else scenario
+
+
+def _plots(run_dir: Path, enabled: bool) -> None:
+    if not enabled:
+        return
+    try:
+        from tools.plots import plot_run
+    except ImportError as exc:  # matplotlib missing: the run itself is complete
+        print(f"formation: no plots ({exc})", file=sys.stderr)
+        return
+    written = plot_run(run_dir)
+    print(f"formation: {len(written)} plots in {run_dir / 'plots'}")
+
+
+def _vehicle_command(scenario: Scenario) -> list[str]:
+    spawn = ";".join(f"{v.spawn_ne_m[0]:g},{v.spawn_ne_m[1]:g}" for v in scenario.vehicles)
+    cmd = [sys.executable, "-m", "vehicle_sim", "--count", str(scenario.n), "--autopilot", scenario.mission.autopilot,
+           "--spawn", spawn, "--quiet",
+           "--origin", f"{scenario.geo_origin.lat_deg},{scenario.geo_origin.lon_deg},{scenario.geo_origin.alt_amsl_m}"]
+    for name, value in scenario.vehicle_params.items():
+        cmd += ["--param", f"{name}={value}"]
+    return cmd
+
+
+def cmd_run(args) -> int:
+    scenario = _scenario(args)
+    run_dir = make_run_dir(args.out, scenario.name)
+    for warning in scenario.warnings:
+        print(f"formation: warning: {warning}", file=sys.stderr)
+    vehicles = subprocess.Popen(_vehicle_command(scenario), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                text=True, start_new_session=True)  # our Ctrl-C must not reach it directly
+    print(f"formation: {scenario.n} simulated {scenario.mission.autopilot} vehicles started (pid {vehicles.pid}); "
+          f"run directory {run_dir}", flush=True)
+    run = RealtimeRun(scenario, default_connections(scenario, "127.0.0.1"), run_dir, pcap=args.pcap)
+
+    def watch_vehicles(station, now):
+        if vehicles.poll() is not None and not station.mission.finished:
+            station.mission.abort(now, f"vehicle-sim exited (status {vehicles.returncode})")
+    run.on_cycle.append(watch_vehicles)
+    dashboard = None
+    from gcs.dashboard import Dashboard, use_dashboard  # rich; imported only for the live view
+    if not args.no_dashboard and use_dashboard(sys.stdout):
+        dashboard = Dashboard()
+    else:
+        run.on_cycle.append(ProgressPrinter(prefix="formation"))
+    try:
+        if dashboard is not None:
+            with dashboard:
+                run.on_cycle.append(dashboard)
+                summary = asyncio.run(run.run())
+        else:
+            summary = asyncio.run(run.run())
+    finally:
+        vehicles.send_signal(signal.SIGINT)
+        try:
+            _, err = vehicles.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            vehicles.kill()
+            _, err = vehicles.communicate()
+        if vehicles.returncode not in (0, -signal.SIGINT) and err:
+            print(f"formation: vehicle-sim: {err.strip()}", file=sys.stderr)
+    print_summary(summary, run_dir)
+    _plots(run_dir, not args.no_plots)
+    return 0 if summary.get("mission", {}).get("phase") == "done" else 1
+
+
+def cmd_batch(args) -> int:
+    from tools.batch import run_batch
+
+    scenario = _scenario(args)
+    run_dir = make_run_dir(args.out, scenario.name)
+    for warning in scenario.warnings:
+        print(f"formation: warning: {warning}", file=sys.stderr)
+    if sys.stdout.isatty():
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[phase]:>10}"),
+                      TextColumn("{task.completed:6.0f}/{task.total:.0f} s"), TimeElapsedColumn(),
+                      TimeRemainingColumn()) as bar:
+            task = bar.add_task(scenario.name, total=1.0, phase="")
+
+            def progress(t, limit, phase):
+                bar.update(task, completed=t, total=limit, phase=phase)
+            result = run_batch(scenario, run_dir, pcap=args.pcap, progress=progress)
+    else:
+        state = {"last": -1.0}
+
+        def progress(t, limit, phase):
+            if t - state["last"] >= 20.0:
+                state["last"] = t
+                print(f"formation: batch t={t:6.0f} s  phase {phase}", flush=True)
+        result = run_batch(scenario, run_dir, pcap=args.pcap, progress=progress)
+    print_summary(result.summary, run_dir)
+    _plots(run_dir, not args.no_plots)
+    return 0 if result.summary["mission"]["phase"] == "done" else 1
+
+
+def cmd_plot(args) -> int:
+    from tools.plots import main as plots_main
+    return plots_main([args.run_dir])
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="formation", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", required=True)
+    for name, fn, text in (("run", cmd_run, "fly in real time over UDP with the live dashboard"),
+                           ("batch", cmd_batch, "fly on the virtual clock, as fast as possible")):
+        p = sub.add_parser(name, help=text, description=text)
+        p.add_argument("scenario", nargs="?", default=str(DEFAULT_SCENARIO),
+                       help="scenario file (default: the paper's 4-UAV circle, scenarios/paper_4_circle.toml)")
+        p.add_argument("--out", help="run directory (default runs/<scenario>-<UTC time>)")
+        p.add_argument("--duration", type=float, help="formation phase length, s")
+        p.add_argument("--seed", type=int, help="run seed (fault models); default the scenario's")
+        p.add_argument("--pcap", action="store_true", help="also write flight.pcap")
+        p.add_argument("--no-plots", action="store_true", help="skip the figures")
+        if name == "run":
+            p.add_argument("--no-dashboard", action="store_true", help="plain progress lines instead")
+        p.set_defaults(fn=fn)
+    p = sub.add_parser("plot", help="draw the figures of a run directory")
+    p.add_argument("run_dir")
+    p.set_defaults(fn=cmd_plot)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except (ScenarioError, RunDirError) as exc:
+        print(f"formation: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        hint = " (is another run using these ports?)" if exc.errno == errno.EADDRINUSE else ""
+        print(f"formation: {exc}{hint}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
