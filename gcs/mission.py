@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Callable
 
 from protocol import modes
 from protocol.codec import mavlink
@@ -26,10 +27,10 @@ MODE_RETRY_S = 2.0
 ARDU_GUIDED = 4
 
 # Vehicle states
-ABSENT, CONFIGURING, TAKEOFF_CMD, ARMING, CLIMBING, OFFBOARD_CMD, READY, LANDING, LANDED, FAILED = (
-    "absent", "configuring", "takeoff_cmd", "arming", "climbing", "offboard_cmd", "ready", "landing", "landed",
+ABSENT, CONFIGURING, TAKEOFF_CMD, ARMING, CLIMBING, MODE_CMD, READY, LANDING, LANDED, FAILED = (
+    "absent", "configuring", "takeoff_cmd", "arming", "climbing", "mode_cmd", "ready", "landing", "landed",
     "failed")
-STREAMING_STATES = {TAKEOFF_CMD, ARMING, CLIMBING, OFFBOARD_CMD, READY}
+STREAMING_STATES = {TAKEOFF_CMD, ARMING, CLIMBING, MODE_CMD, READY}
 
 
 @dataclass
@@ -41,6 +42,7 @@ class VehicleMission:
     last_mode_request_s: float = -math.inf
     events: list = field(default_factory=list)  # (t, text)
     rejoins: int = 0
+    step_index: int = 0
 
     def note(self, now: float, text: str) -> None:
         self.events.append((round(now, 3), text))
@@ -136,87 +138,28 @@ class Mission:
             return
         done = all(p.done for p in vm.pending)
         failed = [p.result for p in vm.pending if p.done and not p.result.accepted]
-        px4 = t.profile != ARDUPILOT
         if vm.state == ABSENT:
-            if t.offset_ned_m is None and now - vm.last_mode_request_s > MODE_RETRY_S:
-                # No known spawn offset: place its local frame from its GPS origin / home.
-                vm.last_mode_request_s = now
-                for msg_id in (mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mavlink.MAVLINK_MSG_ID_HOME_POSITION):
-                    runner.command_long(t.system_id, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, [msg_id])
-            if self.phase == "takeoff" and _has_position(t) and t.offset_ned_m is not None:
-                vm.state = CONFIGURING
-                vm.note(now, f"configuring ({t.profile})")
-                position_us = 1e6 / self.rates.position_hz
-                attitude_us = 1e6 / self.rates.attitude_hz if self.rates.attitude_hz > 0 else -1
-                vm.pending = [
-                    runner.command_long(t.system_id, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
-                                        [mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, position_us]),
-                    runner.command_long(t.system_id, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
-                                        [mavlink.MAVLINK_MSG_ID_ATTITUDE, attitude_us]),
-                ]
-            return
-        if vm.state == CONFIGURING and done:
+            self._discover(vm, t, now, runner)
+        elif vm.state == CONFIGURING and done:
             if failed and t.profile == ARDUPILOT:  # older ArduPilot: the legacy stream request
-                runner.send(mavlink.MAVLink_request_data_stream_message(
-                    t.system_id, 1, mavlink.MAV_DATA_STREAM_POSITION, int(self.rates.position_hz), 1), t.system_id)
-                runner.send(mavlink.MAVLink_request_data_stream_message(
-                    t.system_id, 1, mavlink.MAV_DATA_STREAM_EXTRA1, int(self.rates.attitude_hz), 1), t.system_id)
+                for stream, hz in ((mavlink.MAV_DATA_STREAM_POSITION, self.rates.position_hz),
+                                   (mavlink.MAV_DATA_STREAM_EXTRA1, self.rates.attitude_hz)):
+                    runner.send(mavlink.MAVLink_request_data_stream_message(t.system_id, 1, stream, int(hz), 1),
+                                t.system_id)
+            if t.profile != ARDUPILOT and _home_amsl(t) is None:
+                return  # PX4's takeoff altitude is AMSL: wait for GLOBAL_POSITION_INT / HOME_POSITION
             x, y, _ = t.p_local_ned_m
             vm.hold_local_ned = [float(x), float(y), -self.altitude_m]
-            if px4:
-                home_amsl = _home_amsl(t)
-                if home_amsl is None:
-                    return  # wait for GLOBAL_POSITION_INT / HOME_POSITION
-                vm.pending = [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_NAV_TAKEOFF,
-                                                  [0, 0, 0, math.nan, math.nan, math.nan, home_amsl + self.altitude_m])]
-                vm.state = TAKEOFF_CMD
-            else:
-                vm.pending = [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_DO_SET_MODE,
-                                                  [mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, ARDU_GUIDED])]
-                vm.state = TAKEOFF_CMD
-            vm.note(now, "takeoff requested" if px4 else "GUIDED requested")
-            return
-        if vm.state == TAKEOFF_CMD and done:
-            if failed:
-                return self._fail(vm, now, f"{failed[0].outcome} to {'takeoff' if px4 else 'GUIDED'}")
-            vm.pending = [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1])]
-            vm.state = ARMING
-            vm.note(now, "arming")
-            return
-        if vm.state == ARMING and done:
-            if failed:
-                return self._fail(vm, now, f"arming {failed[0].outcome}")
-            vm.pending = [] if px4 else [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_NAV_TAKEOFF,
-                                                             [0, 0, 0, 0, 0, 0, self.altitude_m])]
-            vm.state = CLIMBING
-            vm.note(now, "climbing")
-            return
-        if vm.state == CLIMBING and done:
-            if failed:
-                return self._fail(vm, now, f"takeoff {failed[0].outcome}")
-            if t.p_local_ned_m[2] <= -(self.altitude_m - ALTITUDE_REACHED_M):
-                if px4:
-                    vm.state = OFFBOARD_CMD
-                    self._request_mode(vm, t, now, runner)
-                else:
-                    vm.state = READY
-                    vm.note(now, "ready (GUIDED)")
-            return
-        if vm.state == OFFBOARD_CMD:
-            if _in_external_mode(t):
-                vm.state = READY
-                vm.note(now, "ready (OFFBOARD)")
-            elif done and now - vm.last_mode_request_s > MODE_RETRY_S:
-                self._request_mode(vm, t, now, runner)
-            return
-        if vm.state == READY and self.phase == "formation":
+            self._begin_step(vm, t, now, runner, 0)
+        elif vm.state in STEP_STATES:
+            self._advance(vm, t, now, runner, done, failed)
+        elif vm.state == READY and self.phase == "formation":
             fresh = t.telemetry_age_s(now) < 1.0
             if fresh and not _in_external_mode(t) and done and now - vm.last_mode_request_s > MODE_RETRY_S:
                 vm.rejoins += 1
-                vm.note(now, f"left {'OFFBOARD' if px4 else 'GUIDED'} (now {t.mode}): asking back")
-                self._request_mode(vm, t, now, runner)
-            return
-        if vm.state == LANDING:
+                vm.note(now, f"left {_external_mode_name(t)} (now {t.mode}): asking back")
+                vm.pending = _cmd_mode(self, vm, t, now, runner)
+        elif vm.state == LANDING:
             if not vm.pending and t.armed:
                 vm.pending = [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_NAV_LAND, [])]
             elif done and not t.armed and t.landed_state in (mavlink.MAV_LANDED_STATE_ON_GROUND,
@@ -226,13 +169,45 @@ class Mission:
             elif done and failed:
                 vm.pending = []  # try again next cycle
 
-    def _request_mode(self, vm: VehicleMission, t: VehicleTrack, now: float, runner) -> None:
-        vm.last_mode_request_s = now
-        if t.profile == ARDUPILOT:
-            params = [mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, ARDU_GUIDED]
-        else:
-            params = [mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, modes.PX4_OFFBOARD, 0]
-        vm.pending = [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_DO_SET_MODE, params)]
+    def _discover(self, vm: VehicleMission, t: VehicleTrack, now: float, runner) -> None:
+        if t.offset_ned_m is None and now - vm.last_mode_request_s > MODE_RETRY_S:
+            # No known spawn offset: place its local frame from its GPS origin / home.
+            vm.last_mode_request_s = now
+            for msg_id in (mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mavlink.MAVLINK_MSG_ID_HOME_POSITION):
+                runner.command_long(t.system_id, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, [msg_id])
+        if self.phase == "takeoff" and _has_position(t) and t.offset_ned_m is not None:
+            vm.state = CONFIGURING
+            vm.note(now, f"configuring ({t.profile})")
+            attitude_us = 1e6 / self.rates.attitude_hz if self.rates.attitude_hz > 0 else -1
+            vm.pending = [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, us])
+                          for msg_id, us in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / self.rates.position_hz),
+                                             (mavlink.MAVLINK_MSG_ID_ATTITUDE, attitude_us))]
+
+    def _begin_step(self, vm: VehicleMission, t: VehicleTrack, now: float, runner, index: int) -> None:
+        steps = _steps(t)
+        if index >= len(steps):
+            vm.state = READY
+            vm.note(now, f"ready ({_external_mode_name(t)})")
+            return
+        step = steps[index]
+        vm.step_index = index
+        vm.state = step.state
+        vm.pending = step.send(self, vm, t, now, runner) if step.send else []
+        vm.note(now, step.state)
+
+    def _advance(self, vm: VehicleMission, t: VehicleTrack, now: float, runner, done: bool, failed: list) -> None:
+        if not done:
+            return
+        step = _steps(t)[vm.step_index]
+        if failed:
+            if step.retry_s and failed[0].outcome == "temporarily_rejected":
+                if now - vm.last_mode_request_s > step.retry_s:  # e.g. offboard before the stream is ready
+                    vm.pending = step.send(self, vm, t, now, runner)
+                return
+            self._fail(vm, now, f"{step.state}: {failed[0].outcome}")
+            return
+        if step.done_when is None or step.done_when(self, t):
+            self._begin_step(vm, t, now, runner, vm.step_index + 1)
 
     def _fail(self, vm: VehicleMission, now: float, why: str) -> None:
         vm.state = FAILED
@@ -241,6 +216,63 @@ class Mission:
     def streaming(self, sysid: int) -> bool:
         """Whether setpoints go to this vehicle now."""
         return self.vehicles[sysid].state in STREAMING_STATES and self.phase in ("takeoff", "formation")
+
+
+# ---------------------------------------------------------------------- the takeoff sequences
+def _cmd_takeoff_px4(m: Mission, vm: VehicleMission, t: VehicleTrack, now: float, runner):
+    return [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_NAV_TAKEOFF,
+                                [0, 0, 0, math.nan, math.nan, math.nan, _home_amsl(t) + m.altitude_m])]
+
+
+def _cmd_takeoff_ardupilot(m: Mission, vm: VehicleMission, t: VehicleTrack, now: float, runner):
+    return [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_NAV_TAKEOFF, [0, 0, 0, 0, 0, 0, m.altitude_m])]
+
+
+def _cmd_arm(m: Mission, vm: VehicleMission, t: VehicleTrack, now: float, runner):
+    return [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1])]
+
+
+def _cmd_mode(m: Mission, vm: VehicleMission, t: VehicleTrack, now: float, runner):
+    """The mode that takes external setpoints: PX4 OFFBOARD, ArduPilot GUIDED."""
+    vm.last_mode_request_s = now
+    if t.profile == ARDUPILOT:
+        params = [mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, ARDU_GUIDED]
+    else:
+        params = [mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, modes.PX4_OFFBOARD, 0]
+    return [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_DO_SET_MODE, params)]
+
+
+def _at_altitude(m: Mission, t: VehicleTrack) -> bool:
+    return t.p_local_ned_m[2] <= -(m.altitude_m - ALTITUDE_REACHED_M)
+
+
+def _mode_confirmed(m: Mission, t: VehicleTrack) -> bool:
+    return _in_external_mode(t)
+
+
+@dataclass(frozen=True)
+class Step:
+    state: str
+    send: Callable | None  # commands sent on entering the step
+    done_when: Callable | None = None  # besides every ACK accepted
+    retry_s: float = 0.0  # resend this often while TEMPORARILY_REJECTED
+
+
+# PX4 takes off in AUTO.TAKEOFF, then switches to OFFBOARD (setpoints already streaming, > 2 Hz).
+PX4_STEPS = (Step(TAKEOFF_CMD, _cmd_takeoff_px4), Step(ARMING, _cmd_arm), Step(CLIMBING, None, _at_altitude),
+             Step(MODE_CMD, _cmd_mode, _mode_confirmed, MODE_RETRY_S))
+# ArduPilot takes off from GUIDED, armed, with NAV_TAKEOFF (altitude above home).
+ARDUPILOT_STEPS = (Step(MODE_CMD, _cmd_mode, _mode_confirmed, MODE_RETRY_S), Step(ARMING, _cmd_arm),
+                   Step(TAKEOFF_CMD, _cmd_takeoff_ardupilot), Step(CLIMBING, None, _at_altitude))
+STEP_STATES = {step.state for step in PX4_STEPS + ARDUPILOT_STEPS}
+
+
+def _steps(t: VehicleTrack) -> tuple[Step, ...]:
+    return ARDUPILOT_STEPS if t.profile == ARDUPILOT else PX4_STEPS
+
+
+def _external_mode_name(t: VehicleTrack) -> str:
+    return "GUIDED" if t.profile == ARDUPILOT else "OFFBOARD"
 
 
 def _has_position(t: VehicleTrack) -> bool:

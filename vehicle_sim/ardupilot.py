@@ -59,9 +59,6 @@ class ArduPilotProfile(ProfileBase):
             *self.gain_specs(),
         ]
 
-    def p(self, name: str) -> float:
-        return self.ap.params[name]
-
     def disarm_after_land_s(self) -> float:
         return 0.0  # LAND disarms as soon as the land detector is sure
 

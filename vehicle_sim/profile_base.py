@@ -25,6 +25,10 @@ class ProfileBase:
     def __init__(self, ap) -> None:
         self.ap = ap
 
+    def p(self, name: str) -> float:
+        """The vehicle's current value of parameter `name`."""
+        return self.ap.params[name]
+
     # Controller gains are parameters too, under the names the profile's autopilot uses.
     def gain_param_names(self) -> dict[str, str]:
         """Parameter name -> ControlGains field."""

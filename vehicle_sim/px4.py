@@ -61,9 +61,6 @@ class PX4Profile(ProfileBase):
         ]
 
     # ------------------------------------------------------------------ parameters the core asks for
-    def p(self, name: str) -> float:
-        return self.ap.params[name]
-
     def disarm_after_land_s(self) -> float:
         v = self.p("COM_DISARM_LAND")
         return math.inf if v < 0 else v
