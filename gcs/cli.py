@@ -14,6 +14,7 @@ import argparse
 import asyncio
 import sys
 
+from .dashboard import Dashboard, use_dashboard
 from .progress import ProgressPrinter, print_summary
 from .realtime import RealtimeRun, default_connections
 from .rundir import RunDirError, make_run_dir
@@ -29,6 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", help="run directory (default runs/<scenario>-<UTC time>)")
     ap.add_argument("--duration", type=float, help="formation phase length, s (overrides the scenario)")
     ap.add_argument("--pcap", action="store_true", help="also write flight.pcap")
+    ap.add_argument("--dashboard", action=argparse.BooleanOptionalAction, default=None,
+                    help="live terminal dashboard (default: when stdout is a terminal)")
     ap.add_argument("--no-spawn-offsets", action="store_true",
                     help="place each vehicle's local frame from its GPS origin/home instead of the scenario's "
                          "spawn points (real vehicles)")
@@ -51,9 +54,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"gcs: warning: {warning}", file=sys.stderr)
     run = RealtimeRun(scenario, args.connect or default_connections(scenario), run_dir, pcap=args.pcap,
                       spawn_offsets=not args.no_spawn_offsets)
-    run.on_cycle.append(ProgressPrinter(prefix="gcs"))
+    show = args.dashboard if args.dashboard is not None else use_dashboard(sys.stdout)
     try:
-        summary = asyncio.run(run.run())
+        if show:
+            with Dashboard() as dash:
+                run.on_cycle.append(dash)
+                summary = asyncio.run(run.run())
+        else:
+            run.on_cycle.append(ProgressPrinter(prefix="gcs"))
+            summary = asyncio.run(run.run())
     except (OSError, ValueError) as exc:
         print(f"gcs: {exc}", file=sys.stderr)
         return 2

@@ -23,6 +23,7 @@ from .fleet import Fleet
 from .mission import Mission
 from .scenario import Scenario
 
+TIMESYNC_PERIOD_S = 1.0  # round-trip latency probe to every vehicle
 MASK_POSITION = 0x0DF8
 MASK_POSITION_VELOCITY = 0x0DC0
 
@@ -52,6 +53,7 @@ class GroundStation:
         self._timer = None
         self._start_s = None
         self._running = False
+        self._last_timesync_s = -math.inf
 
     # ------------------------------------------------------------------ running
     def start(self) -> None:
@@ -82,6 +84,8 @@ class GroundStation:
         if self.mission.phase == "formation":
             self._formation(p, v, age)
         self._send_setpoints(now)
+        if now - self._last_timesync_s >= TIMESYNC_PERIOD_S:
+            self._send_timesync(now)
         if self.recorder is not None:
             self.recorder.cycle(self, now, p, z, age)
         for hook in self.on_cycle:
@@ -110,6 +114,15 @@ class GroundStation:
                 if not np.isfinite(self.targets_common[k]).all():
                     self.targets_common[k] = p[k]
                 self.target_vel[k] = 0.0
+
+    def _send_timesync(self, now: float) -> None:
+        """TIMESYNC requests (tc1 = 0, ts1 = our clock): the answers give each link's round trip."""
+        self._last_timesync_s = now
+        for sysid in self.sysids:
+            track = self.fleet.vehicles.get(sysid)
+            runner = self.runner_of(track) if track is not None else None
+            if runner is not None:
+                runner.send(mavlink.MAVLink_timesync_message(0, int(now * 1e9)), sysid)
 
     def _send_setpoints(self, now: float) -> None:
         feedforward = self.scenario.law.feedforward != "none"
