@@ -145,8 +145,10 @@ class RunRecorder:
         t = np.array(self.t_formation)
         errors = np.array(self.errors) if self.errors else np.zeros((0, s.n))
         rms = np.array(self.rms)
-        window = s.metrics.steady_window_s
         flown = float(t[-1]) if len(t) else 0.0
+        # The steady-state window is the scenario's, unless the flight was too short for it to
+        # exclude the initial transient: then the last third of the flight (stated in the summary).
+        window = s.metrics.steady_window_s if flown >= 2 * s.metrics.steady_window_s else round(flown / 3.0, 3)
         steady = t >= max(0.0, flown - window) if len(t) else np.zeros(0, bool)
 
         def rms_of(values):
