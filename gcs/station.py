@@ -84,12 +84,13 @@ class GroundStation:
         if self.mission.phase == "formation":
             self._formation(p, v, age)
         self._send_setpoints(now)
-        if now - self._last_timesync_s >= TIMESYNC_PERIOD_S:
-            self._send_timesync(now)
         if self.recorder is not None:
             self.recorder.cycle(self, now, p, z, age)
         for hook in self.on_cycle:
             hook(self, now)
+        if now - self._last_timesync_s >= TIMESYNC_PERIOD_S:
+            # Last, so that the answer is not kept waiting by our own logging and drawing.
+            self._send_timesync(self.scheduler.time())
         if self.mission.finished:
             self._running = False
             return
