@@ -102,3 +102,43 @@ def test_a_vehicle_that_drops_out_is_left_out_and_rejoins():
     assert v3["rejoins"] >= 1  # its offboard failsafe fired; the ground station asked it back
     assert s["edge_breaks"] >= 1  # it was dropped from its neighbours' sets while silent
     assert s["formation_rms_error_m"] <= 0.3  # and the formation re-formed (last 60 s, after the outage)
+
+
+def _paths(run_dir, after_s):
+    import numpy as np
+    rows = [r for r in csv.DictReader(open(run_dir / "metrics.csv"))
+            if r["phase"] == "formation" and float(r["formation_t_s"]) > after_s]
+    by = {}
+    for r in rows:
+        by.setdefault(int(r["sysid"]), []).append((float(r["formation_t_s"]), float(r["x_m"]), float(r["y_m"])))
+    return {k: np.array(v) for k, v in by.items()}
+
+
+def test_paper_4_wide_paths_do_not_overlap(tmp_path):
+    from scipy.spatial import cKDTree
+
+    s = run_batch(load("scenarios/paper_4_wide.toml"), tmp_path).summary
+    assert s["mission"]["phase"] == "done" and s["formation_rms_error_m"] <= 0.3
+    paths = _paths(tmp_path, 60.0)
+    for a in paths:
+        for b in paths:
+            if a < b:  # the closest any point of one path comes to any point of the other
+                gap, _ = cKDTree(paths[b][:, 1:]).query(paths[a][:, 1:])
+                assert gap.min() > 0.5, (a, b, gap.min())
+
+
+def test_paper_4_bias_change_is_followed(tmp_path):
+    import numpy as np
+
+    scenario = load("scenarios/paper_4_bias_change.toml")
+    s = run_batch(scenario, tmp_path).summary
+    assert s["mission"]["phase"] == "done"
+    assert s["formation_rms_error_m"] <= 0.3  # last 60 s: against the new biases
+    paths = _paths(tmp_path, 0.0)
+    at = {k: v[np.argmin(abs(v[:, 0] - 85.0))] for k, v in paths.items()}  # just before the change
+    end = {k: v[-1] for k, v in paths.items()}
+    before = np.linalg.norm(at[1][1:] - at[2][1:])
+    after = np.linalg.norm(end[1][1:] - end[2][1:])
+    assert before == pytest.approx(2 * math.sqrt(2), abs=0.3)  # UAV1-UAV2 distance, 2 m biases
+    assert after == pytest.approx(4 * math.sqrt(2), abs=0.3)  # after: 4 m biases
+    assert s["max_components"] == 1

@@ -13,7 +13,7 @@ def with_(**changes):
     return data
 
 
-@pytest.mark.parametrize("name,n,d", [("paper_4_circle", 4, 3.0), ("paper_4_wide", 4, 6.5),
+@pytest.mark.parametrize("name,n,d", [("paper_4_circle", 4, 3.0), ("paper_4_wide", 4, 8.0),
                                       ("paper_4_bias_change", 4, 6.5), ("paper_6_triangle", 6, 8.5)])
 def test_paper_scenarios_load(name, n, d):
     s = load(f"scenarios/{name}.toml")
