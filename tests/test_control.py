@@ -291,14 +291,15 @@ def test_spawn_and_rates_are_validated():
 # --------------------------------------------------------------------------- vectorised == scalar
 
 
-def test_fleet_equals_the_per_vehicle_reference_in_closed_loop():
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
+def test_fleet_equals_the_per_vehicle_reference_in_closed_loop(engine):
     rng = np.random.default_rng(12)
     n = 7
     spawn = np.column_stack([rng.uniform(-20, 20, n), rng.uniform(-20, 20, n),
                              [0.0, 0.0, -3.0, -6.0, -10.0, -4.0, -8.0]])
     gains = [replace(GAINS, xy_pos_p_per_s=rng.uniform(1.0, 2.5), roll_rate_p_per_s=rng.uniform(20, 35),
                      tilt_max_air_deg=rng.uniform(20, 45)) for _ in range(n)]
-    fleet = Fleet(n, gains=gains, spawn_ned=spawn, spawn_yaw_rad=rng.uniform(-3, 3, n))
+    fleet = Fleet(n, gains=gains, spawn_ned=spawn, spawn_yaw_rad=rng.uniform(-3, 3, n), engine=engine)
     air = ~fleet.on_ground
     fleet.set_hover(air)
     fleet.euler_rad[air] += rng.uniform(-0.3, 0.3, (air.sum(), 3))

@@ -33,6 +33,11 @@ from .params import ControlGains, QuadParams
 
 _EPS = 1e-12
 BRAKE_FRACTION = 0.5  # of the horizontal acceleration limit, for the braking cap on speed
+YAW_SAT_TOL = 1e-9
+"""The mixer reports yaw as saturated when it delivers less than (1 - YAW_SAT_TOL) of the demand.
+Exactly "less than all of it" would be decided by rounding whenever the full yaw just fits (as it
+does by construction when roll/pitch are scaled to the rotors' range), and the flag gates the yaw
+rate integrator, so engines that differ in the last bit would then fly differently."""
 
 
 
@@ -463,11 +468,13 @@ def allocate(thrust_n: np.ndarray, torque_body_nm: np.ndarray,
     v_hi = np.minimum(m_hi, p_hi)
     u_hi = np.minimum(p_hi, v_hi + 2.0 * w_full)
     shift = _clip(0.0, 0.5 * (u_lo + v_lo), 0.5 * (u_hi + v_hi))
-    w = _clip(np.minimum(np.minimum(p_hi, shift + w_full), 2.0 * shift - m_lo) - shift, 0.0, w_full)
+    # Yaw room left at that shift (u = shift + w <= p_hi, v = shift - w >= m_lo), written without a
+    # "(shift + w_full) - shift" round trip: a yaw with room to spare gives w == w_full exactly.
+    w = _clip(np.minimum(p_hi - shift, shift - m_lo), 0.0, w_full)
     k_yaw = np.where(w_full > 0, w / np.maximum(w_full, _EPS), 1.0)
     saturated = np.empty((len(b), 3), dtype=bool)
     saturated[:, 0] = saturated[:, 1] = k_rp < 1.0
-    saturated[:, 2] = k_yaw < 1.0
+    saturated[:, 2] = w < (1.0 - YAW_SAT_TOL) * w_full
     return _clip(b + shift[:, None] + k_yaw[:, None] * d_yaw, 0.0, f_max), saturated
 
 
@@ -660,7 +667,7 @@ def reference_allocate_single(thrust_n: float, torque, params: QuadParams):
     v_hi = min(m_hi, p_hi)
     u_hi = min(p_hi, v_hi + 2.0 * w_full)
     shift = min(max(0.0, 0.5 * (u_lo + v_lo)), 0.5 * (u_hi + v_hi))
-    w = min(max(min(min(p_hi, shift + w_full), 2.0 * shift - m_lo) - shift, 0.0), w_full)
+    w = min(max(min(p_hi - shift, shift - m_lo), 0.0), w_full)
     k_yaw = w / max(w_full, _EPS) if w_full > 0 else 1.0
     rotors = [min(max(b[i] + shift + k_yaw * d_yaw[i], 0.0), f_max) for i in range(4)]
-    return rotors, (k_rp < 1.0, k_rp < 1.0, k_yaw < 1.0)
+    return rotors, (k_rp < 1.0, k_rp < 1.0, w < (1.0 - YAW_SAT_TOL) * w_full)

@@ -13,12 +13,23 @@ All state is in arrays with the vehicle as the first axis, in the WORLD frame (N
 ground is z = 0). Each vehicle's setpoints are in its own LOCAL frame, whose origin is its spawn
 point (as a real autopilot's EKF origin); `p_local_ned = p_ned - spawn_ned`.
 
+Two engines compute the same step (`Fleet(..., engine=...)`):
+
+    "numba"  (default) vehicle_sim.kernels: per-vehicle scalar kernels compiled with numba, one call
+             per `step(n)` looping over vehicles and steps; no per-step Python or numpy overhead.
+    "numpy"  the vectorised functions of vehicle_sim.dynamics and vehicle_sim.control, one numpy
+             call per operation for the whole fleet: the readable oracle of the compiled engine.
+
+They agree to rounding (tests/test_kernels.py). The default can be overridden without code changes
+with the environment variable VEHICLE_SIM_ENGINE=numpy|numba.
+
 `ReferenceVehicle` is the same model for one vehicle in plain scalar Python (no numpy in the loop):
 the benchmark's per-vehicle baseline and the tests' oracle for the vectorised fleet.
 """
 from __future__ import annotations
 
 import math
+import os
 from typing import Sequence
 
 import numpy as np
@@ -37,6 +48,23 @@ def _decimation(physics_rate_hz: float, rate_hz: float, name: str) -> int:
     return int(round(div))
 
 
+ENGINES = ("numba", "numpy")
+DEFAULT_ENGINE_ENV = "VEHICLE_SIM_ENGINE"
+
+# The arrays the compiled engine reads and writes in place: (owner, attribute, dtype, row shape).
+# `Fleet._fix_arrays` restores this layout if one was rebound to something else (a list, a view...).
+_KERNEL_ARRAYS = (
+    ("fleet", "spawn_ned", float, (3,)), ("fleet", "on_ground", bool, ()), ("fleet", "accel_ned", float, (3,)),
+    ("fleet", "max_tilt_deg", float, ()), ("fleet", "rotor_cmd_n", float, (4,)), ("fleet", "armed", bool, ()),
+    ("fleet", "sp_pos_ned", float, (3,)), ("fleet", "sp_vel_ned", float, (3,)), ("fleet", "sp_acc_ned", float, (3,)),
+    ("fleet", "sp_yaw_rad", float, ()),
+    ("ctrl", "vel_int_ned", float, (3,)), ("ctrl", "rate_int_body", float, (3,)),
+    ("ctrl", "omega_prev_body_rad_s", float, (3,)), ("ctrl", "thrust_sp_ned", float, (3,)),
+    ("ctrl", "thrust_sp_n", float, ()), ("ctrl", "q_sp", float, (4,)), ("ctrl", "rate_sp_body_rad_s", float, (3,)),
+    ("ctrl", "torque_sp_body_nm", float, (3,)), ("ctrl", "mixer_saturated", bool, (3,)),
+)
+
+
 class Fleet:
     """N quadrotors of one airframe, per-vehicle gains and setpoints.
 
@@ -48,13 +76,17 @@ class Fleet:
       sp_pos_ned (N,3), sp_vel_ned (N,3), sp_acc_ned (N,3), sp_yaw_rad (N,) (NaN: hold yaw),
       armed (N,) bool (disarmed: rotors 0, integrators reset).
     Gains: `gains` holds each ControlGains field as an (N,) array; `set_gain(i, name, value)`.
+    Engine: `engine` "numba" (compiled, default; env VEHICLE_SIM_ENGINE overrides) or "numpy".
     """
 
     def __init__(self, n: int, params: QuadParams = QuadParams(),
                  gains: ControlGains | Sequence[ControlGains] = ControlGains(),
                  spawn_ned: np.ndarray | None = None, physics_rate_hz: float = 500.0,
                  position_rate_hz: float = 100.0, attitude_rate_hz: float = 500.0,
-                 spawn_yaw_rad: np.ndarray | float | None = None) -> None:
+                 spawn_yaw_rad: np.ndarray | float | None = None, engine: str | None = None) -> None:
+        if engine is None:
+            engine = os.environ.get(DEFAULT_ENGINE_ENV, "") or "numba"
+        self.engine = engine  # validated (see the property)
         if n < 1:
             raise ValueError(f"a fleet needs at least one vehicle, got n={n}")
         self.n = n
@@ -86,6 +118,26 @@ class Fleet:
         self.ctrl = ControllerState.zeros(n, params)
         self.ctrl.omega_prev_body_rad_s[:] = self._x[:, OMG]
         self.step_count = 0
+        self._kernel_params = None  # (params it was packed from, packed vector), see _step_numba
+        if engine == "numba":
+            self._load_kernels()
+
+    @property
+    def engine(self) -> str:
+        """"numba" or "numpy"; may be changed between steps (the state carries over)."""
+        return self._engine
+
+    @engine.setter
+    def engine(self, value: str) -> None:
+        if value not in ENGINES:
+            raise ValueError(f"unknown fleet engine {value!r}: use one of {ENGINES}")
+        self._engine = value
+
+    def _load_kernels(self) -> None:
+        from . import kernels  # compiles on the first import with a cold cache (seconds), else loads
+
+        self._kernels = kernels
+        self._gain_cols = kernels.gain_columns()
 
     # ---- state views (in place, so references stay valid across steps)
     def _view(sl):  # noqa: N805  (descriptor factory)
@@ -136,6 +188,63 @@ class Fleet:
     # ---- the tick
     def step(self, n_steps: int = 1) -> None:
         """Advance n fixed physics steps of 1 / physics_rate_hz (controllers first, then physics)."""
+        if self._engine == "numba":
+            self._step_numba(n_steps)
+        else:
+            self._step_numpy(n_steps)
+
+    def _step_numba(self, n_steps: int) -> None:
+        n_steps = int(n_steps)
+        if n_steps <= 0:
+            return
+        kp = self._kernel_params
+        if kp is None or kp[0] is not self.params:
+            if not hasattr(self, "_kernels"):  # switched from engine="numpy" after construction
+                self._load_kernels()
+            kp = self._kernel_params = (self.params, self._kernels.pack_params(self.params))
+        try:
+            bad = self._call_kernel(n_steps, kp[1])
+        except TypeError:  # numba found no matching signature: an array was rebound to another type
+            bad = -1
+        if bad:  # nothing has run yet: restore the arrays' layout (broadcasting as numpy would), retry
+            self._fix_arrays()
+            bad = self._call_kernel(n_steps, kp[1])
+            if bad:
+                raise ValueError(f"Fleet array {self._kernels.ARRAY_ARGUMENTS[bad - 1]} does not fit "
+                                 f"{self.n} vehicles")
+        self.step_count += n_steps
+
+    def _call_kernel(self, n_steps: int, prm: np.ndarray) -> int:
+        c, dt = self.ctrl, self.dt_s
+        return self._kernels.fleet_step(
+            n_steps, self.step_count, self._pos_div, self._att_div, dt, self.physics_rate_hz,
+            self._pos_div * dt, self._att_div * dt, prm, self._gain_cols, self.gains.matrix,
+            self.spawn_ned, self._x, self.on_ground, self.accel_ned, self.max_tilt_deg, self.rotor_cmd_n,
+            self.armed, self.sp_pos_ned, self.sp_vel_ned, self.sp_acc_ned, self.sp_yaw_rad,
+            c.vel_int_ned, c.rate_int_body, c.omega_prev_body_rad_s, c.thrust_sp_ned, c.thrust_sp_n, c.q_sp,
+            c.rate_sp_body_rad_s, c.torque_sp_body_nm, c.mixer_saturated)
+
+    def _fix_arrays(self) -> None:
+        """Rebind any kernel array that is not a writable C-contiguous array of its dtype and shape."""
+        for owner, name, dtype, row in _KERNEL_ARRAYS:
+            obj = self if owner == "fleet" else self.ctrl
+            a = getattr(obj, name)
+            shape = (self.n, *row)
+            if not (isinstance(a, np.ndarray) and a.dtype == dtype and a.shape == shape
+                    and a.flags.c_contiguous and a.flags.writeable):
+                try:
+                    a = np.broadcast_to(np.asarray(a, dtype=dtype), shape)
+                except ValueError as exc:
+                    raise ValueError(f"Fleet.{name if owner == 'fleet' else 'ctrl.' + name} does not fit "
+                                     f"{self.n} vehicles: {exc}") from None
+                setattr(obj, name, np.array(a, dtype=dtype, order="C"))
+        m = self.gains.matrix
+        if not (m.dtype == float and m.flags.c_contiguous and m.flags.writeable):
+            object.__setattr__(self.gains, "matrix", np.array(m, dtype=float, order="C"))
+        if not (self._x.flags.c_contiguous and self._x.dtype == float):
+            self._x = np.array(self._x, dtype=float, order="C")
+
+    def _step_numpy(self, n_steps: int) -> None:
         params, dt = self.params, self.dt_s
         for _ in range(n_steps):
             k = self.step_count
