@@ -11,7 +11,7 @@ summary.json fields (names are stable; scripts read them):
     formation_rms_error_m, steady_window_s, convergence_time_s, min_separation_m, edge_breaks,
     edge_additions, max_components, links {uplink, downlink: {sent, received, lost, duplicated,
     mean_latency_ms}}, setpoint_rate_hz, wall_time_s, realtime_factor, mission {phase, abort_reason,
-    events}, warnings
+    events}, failover {enabled, rule, rejoin, leaders_now, events, reform_times_s}, warnings
 """
 from __future__ import annotations
 
@@ -201,6 +201,7 @@ class RunRecorder:
             "mission": {"phase": station.mission.phase, "abort_reason": station.mission.abort_reason,
                         "events": station.mission.events,
                         "vehicles": {str(k): vm.events for k, vm in station.mission.vehicles.items()}},
+            "failover": station.failover.report(),
             "warnings": list(s.warnings),
         }
 

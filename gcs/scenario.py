@@ -39,6 +39,7 @@ from protocol.faults import build_link
 from protocol.geo import GeoOrigin
 
 from .biases import BiasSchedule
+from .failover import FailoverSpec
 from .formation import LawParams
 from .references import from_config as reference_from_config
 
@@ -173,6 +174,7 @@ class Scenario:
     links: dict
     vehicle_params: dict
     geo_origin: GeoOrigin
+    failover: FailoverSpec = FailoverSpec()
     base_dir: str | None = None
     warnings: tuple[str, ...] = field(default=())
 
@@ -224,6 +226,7 @@ class Scenario:
             "rates": vars(self.rates), "mission": vars(self.mission), "metrics": vars(self.metrics),
             "links": self.links, "vehicle_params": self.vehicle_params,
             "geo_origin": [self.geo_origin.lat_deg, self.geo_origin.lon_deg, self.geo_origin.alt_amsl_m],
+            "failover": {**vars(self.failover), "order": list(self.failover.order)},
         }
 
     def with_overrides(self, **changes) -> "Scenario":
@@ -282,6 +285,7 @@ def from_dict(data: Mapping[str, Any], default_name: str = "scenario", base_dir:
                           converged_m=metrics_t.number("converged_m", 0.5, min_value=0.0, exclusive_min=True))
     metrics_t.done()
     links = _links(top.get("links", {}), {v.sysid for v in vehicles})
+    failover = _failover(top.table("failover"), {v.sysid for v in vehicles})
     params = top.get("vehicle_params", {})
     if not isinstance(params, Mapping) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
                                                   for v in params.values()):
@@ -297,7 +301,7 @@ def from_dict(data: Mapping[str, Any], default_name: str = "scenario", base_dir:
     scenario = Scenario(name=name, description=description, seed=seed, duration_s=duration, altitude_m=altitude,
                         law=law, reference_config=dict(ref_config), vehicles=vehicles,
                         bias_changes=bias_changes, rates=rates, mission=mission, metrics=metrics, links=links,
-                        vehicle_params=dict(params), geo_origin=geo, base_dir=base_dir)
+                        vehicle_params=dict(params), geo_origin=geo, failover=failover, base_dir=base_dir)
     return scenario.with_overrides(warnings=tuple(_warnings(scenario)))
 
 
@@ -374,6 +378,23 @@ def _links(raw: Any, sysids: set[int]) -> dict:
         except ValueError as exc:
             raise ScenarioError(str(exc)) from None
     return {"default": dict(default), "vehicle": {str(k): dict(v) for k, v in per_vehicle.items()}}
+
+
+def _failover(t: _Table, sysids: set[int]) -> FailoverSpec:
+    order = t.get("order", [])
+    if not isinstance(order, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in order):
+        raise ScenarioError(f"failover.order: expected a list of sysids, got {order!r}")
+    unknown = [v for v in order if v not in sysids]
+    if unknown:
+        raise ScenarioError(f"failover.order: no vehicle with sysid {unknown[0]}")
+    try:
+        spec = FailoverSpec(enabled=t.boolean("enabled", False), rule=t.string("rule", "lowest_sysid"),
+                            order=tuple(order), lost_after_s=t.number("lost_after_s", 1.0),
+                            rejoin=t.string("rejoin", "follower"))
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+    t.done()
+    return spec
 
 
 def _warnings(s: Scenario) -> list[str]:

@@ -19,6 +19,7 @@ import numpy as np
 from protocol.codec import mavlink
 
 from . import formation as law
+from .failover import Failover
 from .fleet import Fleet
 from .mission import Mission
 from .scenario import Scenario
@@ -41,6 +42,7 @@ class GroundStation:
         self.reference = scenario.reference()
         self.biases = scenario.bias_schedule()
         self.leaders = scenario.leaders
+        self.failover = Failover(scenario.failover, list(scenario.sysids), scenario.leaders)
         self.period_s = 1.0 / scenario.rates.setpoint_hz
         self.adjacency: law.Adjacency | None = None
         self.last_cycle: law.FormationCycle | None = None
@@ -101,8 +103,11 @@ class GroundStation:
         r, r_dot = self.reference.at(t)
         d, d_dot = self.biases.at(t)
         self.r_ne_m = np.asarray(r, float)
+        self.leaders = self.failover.update(t, p, age, self.r_ne_m, d)
         cycle = law.formation_step(p, v, d, self.leaders, r, r_dot, self.scenario.law,
                                    previous_adjacency=self.adjacency, ages_s=age, bias_rates_ne_m_s=d_dot)
+        if cycle.metrics is not None:
+            self.failover.note_rms(t, cycle.metrics.rms_error_m, self.scenario.metrics.converged_m)
         self.adjacency = cycle.adjacency
         self.last_cycle = cycle
         targets = cycle.targets
