@@ -57,6 +57,8 @@ class VehicleTrack:
     home_geo: tuple[float, float, float] | None = None
     global_geo: tuple[float, float, float] | None = None
     rtt_s: float = math.nan  # last TIMESYNC round trip
+    position_time_boot_ms: int = 0  # the vehicle's clock on the newest LOCAL_POSITION_NED
+    out_of_order: int = 0  # older positions that arrived after newer ones (dropped)
     statustexts: deque = field(default_factory=lambda: deque(maxlen=20))
     mode_history: list = field(default_factory=list)  # (t, mode name) on every change
 
@@ -161,6 +163,12 @@ class Fleet:
             t.mode_history.append((now, t.mode))
 
     def _local_position(self, t: VehicleTrack, m, now) -> None:
+        # A reordering link can deliver an older position after a newer one: keep the newest
+        # (a jump back of more than 10 s is a reboot, not reordering).
+        if 0 < t.position_time_boot_ms - m.time_boot_ms < 10_000:
+            t.out_of_order += 1
+            return
+        t.position_time_boot_ms = m.time_boot_ms
         t.p_local_ned_m = np.array([m.x, m.y, m.z], float)
         t.v_ned_m_s = np.array([m.vx, m.vy, m.vz], float)
         t.last_position_s = now

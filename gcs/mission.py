@@ -27,9 +27,11 @@ MODE_RETRY_S = 2.0
 ARDU_GUIDED = 4
 
 # Vehicle states
-ABSENT, CONFIGURING, TAKEOFF_CMD, ARMING, CLIMBING, MODE_CMD, READY, LANDING, LANDED, FAILED = (
-    "absent", "configuring", "takeoff_cmd", "arming", "climbing", "mode_cmd", "ready", "landing", "landed",
+ABSENT, CONFIGURING, TAKEOFF_CMD, ARMING, CLIMBING, MODE_CMD, READY, OUT, LANDING, LANDED, FAILED = (
+    "absent", "configuring", "takeoff_cmd", "arming", "climbing", "mode_cmd", "ready", "out", "landing", "landed",
     "failed")
+# Modes in which a vehicle is landing or going home by its own decision (a failsafe): not overridden.
+SELF_LANDING_MODES = {"AUTO.LAND", "AUTO.RTL", "LAND", "RTL", "SMART_RTL"}
 STREAMING_STATES = {TAKEOFF_CMD, ARMING, CLIMBING, MODE_CMD, READY}
 
 
@@ -41,7 +43,8 @@ class VehicleMission:
     hold_local_ned: list | None = None  # where it holds before formation: takeoff x, y at altitude
     last_mode_request_s: float = -math.inf
     events: list = field(default_factory=list)  # (t, text)
-    rejoins: int = 0
+    rejoins: int = 0  # times it came back into the formation after leaving it
+    away_since_s: float | None = None
     step_index: int = 0
 
     def note(self, now: float, text: str) -> None:
@@ -154,11 +157,10 @@ class Mission:
         elif vm.state in STEP_STATES:
             self._advance(vm, t, now, runner, done, failed)
         elif vm.state == READY and self.phase == "formation":
-            fresh = t.telemetry_age_s(now) < 1.0
-            if fresh and not _in_external_mode(t) and done and now - vm.last_mode_request_s > MODE_RETRY_S:
-                vm.rejoins += 1
-                vm.note(now, f"left {_external_mode_name(t)} (now {t.mode}): asking back")
-                vm.pending = _cmd_mode(self, vm, t, now, runner)
+            self._keep_in_formation(vm, t, now, runner, done)
+        elif vm.state == OUT and not t.armed and t.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND:
+            vm.state = LANDED
+            vm.note(now, "landed on its own: out of the formation")
         elif vm.state == LANDING:
             if not vm.pending and t.armed:
                 vm.pending = [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_NAV_LAND, [])]
@@ -168,6 +170,25 @@ class Mission:
                 vm.note(now, "landed and disarmed")
             elif done and failed:
                 vm.pending = []  # try again next cycle
+
+    def _keep_in_formation(self, vm: VehicleMission, t: VehicleTrack, now: float, runner, done: bool) -> None:
+        """A vehicle that a failsafe put in hold is asked back once its telemetry is fresh again; one
+        that decided to land or return home is left to it (that is what its parameters promise)."""
+        if _in_external_mode(t):
+            if vm.away_since_s is not None:
+                vm.rejoins += 1
+                vm.note(now, f"back in formation after {now - vm.away_since_s:.1f} s")
+                vm.away_since_s = None
+            return
+        if t.mode in SELF_LANDING_MODES or not t.armed:
+            vm.state = OUT
+            vm.note(now, f"{t.mode}{'' if t.armed else ', disarmed'} on its own: out of the formation")
+            return
+        if vm.away_since_s is None:
+            vm.away_since_s = now
+            vm.note(now, f"left {_external_mode_name(t)} (now {t.mode}): asking back when its link is fresh")
+        if t.telemetry_age_s(now) < 1.0 and done and now - vm.last_mode_request_s > MODE_RETRY_S:
+            vm.pending = _cmd_mode(self, vm, t, now, runner)
 
     def _discover(self, vm: VehicleMission, t: VehicleTrack, now: float, runner) -> None:
         if t.offset_ned_m is None and now - vm.last_mode_request_s > MODE_RETRY_S:
@@ -212,6 +233,11 @@ class Mission:
     def _fail(self, vm: VehicleMission, now: float, why: str) -> None:
         vm.state = FAILED
         vm.note(now, f"failed: {why}")
+
+    def participating(self, sysid: int, track: VehicleTrack | None) -> bool:
+        """Whether this vehicle flies the formation now (ready and in OFFBOARD/GUIDED)."""
+        return (track is not None and self.vehicles[sysid].state == READY and track.armed
+                and _in_external_mode(track))
 
     def streaming(self, sysid: int) -> bool:
         """Whether setpoints go to this vehicle now."""

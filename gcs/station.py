@@ -104,8 +104,13 @@ class GroundStation:
         d, d_dot = self.biases.at(t)
         self.r_ne_m = np.asarray(r, float)
         self.leaders = self.failover.update(t, p, age, self.r_ne_m, d)
+        # Only vehicles flying the formation take part: one that a failsafe put in hold, or that is
+        # landing on its own, would otherwise anchor its neighbours to where it stopped.
+        flying = np.array([self.mission.participating(sysid, track)
+                           for sysid, track in zip(self.sysids, self.fleet.tracks(self.sysids))])
         cycle = law.formation_step(p, v, d, self.leaders, r, r_dot, self.scenario.law,
-                                   previous_adjacency=self.adjacency, ages_s=age, bias_rates_ne_m_s=d_dot)
+                                   previous_adjacency=self.adjacency, ages_s=age, bias_rates_ne_m_s=d_dot,
+                                   valid=flying)
         if cycle.metrics is not None:
             self.failover.note_rms(t, cycle.metrics.rms_error_m, self.scenario.metrics.converged_m)
         self.adjacency = cycle.adjacency
