@@ -18,4 +18,4 @@ def test_delay_margin_of_the_paper_ring():
 def test_delay_margin_follows_the_gain():
     s = load("scenarios/paper_4_circle.toml")
     slow = delay_margin(s.with_overrides(vehicle_params={"MPC_XY_P": 0.9}))
-    assert slow["tau_star_s"] == pytest.approx(2 * delay_margin(s)["tau_star_s"])
+    assert slow["tau_star_s"] == pytest.approx(2 * delay_margin(s)["tau_star_s"], rel=1e-5)  # figures are rounded

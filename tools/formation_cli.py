@@ -157,9 +157,16 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "run":
             p.add_argument("--no-dashboard", action="store_true", help="plain progress lines instead")
         p.set_defaults(fn=fn)
+    from tools.sweep import add_arguments as add_sweep_arguments
+    p = sub.add_parser("sweep", help="fly a grid of parameter values x seeds on the virtual clock, in parallel",
+                       description="fly a grid of parameter values x seeds on the virtual clock, in parallel "
+                                   "(tools/sweep.py)")
+    add_sweep_arguments(p, str(DEFAULT_SCENARIO))
     p = sub.add_parser("plot", help="draw the figures of a run directory")
     p.add_argument("run_dir")
     p.set_defaults(fn=cmd_plot)
+    from tools.linkem import add_subparser as add_linkem_parser  # UDP link emulator (tools/linkem.py)
+    add_linkem_parser(sub)
     return ap
 
 
