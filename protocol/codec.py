@@ -15,8 +15,10 @@ is not a valid MAVLink 2 message into a counted drop reason:
 * MAVLink 1 frames, unless accepted explicitly;
 * truncated frames at the end of a datagram.
 
-After a frame fails to decode, the parser rewinds to the byte after that frame's magic, so an
+After a frame fails to decode, the parser moves to the byte after that frame's magic, so an
 inflated length byte cannot swallow the valid packets that follow it in the same datagram.
+Datagrams (UDP) are framed here and each candidate frame is handed to pymavlink's `decode`; byte
+streams (TCP) go through pymavlink's own stream parser.
 """
 from __future__ import annotations
 
@@ -70,6 +72,21 @@ def _reason_of_bad_data(text: str) -> str:
     return "undecodable"
 
 
+def _plausible(data: bytes, i: int, size: int, v2: bool, flags: int) -> bool:
+    """Known message id and a matching CRC: what decode would check, without its overhead."""
+    msg_id = int.from_bytes(data[i + 7:i + 10], "little") if v2 else data[i + 5]
+    cls = mavlink.mavlink_map.get(msg_id)
+    if cls is None:
+        return False
+    end = i + size - (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if flags & 1 else 0)
+    crc = _x25(data[i + 1:end - 2] + bytes((cls.crc_extra,)))
+    return crc == data[end - 2] | (data[end - 1] << 8)
+
+
+def _x25(buf: bytes) -> int:
+    return mavlink.x25crc(buf).crc
+
+
 class FrameParser:
     """Parser state for one peer address; errors here cannot affect another peer's stream.
 
@@ -92,18 +109,75 @@ class FrameParser:
         try:
             if self.datagram_framing:
                 self._resyncing = False
-            self._parse(data, out)
-            if self.datagram_framing:
-                while self._mav.buf_len() > 0:
-                    # The rest of the datagram is an incomplete frame: drop it, but look for a
-                    # packet starting inside it (a frame with an inflated length byte).
-                    self._count("truncated")
-                    self._replace_buffer(self._pending_bytes()[1:])
-                    self._parse(b"", out)
+                self._scan_datagram(data, out)
+            else:
+                self._parse(data, out)
         except Exception:  # noqa: BLE001 - hostile input must never escape the endpoint
             self.drops["parser_error"] += 1
             self._mav = new_mav(0, 0)
         return out
+
+    def _scan_datagram(self, data: bytes, out: list) -> None:
+        """Frame a whole datagram ourselves and let pymavlink decode (CRC, length, signature) one
+        candidate frame at a time. After a bad or truncated candidate the scan moves one byte past
+        its magic, so packets behind an inflated length byte are still found; it costs at most one
+        frame's length (<= 280 bytes) per magic byte, so crafted datagrams stay linear in size."""
+        n = len(data)
+        i = 0
+        next_v2 = data.find(b"\xfd")
+        next_v1 = data.find(b"\xfe")
+        decode = self._mav.decode
+        while i < n:
+            if 0 <= next_v2 < i:
+                next_v2 = data.find(b"\xfd", i)
+            if 0 <= next_v1 < i:
+                next_v1 = data.find(b"\xfe", i)
+            j = min(x for x in (next_v2, next_v1, n) if x >= 0)
+            if j > i:
+                self._count("bad_prefix")  # garbage up to the next magic byte (or the end)
+                i = j
+                if i >= n:
+                    break
+            v2 = data[i] == MAGIC_V2
+            header = 10 if v2 else 6
+            if n - i < 3:
+                self._count("truncated")
+                i += 1
+                continue
+            flags = data[i + 2] if v2 else 0
+            size = header + data[i + 1] + 2 + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if flags & 1 else 0)
+            if n - i < size:
+                self._count("truncated")
+                i += 1
+                continue
+            if flags & ~1:
+                self._count("bad_incompat_flags")
+                i += 1
+                continue
+            if self._resyncing and not _plausible(data, i, size, v2, flags):
+                i += 1  # inside a damaged region: a cheap check before pymavlink's slower decode
+                continue
+            try:
+                m = decode(bytearray(data[i:i + size]))
+            except mavlink.MAVError as exc:
+                self._count(_reason_of_bad_data(exc.message))
+                i += 1
+                continue
+            if m.get_msgId() == mavlink.MAVLINK_MSG_ID_UNKNOWN:
+                self._count("unknown_msgid")  # returned before any CRC check: unverified bytes
+                i += 1
+                continue
+            self._accept(m, out)
+            i += size
+
+    def _accept(self, m, out: list) -> None:
+        self._resyncing = False
+        if m._header.mlen == 0:
+            self.drops["empty_payload"] += 1
+        elif m._msgbuf[0] == MAGIC_V1 and not self.accept_mavlink1:
+            self.drops["mavlink1"] += 1
+        else:
+            out.append(m)
 
     def _parse(self, data: bytes, out: list) -> None:
         parse_char = self._mav.parse_char
@@ -118,13 +192,7 @@ class FrameParser:
                     # so a packet hidden behind an inflated length is still found.
                     self._replace_buffer(bytes(m.data[1:]) + self._pending_bytes())
             else:
-                self._resyncing = False
-                if m._header.mlen == 0:
-                    self.drops["empty_payload"] += 1
-                elif m._msgbuf[0] == MAGIC_V1 and not self.accept_mavlink1:
-                    self.drops["mavlink1"] += 1
-                else:
-                    out.append(m)
+                self._accept(m, out)
             m = parse_char(b"")
 
     def _count(self, reason: str) -> None:
