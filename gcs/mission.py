@@ -221,11 +221,18 @@ class Mission:
             return
         step = _steps(t)[vm.step_index]
         if failed:
-            if step.retry_s and failed[0].outcome == "temporarily_rejected":
+            outcome = failed[0].outcome
+            if outcome == "timed_out" and step.send is not None:
+                # Every retry of the endpoint went unanswered (a lossy link): these commands are
+                # idempotent, so send again; the phase timeout bounds how long we keep trying.
+                vm.note(now, f"{step.state}: no ACK after {failed[0].attempts} attempts, sending again")
+                vm.pending = step.send(self, vm, t, now, runner)
+                return
+            if step.retry_s and outcome == "temporarily_rejected":
                 if now - vm.last_mode_request_s > step.retry_s:  # e.g. offboard before the stream is ready
                     vm.pending = step.send(self, vm, t, now, runner)
                 return
-            self._fail(vm, now, f"{step.state}: {failed[0].outcome}")
+            self._fail(vm, now, f"{step.state}: {outcome}")
             return
         if step.done_when is None or step.done_when(self, t):
             self._begin_step(vm, t, now, runner, vm.step_index + 1)
