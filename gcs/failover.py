@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 RULES = ("lowest_sysid", "nearest_to_reference", "order")
+REFORM_HOLD_S = 5.0  # re-formed = back within the convergence band for this long
 REJOIN = ("follower", "leader")
 
 
@@ -52,6 +53,7 @@ class Failover:
     lost_since_s: dict[int, float] = field(default_factory=dict)  # lost leader index -> when
     reform_times_s: list[float] = field(default_factory=list)
     _awaiting_reform_since: float | None = None
+    _inside_since: float | None = None
 
     def __post_init__(self) -> None:
         self.leaders = self.configured_leaders.copy()
@@ -104,12 +106,22 @@ class Failover:
         return min(candidates, key=lambda k: (float(np.linalg.norm(p_ne_m[k] - r_ne_m - biases[k])), self.sysids[k]))
 
     def note_rms(self, t_s: float, rms_fresh_m: float, converged_m: float) -> None:
-        """Time to re-form: from a leader loss to the fresh vehicles' RMS error below converged_m."""
-        if self._awaiting_reform_since is not None and math.isfinite(rms_fresh_m) and rms_fresh_m < converged_m:
-            dt = t_s - self._awaiting_reform_since
+        """Time to re-form: from a leader loss until the fresh vehicles' RMS error is below
+        converged_m and stays there for REFORM_HOLD_S (0 if the formation never left the band)."""
+        if self._awaiting_reform_since is None:
+            return
+        inside = math.isfinite(rms_fresh_m) and rms_fresh_m < converged_m
+        if not inside:
+            self._inside_since = None
+            return
+        if self._inside_since is None:
+            self._inside_since = t_s
+        if t_s - self._inside_since >= REFORM_HOLD_S:
+            dt = max(0.0, self._inside_since - self._awaiting_reform_since)
             self.reform_times_s.append(round(dt, 3))
             self.events.append((t_s, f"re-formed {dt:.2f} s after the leader loss"))
             self._awaiting_reform_since = None
+            self._inside_since = None
 
     def report(self) -> dict:
         return {"enabled": self.spec.enabled, "rule": self.spec.rule, "rejoin": self.spec.rejoin,
