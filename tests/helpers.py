@@ -1,7 +1,11 @@
 """Small builders shared by the tests: real MAVLink bytes from pymavlink used as a codec."""
 from __future__ import annotations
 
+import asyncio
+import functools
 import socket
+
+import pytest
 
 from protocol.codec import mavlink, new_mav
 
@@ -47,3 +51,20 @@ def free_consecutive_ports(n: int) -> int:
             for s in socks:
                 s.close()
     raise RuntimeError("no free ports")
+
+
+def realtime_test(timeout_s: float = 8.0):
+    """Run an `async def` test body on a fresh event loop, bounded by `timeout_s` of wall-clock time."""
+
+    def decorate(fn):
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            async def bounded():
+                try:
+                    return await asyncio.wait_for(fn(*args, **kwargs), timeout_s)
+                except TimeoutError:
+                    pytest.fail(f"{fn.__name__} did not finish within {timeout_s} s")
+            asyncio.run(bounded())
+        return wrapper
+
+    return decorate

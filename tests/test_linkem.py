@@ -34,7 +34,7 @@ from protocol.clock import VirtualScheduler
 from protocol.codec import mavlink
 from protocol.faults import FaultConfigError, build_model, link_rng
 from protocol.runner import LinkPath
-from tests.helpers import Sender, heartbeat_msg
+from tests.helpers import realtime_test, Sender, heartbeat_msg
 from tools import linkem
 from tools.linkem import DOWNLINK, LINK_NAME, UPLINK, Direction, LinkEmulator, fault_spec, summary_text
 
@@ -48,21 +48,6 @@ BATCH = 25              # datagrams sent before waiting for the proxy to have re
 
 # --------------------------------------------------------------------------------------------- helpers
 
-def realtime_test(timeout_s: float = 8.0):
-    """Run an `async def` test body on a fresh event loop, bounded by `timeout_s` of wall-clock time."""
-
-    def decorate(fn):
-        @functools.wraps(fn)
-        def wrapper(*args, **kwargs):
-            async def bounded():
-                try:
-                    return await asyncio.wait_for(fn(*args, **kwargs), timeout_s)
-                except TimeoutError:
-                    pytest.fail(f"{fn.__name__} did not finish within {timeout_s} s")
-            asyncio.run(bounded())
-        return wrapper
-
-    return decorate
 
 
 async def wait_until(condition: Callable[[], bool], what: str, timeout_s: float = WAIT_S) -> None:

@@ -23,6 +23,8 @@ from typing import Any, Callable
 
 import pytest
 
+from tests.helpers import realtime_test
+
 from protocol import udp
 from protocol.codec import mavlink, new_mav
 from protocol.endpoint import Endpoint, EndpointConfig
@@ -47,21 +49,6 @@ ATTITUDE_ID = mavlink.MAVLINK_MSG_ID_ATTITUDE
 
 # --------------------------------------------------------------------------------------------- helpers
 
-def realtime_test(timeout_s: float = TEST_TIMEOUT_S):
-    """Run an `async def` test body on a fresh event loop, bounded by `timeout_s` of wall-clock time."""
-
-    def decorate(fn):
-        @functools.wraps(fn)
-        def wrapper(*args, **kwargs):
-            async def bounded():
-                try:
-                    return await asyncio.wait_for(fn(*args, **kwargs), timeout_s)
-                except TimeoutError:
-                    pytest.fail(f"{fn.__name__} did not finish within {timeout_s} s")
-            asyncio.run(bounded())
-        return wrapper
-
-    return decorate
 
 
 def gcs_config(**kw: Any) -> EndpointConfig:
