@@ -610,6 +610,7 @@ class _ExecutorHandle:
     description: str
     close: Callable[[bool], None]   # close(cancel)
     window: int = 1_000_000         # tasks in flight at once
+    parallel: int = 1               # tasks that run at the same time (for the ETA)
 
 
 def check_executor(spec: str | cf.Executor | None) -> None:
@@ -642,7 +643,8 @@ def open_executor(spec: str | cf.Executor, workers: int | None, n_tasks: int) ->
 
         def close(cancel: bool) -> None:
             pool.shutdown(wait=not cancel, cancel_futures=cancel)
-        return _ExecutorHandle(pool, f"{n} local worker process{'es' if n != 1 else ''}", close, window=2 * n)
+        return _ExecutorHandle(pool, f"{n} local worker process{'es' if n != 1 else ''}", close, window=2 * n,
+                               parallel=n)
     if isinstance(spec, str) and spec.startswith("dask://"):
         address = spec[len("dask://"):]
         if not re.match(r"^[^:/\s]+:\d+$", address):
@@ -664,7 +666,8 @@ def open_executor(spec: str | cf.Executor, workers: int | None, n_tasks: int) ->
                 ex.shutdown(wait=not cancel)
             finally:
                 client.close()
-        return _ExecutorHandle(ex, f"Dask scheduler tcp://{address} ({n} worker{'s' if n != 1 else ''})", close)
+        return _ExecutorHandle(ex, f"Dask scheduler tcp://{address} ({n} worker{'s' if n != 1 else ''})", close,
+                               parallel=max(1, n))
     raise SweepError(f"--executor {spec!r}: expected local, serial or dask://HOST:PORT")
 
 
@@ -688,7 +691,7 @@ class SweepResult:
 
 
 ProgressFn = Callable[[dict], None]
-"""Called with an event dict: {"event": "start", "total", "todo", "done", "executor"} once, then
+"""Called with an event dict: {"event": "start", "total", "todo", "done", "executor", "parallel"} once, then
 {"event": "run", "variant", "record" or "error", "completed", "todo", "elapsed_s"} per finished run."""
 
 
@@ -715,7 +718,7 @@ def run_sweep(sweep: Sweep, out: str | Path | None = None, *, executor: str | cf
     handle = open_executor(executor, workers, len(todo)) if todo else None
     if progress:
         progress({"event": "start", "total": len(sweep.variants), "done": skipped, "todo": len(todo),
-                  "executor": handle.description if handle else ""})
+                  "executor": handle.description if handle else "", "parallel": handle.parallel if handle else 1})
     executed = 0
     complete = False
 
@@ -826,6 +829,7 @@ class ConsoleProgress:
         self.rich = self.stream.isatty() if rich_bar is None else rich_bar
         self._bar = self._task = None
         self.lost = 0
+        self.parallel = 1
 
     def __enter__(self):
         return self
@@ -842,6 +846,7 @@ class ConsoleProgress:
 
     def __call__(self, event: dict) -> None:
         if event["event"] == "start":
+            self.parallel = event.get("parallel", 1)
             self._line(f"{event['done']} done already, {event['todo']} to run"
                        + (f" on {event['executor']}" if event["todo"] else ""))
             if self.rich and event["todo"]:
@@ -869,8 +874,9 @@ class ConsoleProgress:
             self._bar.update(self._task, completed=n, lost=self.lost)
             self._line(f"{v.label}: {text}")
         else:
-            eta = elapsed / n * (todo - n)
-            self._line(f"[{n}/{todo}] {100 * n / todo:3.0f}%  elapsed {_hms(elapsed)}  ETA {_hms(eta)}  "
+            # the first few runs finish together when several run at once: no rate from them yet
+            eta = _hms(elapsed / n * (todo - n)) if n >= min(self.parallel, todo) else "-:--"
+            self._line(f"[{n}/{todo}] {100 * n / todo:3.0f}%  elapsed {_hms(elapsed)}  ETA {eta}  "
                        f"{v.label}: {text}")
 
 
