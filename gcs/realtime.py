@@ -83,8 +83,7 @@ class RealtimeRun:
                                        rng=link_rng(s.seed, f"gcs-link-{k}", "both") if has_faults else None)
                 link.runner.on_messages = fleet.runner_handler(link.runner)
                 self.links.append(link)
-            station = GroundStation(s, loop, fleet, lambda track: track.runner if track else None, recorder,
-                                    clock_label="real-time")
+            station = GroundStation(s, loop, fleet, lambda track: track.runner if track else None, recorder)
             self.station = station
             station.on_cycle.extend(self.on_cycle)
             station.on_cycle.append(lambda st, now: st.mission.finished and finished.set())

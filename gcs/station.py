@@ -31,7 +31,7 @@ MASK_POSITION_VELOCITY = 0x0DC0
 
 class GroundStation:
     def __init__(self, scenario: Scenario, scheduler, fleet: Fleet, runner_of: Callable,
-                 recorder=None, clock_label: str = "virtual") -> None:
+                 recorder=None) -> None:
         self.scenario = scenario
         self.scheduler = scheduler
         self.fleet = fleet
