@@ -26,6 +26,8 @@ from collections import Counter
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from . import fastcodec
+
 # pymavlink reads MAV_IGNORE_CRC from the environment at import; a stray variable must not turn
 # CRC checking off for our endpoints.
 mavlink.MAVLINK_IGNORE_CRC = 0
@@ -124,16 +126,15 @@ class FrameParser:
         frame's length (<= 280 bytes) per magic byte, so crafted datagrams stay linear in size."""
         n = len(data)
         i = 0
-        next_v2 = data.find(b"\xfd")
-        next_v1 = data.find(b"\xfe")
+        next_v2 = next_v1 = -1
         decode = self._mav.decode
         while i < n:
-            if 0 <= next_v2 < i:
-                next_v2 = data.find(b"\xfd", i)
-            if 0 <= next_v1 < i:
-                next_v1 = data.find(b"\xfe", i)
-            j = min(x for x in (next_v2, next_v1, n) if x >= 0)
-            if j > i:
+            if data[i] != MAGIC_V2 and data[i] != MAGIC_V1:
+                if next_v2 < i:  # next magic bytes at or after i (n: none left)
+                    next_v2 = data.find(b"\xfd", i) % (n + 1)
+                if next_v1 < i:
+                    next_v1 = data.find(b"\xfe", i) % (n + 1)
+                j = min(next_v2, next_v1)
                 self._count("bad_prefix")  # garbage up to the next magic byte (or the end)
                 i = j
                 if i >= n:
@@ -156,6 +157,16 @@ class FrameParser:
                 continue
             if self._resyncing and not _plausible(data, i, size, v2, flags):
                 i += 1  # inside a damaged region: a cheap check before pymavlink's slower decode
+                continue
+            layout = fastcodec.LAYOUTS.get(int.from_bytes(data[i + 7:i + 10], "little")) if v2 else None
+            if layout is not None:
+                m = fastcodec.decode(data[i:i + size], layout)
+                if m is None:
+                    self._count("bad_crc")
+                    i += 1
+                    continue
+                self._accept(m, out)
+                i += size
                 continue
             try:
                 m = decode(bytearray(data[i:i + size]))

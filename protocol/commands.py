@@ -119,7 +119,9 @@ class CommandTracker:
         return pending
 
     def next_deadline(self) -> float | None:
-        return min((p.deadline_s for p in self._pending.values()), default=None)
+        if not self._pending:
+            return None  # the usual case, asked after every datagram
+        return min(p.deadline_s for p in self._pending.values())
 
     def due(self, now: float) -> list[tuple[PendingCommand, mavlink.MAVLink_message]]:
         """Resends due at `now`; commands out of retries finish as timed out."""

@@ -20,6 +20,7 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Callable, Hashable, Iterable
 
+from . import fastcodec
 from .codec import FrameParser, mavlink, new_mav
 from .commands import CommandTracker, PendingCommand
 from .peers import AddressStats, PeerStats
@@ -156,7 +157,7 @@ class Endpoint:
     def send(self, msg: mavlink.MAVLink_message, target_system: int | None = None) -> None:
         """Encode with our ids and next sequence number; queue for the target (or everyone)."""
         mav = self.mav
-        data = msg.pack(mav)
+        data = fastcodec.pack(msg, mav)
         mav.seq = (mav.seq + 1) & 0xFF
         self.packets_sent += 1
         self.bytes_sent += len(data)
