@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -30,6 +31,8 @@ SPECTRAL_MAX_N = 5000
 """Largest fleet for which algebraic connectivity and lambda_max are computed; NaN above."""
 
 _NAIVE_SEPARATION_MAX_N = 64
+_NO_EDGES = np.empty((0, 2), np.int64)
+_NO_EDGES.setflags(write=False)
 
 
 # --------------------------------------------------------------------------- formation error
@@ -213,6 +216,8 @@ def edge_changes(previous: Any, current: Any) -> EdgeChanges:
         raise ValueError(f"edge_changes: graphs for {previous.n} and {current.n} vehicles")
     n = current.n
     old, new = _undirected_keys(previous), _undirected_keys(current)
+    if len(old) == len(new) and np.array_equal(old, new):
+        return EdgeChanges(added=_NO_EDGES, broken=_NO_EDGES)  # the usual cycle: nothing changed
     added = np.setdiff1d(new, old, assume_unique=True)
     broken = np.setdiff1d(old, new, assume_unique=True)
     return EdgeChanges(added=np.column_stack([added // n, added % n]),
@@ -286,23 +291,45 @@ def cycle_metrics(p_ne_m: np.ndarray, biases: np.ndarray, leaders: np.ndarray, r
     errors = formation_errors(p_ne_m, r_ne_m, biases)
     if valid is not None:
         errors = np.where(valid, errors, np.nan)
-    count, labels = connected_components(adjacency)
+    keys = _undirected_keys(adjacency)
+    count, labels, lambda_2, lambda_max = _graph_structure(adjacency.n, np.ascontiguousarray(keys, dtype=np.int64).tobytes(),
+                                                           spectral_max_n)
     if previous_adjacency is not None:
         changes = edge_changes(previous_adjacency, adjacency)
     else:
         changes = EdgeChanges(np.empty((0, 2), np.int64), np.empty((0, 2), np.int64))
     sep, pair = min_separation(p_ne_m, valid)
-    lambda_2, lambda_max = laplacian_extremes(adjacency, spectral_max_n=spectral_max_n, n_components=count)
-    if adjacency.n < 2:
-        lambda_2 = math.nan
     finite = errors[np.isfinite(errors)]
     return CycleMetrics(
         errors_m=errors, rms_error_m=rms_error(errors),
         max_error_m=float(finite.max()) if len(finite) else math.nan,
-        n_edges=len(_undirected_keys(adjacency)), n_components=count, component_labels=labels,
+        n_edges=len(keys), n_components=count, component_labels=labels,
         n_leaderless_components=leaderless_components(labels, leaders),
         n_without_target=int(np.count_nonzero(~np.asarray(has_target, dtype=bool))),
         algebraic_connectivity=lambda_2, lambda_max=lambda_max,
         edges_added=changes.added, edges_broken=changes.broken,
         min_separation_m=sep, min_separation_pair=pair,
     )
+
+
+@dataclass(frozen=True)
+class _EdgeSet:
+    """The undirected graph rebuilt from its edge keys (what the structure functions read)."""
+
+    n: int
+    undirected_keys: np.ndarray
+
+
+@lru_cache(maxsize=64)
+def _graph_structure(n: int, keys_bytes: bytes, spectral_max_n: int) -> tuple[int, np.ndarray, float, float]:
+    """(components, labels, λ_2, λ_max) of one undirected edge set. In steady flight the neighbour
+    graph stays the same for many cycles, and these are the costly metrics (scipy sparse, an
+    eigen-decomposition), so they are computed once per distinct graph. Labels come back read-only:
+    the array is shared by every cycle with this graph."""
+    graph = _EdgeSet(n, np.frombuffer(keys_bytes, dtype=np.int64))
+    count, labels = connected_components(graph)
+    lambda_2, lambda_max = laplacian_extremes(graph, spectral_max_n=spectral_max_n, n_components=count)
+    if n < 2:
+        lambda_2 = math.nan
+    labels.setflags(write=False)
+    return count, labels, lambda_2, lambda_max
