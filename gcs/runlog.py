@@ -10,7 +10,9 @@ summary.json fields (names are stable; scripts read them):
     vehicles: [{sysid, role, rms_error_m, final_error_m, max_tilt_deg, max_roll_deg, max_pitch_deg, rejoins}],
     formation_rms_error_m, steady_window_s, convergence_time_s, min_separation_m, edge_breaks,
     edge_additions, max_components, links {uplink, downlink: {sent, received, lost, duplicated,
-    mean_latency_ms}}, setpoint_rate_hz, wall_time_s, realtime_factor, mission {phase, abort_reason,
+    mean_latency_ms}}, setpoint_rate_hz, cycle_timing {period_ms, runs, late, late_fraction,
+    lateness_ms, duration_ms: {p50, p95, p99, max}} (real time: snapshot to last setpoint out),
+    wall_time_s, realtime_factor, mission {phase, abort_reason,
     events}, failover {enabled, rule, rejoin, leaders_now, events, reform_times_s}, warnings
 """
 from __future__ import annotations
@@ -196,6 +198,7 @@ class RunRecorder:
             "max_components": int(max(self.components)) if self.components else None,
             "links": links or {},
             "setpoint_rate_hz": _round(setpoint_rate),
+            "cycle_timing": station.cycle_stats.as_dict(),
             "wall_time_s": _round(wall_time_s),
             "realtime_factor": _round(sim_s / wall_time_s if wall_time_s > 0 else None),
             "mission": {"phase": station.mission.phase, "abort_reason": station.mission.abort_reason,

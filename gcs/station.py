@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 
 from protocol.codec import mavlink
+from protocol.ticktiming import TickStats
 
 from . import formation as law
 from .failover import Failover
@@ -50,6 +51,7 @@ class GroundStation:
         self.target_vel = np.zeros((scenario.n, 2))
         self.r_ne_m = np.full(2, np.nan)
         self.cycles = 0
+        self.cycle_stats = TickStats(self.period_s)
         self.setpoints_sent = 0
         self.on_cycle: list[Callable[["GroundStation", float], None]] = []  # dashboard hooks
         self._timer = None
@@ -86,6 +88,9 @@ class GroundStation:
         if self.mission.phase == "formation":
             self._formation(p, v, age)
         self._send_setpoints(now)
+        # The cycle's latency: from taking the telemetry snapshot to the last setpoint handed to
+        # the links (zero on the virtual clock; the real-time figure the benchmarks report).
+        self.cycle_stats.record(self._start_s + self.cycles * self.period_s, now, self.scheduler.time())
         if self.recorder is not None:
             self.recorder.cycle(self, now, p, z, age)
         for hook in self.on_cycle:

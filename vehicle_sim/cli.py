@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import signal
 import sys
+import time
 
 from protocol import layout
 from protocol.geo import GeoOrigin
@@ -87,6 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--physics-rate", type=float, default=500.0, help="physics rate, Hz (default 500)")
     ap.add_argument("--control-rate", type=float, default=100.0, help="autopilot tick, Hz (default 100)")
     ap.add_argument("--duration", type=float, help="stop after this many seconds (default: run until Ctrl-C)")
+    ap.add_argument("--stats-json", metavar="PATH", help="write tick timing and CPU use here at exit (benchmarks)")
     ap.add_argument("--quiet", action="store_true", help="no status lines")
     return ap
 
@@ -153,7 +156,18 @@ async def run(args) -> int:
     if not args.quiet:
         print(f"vehicle-sim: stopped after {host.sim_time_s:.1f} s simulated, {host.late_ticks} late ticks",
               flush=True)
+    if args.stats_json:
+        write_host_stats(args.stats_json, host)
     return 0
+
+
+def write_host_stats(path: str, host: VehicleHost) -> None:
+    """What a benchmark needs from this process: tick timing, physics kept, CPU used."""
+    stats = {"count": host.config.count, "first_index": host.config.first_index, "sim_time_s": host.sim_time_s,
+             "physics_rate_hz": host.config.physics_rate_hz, "physics_steps": host.physics_steps,
+             "ticks": host.tick_stats.as_dict(), "cpu_s": time.process_time()}
+    with open(path, "w") as f:
+        json.dump(stats, f, indent=2)
 
 
 def main(argv: list[str] | None = None) -> int:

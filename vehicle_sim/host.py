@@ -24,6 +24,7 @@ from protocol.clock import Scheduler
 from protocol.codec import mavlink
 from protocol.endpoint import Endpoint, EndpointConfig
 from protocol.geo import GeoOrigin
+from protocol.ticktiming import TickStats
 
 from .ardupilot import ArduPilotProfile
 from .autopilot import Autopilot
@@ -113,7 +114,7 @@ class VehicleHost:
         self._start_s = now
         self._ticks = 0
         self.physics_steps = 0
-        self.late_ticks = 0
+        self.tick_stats = TickStats(self._tick_s)
         self._timer = None
         self._running = False
 
@@ -162,8 +163,6 @@ class VehicleHost:
         self._ticks += 1
         now = self.scheduler.time()
         due_s = self._start_s + self._ticks * self._tick_s
-        if now - due_s > self._tick_s:
-            self.late_ticks += 1
         # Physics catches up to the tick's due time (real time may wake us late).
         target_steps = self._ticks * self._steps_per_tick
         if target_steps > self.physics_steps:
@@ -173,7 +172,13 @@ class VehicleHost:
             ap.update(now)
         for runner in self.runners:
             runner.poll(now)
+        self.tick_stats.record(due_s, now, self.scheduler.time())
         self._schedule()
+
+    @property
+    def late_ticks(self) -> int:
+        """Ticks that started after the next one was due (real time only; see TickStats)."""
+        return self.tick_stats.late
 
     @property
     def sim_time_s(self) -> float:
