@@ -13,6 +13,7 @@ Packing here never signs: a signer works on the packed bytes (protocol/signing.p
 """
 from __future__ import annotations
 
+import os
 from operator import attrgetter
 from typing import Callable
 
@@ -57,7 +58,11 @@ def _scalar_only(cls) -> bool:
                     if k not in ("_header", "_msgbuf", "_payload", "_crc")))
 
 
-LAYOUTS: dict[int, _Layout] = {cls.id: _Layout(cls) for cls in mavlink.mavlink_map.values() if _scalar_only(cls)}
+# MAVFORMATION_CODEC=pymavlink sends every message through pymavlink: the baseline the batch
+# benchmark measures this module against (tools/bench_batch.py), and a way to rule it out.
+_DISABLED = os.environ.get("MAVFORMATION_CODEC", "") == "pymavlink"
+LAYOUTS: dict[int, _Layout] = {} if _DISABLED else {
+    cls.id: _Layout(cls) for cls in mavlink.mavlink_map.values() if _scalar_only(cls)}
 """Message ids this module handles, by id."""
 
 

@@ -39,6 +39,8 @@ class BatchResult:
     station: GroundStation
     host: VehicleHost
     network: VirtualNetwork
+    setup_s: float = 0.0
+    """Wall time before the flight started (fleet kernels loaded, links attached, logs opened)."""
 
 
 def _model_factory(scenario: Scenario):
@@ -80,6 +82,7 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
         station = GroundStation(scenario, sched, fleet, lambda track: track.runner if track else None, recorder)
         if run_dir:
             write_resolved_scenario(run_dir, scenario.as_dict())
+        setup_s = time.perf_counter() - wall0
         host.start()
         station.start()
         limit_s = (scenario.mission.wait_timeout_s + scenario.mission.takeoff_timeout_s + scenario.duration_s
@@ -94,7 +97,7 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
                                    links=_link_stats(net, scenario))
         if run_dir:
             write_json(run_dir / "summary.json", summary)
-        return BatchResult(summary, run_dir, station, host, net)
+        return BatchResult(summary, run_dir, station, host, net, setup_s)
     finally:
         recorder.close()
         if tlog is not None:

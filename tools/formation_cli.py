@@ -5,6 +5,7 @@
     formation batch SCENARIO    the same components in one process on the virtual clock, as fast
                                 as the machine allows, progress bar; same run directory
     formation plot RUN_DIR      the paper's figures for a run
+    formation bench             every benchmark against its baseline (--help for options)
 
 Common options: --out DIR (run directory, default runs/<scenario>-<UTC time>), --duration SECONDS
 (formation phase, overrides the scenario), --seed N. Exit status: 0 when the mission completed,
@@ -167,10 +168,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_plot)
     from tools.linkem import add_subparser as add_linkem_parser  # UDP link emulator (tools/linkem.py)
     add_linkem_parser(sub)
+    sub.add_parser("bench", help="run every benchmark against its baseline (tools/bench_suite.py; "
+                                 "see formation bench --help)")
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["bench"]:  # its own parser: every option (and --help) belongs to the suite
+        from tools.bench_suite import main as bench_main
+        return bench_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args)

@@ -1,0 +1,89 @@
+"""Benchmark: `formation batch` speed, the real-time factor of whole flights on the virtual clock.
+
+    python -m tools.bench_batch [--sizes 4 100] [--formation-s 30] [--json out.json]
+
+Size 4 is the paper's scenario as shipped (scenarios/paper_4_circle.toml: 180 s of formation plus
+take-off and landing); other sizes are grid fleets (tools/fleet_scenario.py) with --formation-s of
+formation. Every run is a full flight with MAVLink encoding and decoding of every message on the
+in-memory network and the run directory written (tlog, metrics, summary), as `formation batch`
+does it. Each run happens in a fresh process, twice: with the project's codec and with pymavlink
+doing all packing and parsing (MAVFORMATION_CODEC=pymavlink), the baseline in the same run.
+
+Reported: simulated seconds, the wall time of the flight (setup, flight and logs, after imports),
+the setup alone (fleet kernels loaded, links opened), and the real-time factor = simulated time /
+wall time (RTF/CPU: per second of the process's CPU time, what an idle machine would give). Targets: 100x for the paper's 4 UAVs, 5x for 100.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+TARGETS = {4: 100.0, 100: 5.0}
+
+_CHILD = r"""
+import json, sys, time
+t_import = time.perf_counter()
+from gcs.scenario import from_dict, load
+from tools.batch import run_batch
+from tools.fleet_scenario import grid_scenario
+n, formation_s, out = int(sys.argv[1]), float(sys.argv[2]), sys.argv[3]
+scenario = load("scenarios/paper_4_circle.toml") if n == 4 else from_dict(grid_scenario(n, duration_s=formation_s))
+t0, cpu0 = time.perf_counter(), time.process_time()
+result = run_batch(scenario, out)
+wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+s = result.summary
+sim_s = result.station.scheduler.time()
+print(json.dumps({"n": n, "sim_s": sim_s, "wall_s": wall, "rtf": sim_s / wall, "cpu_s": cpu, "rtf_cpu": sim_s / cpu,
+                  "setup_s": result.setup_s,
+                  "phase": s["mission"]["phase"], "formation_rms_error_m": s["formation_rms_error_m"],
+                  "datagrams": sum(path.stats.sent for path in result.network.paths.values())}))
+"""
+
+
+def run_one(n: int, formation_s: float, codec: str) -> dict:
+    env = dict(os.environ)
+    if codec == "pymavlink":
+        env["MAVFORMATION_CODEC"] = "pymavlink"
+    else:
+        env.pop("MAVFORMATION_CODEC", None)
+    with tempfile.TemporaryDirectory(prefix="bench-batch-") as tmp:
+        proc = subprocess.run([sys.executable, "-c", _CHILD, str(n), str(formation_s), str(Path(tmp) / "run")],
+                              cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
+    if proc.returncode != 0:
+        raise RuntimeError(f"batch run N={n} ({codec}) failed: {proc.stderr.strip()[-800:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[4, 100])
+    ap.add_argument("--formation-s", type=float, default=30.0, help="formation phase of the grid fleets")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the pymavlink-codec runs")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    rows = []
+    print("    N   sim s   wall s  setup s     RTF  RTF/CPU  target   pymavlink RTF  speed-up  phase  formation RMS")
+    for n in args.sizes:
+        ours = run_one(n, args.formation_s, "ours")
+        base = None if args.no_baseline else run_one(n, args.formation_s, "pymavlink")
+        row = {"n": n, "ours": ours, "pymavlink_codec": base, "target_rtf": TARGETS.get(n)}
+        rows.append(row)
+        target = TARGETS.get(n)
+        print(f"{n:5} {ours['sim_s']:7.1f} {ours['wall_s']:8.2f} {ours['setup_s']:8.2f} {ours['rtf']:7.1f}"
+              f" {ours['rtf_cpu']:8.1f}"
+              f"  {target if target else '-':>6}  {base['rtf'] if base else float('nan'):14.1f}"
+              f"  {ours['rtf'] / base['rtf'] if base else float('nan'):8.2f}  {ours['phase']:>5}"
+              f"  {ours['formation_rms_error_m']}", flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

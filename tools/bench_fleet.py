@@ -1,0 +1,242 @@
+"""Benchmark: the simulated fleet and the ground station as separate processes over real UDP, in
+real time, at the full rates; the largest fleet that keeps them.
+
+    python -m tools.bench_fleet [--sizes 25 50 100 150 200 250] [--shards 1] [--formation-s 15] [--json out.json]
+
+For each fleet size N: `vehicle-sim` process(es) (`--shards K` splits the fleet into K contiguous
+blocks, one process each) with 500 Hz physics and a 100 Hz autopilot tick, and one `gcs` process
+flying a grid formation (tools/fleet_scenario.py) with SET_POSITION_TARGET_LOCAL_NED at 20 Hz to
+every vehicle, having asked every vehicle for LOCAL_POSITION_NED at 50 Hz and ATTITUDE at 10 Hz
+(HEARTBEAT is 1 Hz). After the formation phase the fleet lands and everything stops.
+
+What is measured, and where from:
+  * rates: from the ground station's flight.tlog (every packet it sent and received, timestamped
+    on arrival), over the formation phase (first to last formation setpoint): per vehicle, the
+    LOCAL_POSITION_NED, ATTITUDE and HEARTBEAT rates received and the setpoint rate sent; the
+    worst vehicle's ratio to the requested rate is reported;
+  * late: host ticks (vehicle-sim --stats-json) and GCS cycles (summary.json cycle_timing) that
+    started after the next one was due; a physics step belongs to its tick, so a late tick is a
+    late physics step;
+  * the GCS cycle: from the telemetry snapshot to the last setpoint handed to the sockets, p95;
+  * CPU: each process's user+system time over the formation phase (/proc), as a share of one core.
+
+A size passes when every rate is within 5 % of the requested one for every vehicle, under 1 % of
+ticks and cycles are late, and the GCS cycle p95 is at most 10 ms. The baseline in the same run is
+the smallest size. The machine is shared: compare ratios, and re-run a size that fails narrowly.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+from protocol.codec import mavlink
+from protocol.recording import read_tlog
+from tools.fleet_scenario import grid_scenario, to_toml
+
+ROOT = Path(__file__).resolve().parent.parent
+VEHICLE_PORT_BASE = 33000
+GCS_PORT_BASE = 23000
+REQUESTED_HZ = {"LOCAL_POSITION_NED": 50.0, "ATTITUDE": 10.0, "HEARTBEAT": 1.0}
+SETPOINT_HZ = 20.0
+RATE_TOLERANCE = 0.05
+LATE_LIMIT = 0.01
+CYCLE_P95_LIMIT_MS = 10.0
+_IDS = {mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "LOCAL_POSITION_NED", mavlink.MAVLINK_MSG_ID_ATTITUDE: "ATTITUDE",
+        mavlink.MAVLINK_MSG_ID_HEARTBEAT: "HEARTBEAT"}
+_SETPOINT_ID = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+_FORMATION_MASK = 0x0DC0  # position + velocity feed-forward: sent only in the formation phase
+
+
+def cpu_seconds(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class _PhaseWatcher(threading.Thread):
+    """Reads the GCS's progress lines; samples every process's CPU when the formation starts/ends."""
+
+    def __init__(self, gcs: subprocess.Popen, pids: list[int]) -> None:
+        super().__init__(daemon=True)
+        self.gcs, self.pids = gcs, pids
+        self.marks: dict[str, tuple[float, list[float]]] = {}
+        self.lines: list[str] = []
+
+    def run(self) -> None:
+        for line in self.gcs.stdout:
+            self.lines.append(line.rstrip())
+            for phase in ("formation", "landing"):
+                if f"phase {phase}" in line and phase not in self.marks:
+                    self.marks[phase] = (time.monotonic(), [cpu_seconds(p) for p in self.pids])
+
+
+def _tlog_rates(path: Path, n: int) -> dict:
+    """Per-vehicle rates over the formation phase, from the GCS's own recording."""
+    records = read_tlog(path)
+    sp_times = []
+    for t, pkt in records:
+        if pkt[0] == 0xFD and int.from_bytes(pkt[7:10], "little") == _SETPOINT_ID:
+            payload = pkt[10:10 + pkt[1]] + bytes(51)
+            if int.from_bytes(payload[48:50], "little") == _FORMATION_MASK:
+                sp_times.append(t)
+    if len(sp_times) < 2:
+        return {"window_s": 0.0}
+    t0, t1 = sp_times[0], sp_times[-1]
+    counts: Counter = Counter()
+    setpoints: Counter = Counter()
+    for t, pkt in records:
+        if not (t0 <= t <= t1) or pkt[0] != 0xFD:
+            continue
+        msg_id, sysid = int.from_bytes(pkt[7:10], "little"), pkt[5]
+        if sysid == 255:
+            if msg_id == _SETPOINT_ID:
+                setpoints[pkt[10 + 50] if pkt[1] > 50 else 0] += 1  # target_system
+        elif msg_id in _IDS:
+            counts[(sysid, _IDS[msg_id])] += 1
+    window = t1 - t0
+    out = {"window_s": round(window, 2)}
+    for name, hz in REQUESTED_HZ.items():
+        per = [counts[(s, name)] / window for s in range(1, n + 1)]
+        out[name] = {"requested_hz": hz, "min_hz": round(min(per), 2), "mean_hz": round(sum(per) / n, 2)}
+    per_sp = [setpoints[s] / window for s in range(1, n + 1)]
+    out["SET_POSITION_TARGET_LOCAL_NED"] = {"requested_hz": SETPOINT_HZ, "min_hz": round(min(per_sp), 2),
+                                            "mean_hz": round(sum(per_sp) / n, 2)}
+    return out
+
+
+def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | None = None) -> dict:
+    """One fleet size, end to end; returns the measured figures and whether they pass."""
+    tmp = Path(tempfile.mkdtemp(prefix=f"bench-fleet-{n}-", dir=keep))
+    connect = [f"udpin:127.0.0.1:{GCS_PORT_BASE + i}" for i in range(n)]
+    table = grid_scenario(n, duration_s=formation_s, connect=connect)
+    scenario_path = tmp / "scenario.toml"
+    scenario_path.write_text(to_toml(table))
+    bounds = [round(k * n / shards) for k in range(shards + 1)]
+    sims = []
+    for k in range(shards):
+        first, count = bounds[k], bounds[k + 1] - bounds[k]
+        spawn = ";".join(f"{v['spawn_ne_m'][0]:g},{v['spawn_ne_m'][1]:g}" for v in table["vehicles"][first:first + count])
+        sims.append(subprocess.Popen(
+            [sys.executable, "-m", "vehicle_sim", "--count", str(count), "--first-index", str(first),
+             "--vehicle-port", str(VEHICLE_PORT_BASE + first), "--gcs-port", str(GCS_PORT_BASE + first),
+             "--spawn", spawn, "--rate", "LOCAL_POSITION_NED=50", "--rate", "ATTITUDE=10", "--quiet",
+             "--duration", str(formation_s + 150), "--stats-json", str(tmp / f"host{k}.json")],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+    run_dir = tmp / "run"
+    gcs = subprocess.Popen([sys.executable, "-m", "gcs", str(scenario_path), "--out", str(run_dir), "--no-dashboard"],
+                           cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    watcher = _PhaseWatcher(gcs, [gcs.pid] + [p.pid for p in sims])
+    watcher.start()
+    try:
+        gcs.wait(timeout=formation_s + 240)
+    except subprocess.TimeoutExpired:
+        gcs.kill()
+        gcs.wait()
+    gcs_err = gcs.stderr.read()
+    for p in sims:
+        p.send_signal(subprocess.signal.SIGINT)
+    host_stats = []
+    for k, p in enumerate(sims):
+        try:
+            p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+        path = tmp / f"host{k}.json"
+        host_stats.append(json.loads(path.read_text()) if path.exists() else {})
+    watcher.join(timeout=5)
+    result: dict = {"n": n, "shards": shards, "dir": str(tmp)}
+    summary_path = run_dir / "summary.json"
+    if not summary_path.exists():
+        result.update(ok=False, error=f"gcs wrote no summary (exit {gcs.returncode}): {gcs_err.strip()[-400:]}")
+        return result
+    summary = json.loads(summary_path.read_text())
+    result["mission"] = summary["mission"]["phase"]
+    result["formation_rms_error_m"] = summary.get("formation_rms_error_m")
+    cycle = summary.get("cycle_timing", {})
+    result["gcs_cycle"] = cycle
+    ticks = [h.get("ticks", {}) for h in host_stats]
+    late_ticks = sum(t.get("late", 0) for t in ticks)
+    runs = sum(t.get("runs", 0) for t in ticks)
+    result["host_ticks"] = {"runs": runs, "late": late_ticks, "late_fraction": late_ticks / runs if runs else None,
+                            "lateness_p95_ms": max((t.get("lateness_ms", {}).get("p95", 0) for t in ticks), default=None),
+                            "duration_p95_ms": max((t.get("duration_ms", {}).get("p95", 0) for t in ticks), default=None)}
+    result["rates"] = _tlog_rates(run_dir / "flight.tlog", n)
+    if "formation" in watcher.marks and "landing" in watcher.marks:
+        (ta, ca), (tb, cb) = watcher.marks["formation"], watcher.marks["landing"]
+        shares = [(b - a) / (tb - ta) for a, b in zip(ca, cb)]
+        result["cpu_share_of_one_core"] = {"gcs": round(shares[0], 3),
+                                           "vehicle_sim": [round(s, 3) for s in shares[1:]]}
+    result["ok"] = _passes(result)
+    return result
+
+
+def _passes(r: dict) -> bool:
+    if r.get("mission") != "done":
+        return False
+    rates = r.get("rates", {})
+    for name, hz in [*REQUESTED_HZ.items(), ("SET_POSITION_TARGET_LOCAL_NED", SETPOINT_HZ)]:
+        got = rates.get(name)
+        if got is None or got["min_hz"] < hz * (1 - RATE_TOLERANCE):
+            return False
+    cycle = r.get("gcs_cycle", {})
+    host = r.get("host_ticks", {})
+    return (cycle.get("late_fraction", 1.0) < LATE_LIMIT and (host.get("late_fraction") or 1.0) < LATE_LIMIT
+            and cycle.get("duration_ms", {}).get("p95", 1e9) <= CYCLE_P95_LIMIT_MS)
+
+
+def format_row(r: dict) -> str:
+    if "error" in r:
+        return f"{r['n']:>5} {r['shards']:>3}  error: {r['error']}"
+    rates = r.get("rates", {})
+
+    def worst(name):
+        got = rates.get(name)
+        return f"{got['min_hz']:6.1f}" if got else "     -"
+    cpu = r.get("cpu_share_of_one_core", {})
+    sims = "+".join(f"{s:.2f}" for s in cpu.get("vehicle_sim", [])) or "-"
+    cycle = r["gcs_cycle"]
+    return (f"{r['n']:>5} {r['shards']:>3}  {worst('LOCAL_POSITION_NED')} {worst('ATTITUDE')} {worst('HEARTBEAT')} "
+            f"{worst('SET_POSITION_TARGET_LOCAL_NED')}  {100 * (r['host_ticks']['late_fraction'] or 0):6.2f}% "
+            f"{100 * cycle.get('late_fraction', 0):6.2f}%  {cycle.get('duration_ms', {}).get('p95', float('nan')):6.2f}  "
+            f"{cpu.get('gcs', float('nan')):5.2f} {sims:>11}  {'PASS' if r['ok'] else 'fail'}")
+
+
+HEADER = ("    N  sh  LPOS Hz  ATT Hz   HB Hz   SP Hz  late ticks late cycles  p95 ms  gcs cpu  sim cpu   \n"
+          "                 (worst vehicle; requested 50 / 10 / 1 / 20)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[25, 100, 175, 250])
+    ap.add_argument("--shards", type=int, default=1, help="vehicle-sim processes per fleet")
+    ap.add_argument("--formation-s", type=float, default=15.0)
+    ap.add_argument("--keep", type=Path, help="keep the run directories under this directory")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    results = []
+    print(HEADER, flush=True)
+    for n in args.sizes:
+        r = run_size(n, args.shards, args.formation_s, args.keep)
+        results.append(r)
+        print(format_row(r), flush=True)
+    passing = [r["n"] for r in results if r["ok"]]
+    print(f"largest fleet held in real time: {max(passing) if passing else 'none'}")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

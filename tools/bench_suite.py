@@ -1,0 +1,115 @@
+"""`formation bench`: every benchmark of the project in one command, each against its baseline.
+
+    formation bench [--quick] [--json bench.json] [--fleet-sizes 50 100 175 250] [--shards 1]
+
+  1. real-time fleet  (tools/bench_fleet.py)      vehicle-sim + gcs processes over real UDP at full rates;
+                                                   the largest N that keeps them (baseline: the smallest N)
+  2. batch            (tools/bench_batch.py)      `formation batch` real-time factor, 4 UAVs and N = 100
+                                                   (baseline: the same flights with pymavlink's codec)
+  3. formation cycle  (tools/bench_formation.py)  the law per cycle against N (baseline: O(N^2) search)
+  4. endpoint         (tools/bench_protocol.py)   our MAVLink endpoint (baseline: raw pymavlink)
+  5. fleet physics    (tools/bench_physics.py)    compiled fleet kernel (baselines: numpy, per-vehicle loop)
+
+Each part prints its own table; a summary with the targets follows, and --json writes everything.
+Default: about 8 minutes on a 2-core machine; --quick: about 3 (smaller fleets, shorter flights).
+The machine is shared and noisy: the ratios are the figures to compare between machines.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from tools import bench_batch, bench_fleet, bench_formation, bench_physics, bench_protocol
+
+
+def _part(title: str, fn, argv: list[str], tmp: Path, name: str):
+    print(f"\n== {title}", flush=True)
+    t0 = time.perf_counter()
+    out = tmp / f"{name}.json"
+    fn([*argv, "--json", str(out)])
+    print(f"   ({time.perf_counter() - t0:.0f} s)", flush=True)
+    return json.loads(out.read_text())
+
+
+def summarise(results: dict) -> list[tuple[str, str, str]]:
+    """(figure, value, target) rows for the closing table."""
+    rows = []
+    fleet = results.get("fleet", [])
+    passing = [r["n"] for r in fleet if r.get("ok")]
+    rows.append(("real-time fleet: largest N held", str(max(passing)) if passing else "none", "250"))
+    for r in fleet:
+        cyc = r.get("gcs_cycle", {})
+        cpu = r.get("cpu_share_of_one_core", {})
+        rows.append((f"  N={r['n']}: late ticks / cycles, GCS p95, CPU gcs+sim",
+                     f"{100 * (r.get('host_ticks', {}).get('late_fraction') or 0):.2f}% / "
+                     f"{100 * cyc.get('late_fraction', 0):.2f}%, {cyc.get('duration_ms', {}).get('p95', '-')} ms, "
+                     f"{cpu.get('gcs', '-')}+{'+'.join(str(s) for s in cpu.get('vehicle_sim', []))}",
+                     "<1%, <=10 ms"))
+    for r in results.get("batch", []):
+        base = r.get("pymavlink_codec")
+        rows.append((f"batch RTF, N={r['n']} (x pymavlink codec)",
+                     f"{r['ours']['rtf']:.1f}x" + (f" ({r['ours']['rtf'] / base['rtf']:.2f})" if base else ""),
+                     f"{r['target_rtf']:g}x" if r.get("target_rtf") else "-"))
+    for r in results.get("formation", {}).get("results", []):
+        rows.append((f"formation cycle N={r['n']}, ms (x naive)",
+                     f"{r['law_metrics_kdtree_ms']:.3f} ({r['law_metrics_ratio']:.1f})", "-"))
+    proto = results.get("protocol")
+    if proto:
+        rows.append(("endpoint round trip / raw pymavlink", f"{proto['round_trip']['ratio']:.2f}", ">= 0.65"))
+    for r in results.get("physics", {}).get("results", []):
+        rows.append((f"fleet physics N={r['n']}: vehicle-steps/s (x numpy, x loop)",
+                     f"{r['numba_vehicle_steps_per_s']:,.0f} ({r['numba_over_numpy']:.1f}, {r['numba_over_loop']:.1f})",
+                     "-"))
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="formation bench", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="smaller fleets and shorter flights (~3 min)")
+    ap.add_argument("--fleet-sizes", type=int, nargs="+", help="real-time fleet sizes (default 50 100 175 250)")
+    ap.add_argument("--shards", type=int, default=1, help="vehicle-sim processes in the real-time fleet")
+    ap.add_argument("--skip", nargs="+", default=[], choices=["fleet", "batch", "formation", "protocol", "physics"])
+    ap.add_argument("--json", type=Path, help="write every figure here")
+    args = ap.parse_args(argv)
+    sizes = args.fleet_sizes or ([25, 100] if args.quick else [50, 100, 175, 250])
+    t0 = time.perf_counter()
+    results: dict = {"started_unix_s": time.time(), "quick": args.quick}
+    with tempfile.TemporaryDirectory(prefix="formation-bench-") as tmp_name:
+        tmp = Path(tmp_name)
+        if "fleet" not in args.skip:
+            results["fleet"] = _part("real-time fleet (separate processes, real UDP)", bench_fleet.main,
+                                     ["--sizes", *map(str, sizes), "--shards", str(args.shards),
+                                      "--formation-s", "8" if args.quick else "15"], tmp, "fleet")
+        if "batch" not in args.skip:
+            results["batch"] = _part("batch (virtual clock, full MAVLink)", bench_batch.main,
+                                     ["--sizes", "4", "100", "--formation-s", "10" if args.quick else "30"],
+                                     tmp, "batch")
+        if "formation" not in args.skip:
+            results["formation"] = _part("formation cycle against N", bench_formation.main,
+                                         ["--sizes", "10", "100", "250", "1000", "--repeats", "3"], tmp, "formation")
+        if "protocol" not in args.skip:
+            results["protocol"] = _part("endpoint against raw pymavlink", bench_protocol.main,
+                                        ["--messages", "10000" if args.quick else "20000", "--repeats", "3"],
+                                        tmp, "protocol")
+        if "physics" not in args.skip:
+            results["physics"] = _part("fleet physics against numpy and a per-vehicle loop", bench_physics.main,
+                                       ["--sizes", "1", "4", "100", "250", "--repeats", "3"], tmp, "physics")
+    results["wall_s"] = time.perf_counter() - t0
+    rows = summarise(results)
+    width = max(len(r[0]) for r in rows)
+    print(f"\n== summary ({results['wall_s']:.0f} s)")
+    print(f"{'figure':<{width}}  {'measured':<40}  target")
+    for name, value, target in rows:
+        print(f"{name:<{width}}  {value:<40}  {target}")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
