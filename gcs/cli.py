@@ -11,8 +11,9 @@ Ctrl-C lands the fleet; a second Ctrl-C stops at once. Logs are closed either wa
 from __future__ import annotations
 
 import argparse
-import asyncio
 import sys
+
+from protocol import eventloop
 
 from .dashboard import Dashboard, use_dashboard
 from .progress import ProgressPrinter, print_summary
@@ -30,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", help="run directory (default runs/<scenario>-<UTC time>)")
     ap.add_argument("--duration", type=float, help="formation phase length, s (overrides the scenario)")
     ap.add_argument("--pcap", action="store_true", help="also write flight.pcap")
+    eventloop.add_argument(ap)
     ap.add_argument("--dashboard", action=argparse.BooleanOptionalAction, default=None,
                     help="live terminal dashboard (default: when stdout is a terminal)")
     ap.add_argument("--no-spawn-offsets", action="store_true",
@@ -59,10 +61,10 @@ def main(argv: list[str] | None = None) -> int:
         if show:
             with Dashboard() as dash:
                 run.on_cycle.append(dash)
-                summary = asyncio.run(run.run())
+                summary = eventloop.run(run.run(), args.event_loop)
         else:
             run.on_cycle.append(ProgressPrinter(prefix="gcs"))
-            summary = asyncio.run(run.run())
+            summary = eventloop.run(run.run(), args.event_loop)
     except (OSError, ValueError) as exc:
         print(f"gcs: {exc}", file=sys.stderr)
         return 2

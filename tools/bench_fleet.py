@@ -115,7 +115,8 @@ def _tlog_rates(path: Path, n: int) -> dict:
     return out
 
 
-def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | None = None) -> dict:
+def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | None = None,
+             event_loop: str = "asyncio") -> dict:
     """One fleet size, end to end; returns the measured figures and whether they pass."""
     tmp = Path(tempfile.mkdtemp(prefix=f"bench-fleet-{n}-", dir=keep))
     connect = [f"udpin:127.0.0.1:{GCS_PORT_BASE + i}" for i in range(n)]
@@ -131,10 +132,12 @@ def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | No
             [sys.executable, "-m", "vehicle_sim", "--count", str(count), "--first-index", str(first),
              "--vehicle-port", str(VEHICLE_PORT_BASE + first), "--gcs-port", str(GCS_PORT_BASE + first),
              "--spawn", spawn, "--rate", "LOCAL_POSITION_NED=50", "--rate", "ATTITUDE=10", "--quiet",
-             "--duration", str(formation_s + 150), "--stats-json", str(tmp / f"host{k}.json")],
+             "--duration", str(formation_s + 150), "--stats-json", str(tmp / f"host{k}.json"),
+             "--event-loop", event_loop],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
     run_dir = tmp / "run"
-    gcs = subprocess.Popen([sys.executable, "-m", "gcs", str(scenario_path), "--out", str(run_dir), "--no-dashboard"],
+    gcs = subprocess.Popen([sys.executable, "-m", "gcs", str(scenario_path), "--out", str(run_dir), "--no-dashboard",
+                            "--event-loop", event_loop],
                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     watcher = _PhaseWatcher(gcs, [gcs.pid] + [p.pid for p in sims])
     watcher.start()
@@ -156,7 +159,7 @@ def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | No
         path = tmp / f"host{k}.json"
         host_stats.append(json.loads(path.read_text()) if path.exists() else {})
     watcher.join(timeout=5)
-    result: dict = {"n": n, "shards": shards, "dir": str(tmp)}
+    result: dict = {"n": n, "shards": shards, "event_loop": event_loop, "dir": str(tmp)}
     summary_path = run_dir / "summary.json"
     if not summary_path.exists():
         result.update(ok=False, error=f"gcs wrote no summary (exit {gcs.returncode}): {gcs_err.strip()[-400:]}")
@@ -222,13 +225,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", type=int, nargs="+", default=[25, 100, 175, 250])
     ap.add_argument("--shards", type=int, default=1, help="vehicle-sim processes per fleet")
     ap.add_argument("--formation-s", type=float, default=15.0)
+    ap.add_argument("--event-loop", choices=("asyncio", "uvloop"), default="asyncio")
     ap.add_argument("--keep", type=Path, help="keep the run directories under this directory")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     results = []
     print(HEADER, flush=True)
     for n in args.sizes:
-        r = run_size(n, args.shards, args.formation_s, args.keep)
+        r = run_size(n, args.shards, args.formation_s, args.keep, args.event_loop)
         results.append(r)
         print(format_row(r), flush=True)
     passing = [r["n"] for r in results if r["ok"]]

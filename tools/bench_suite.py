@@ -73,6 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="smaller fleets and shorter flights (~3 min)")
     ap.add_argument("--fleet-sizes", type=int, nargs="+", help="real-time fleet sizes (default 50 100 175 250)")
     ap.add_argument("--shards", type=int, default=1, help="vehicle-sim processes in the real-time fleet")
+    ap.add_argument("--event-loop", choices=("asyncio", "uvloop"), default="asyncio",
+                    help="event loop of the real-time fleet's processes (uvloop: optional extra)")
     ap.add_argument("--skip", nargs="+", default=[], choices=["fleet", "batch", "formation", "protocol", "physics"])
     ap.add_argument("--json", type=Path, help="write every figure here")
     args = ap.parse_args(argv)
@@ -83,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         tmp = Path(tmp_name)
         if "fleet" not in args.skip:
             results["fleet"] = _part("real-time fleet (separate processes, real UDP)", bench_fleet.main,
-                                     ["--sizes", *map(str, sizes), "--shards", str(args.shards),
+                                     ["--sizes", *map(str, sizes), "--shards", str(args.shards), "--event-loop", args.event_loop,
                                       "--formation-s", "8" if args.quick else "15"], tmp, "fleet")
         if "batch" not in args.skip:
             results["batch"] = _part("batch (virtual clock, full MAVLink)", bench_batch.main,

@@ -14,13 +14,13 @@ Common options: --out DIR (run directory, default runs/<scenario>-<UTC time>), -
 from __future__ import annotations
 
 import argparse
-import asyncio
 import errno
 import signal
 import subprocess
 import sys
 from pathlib import Path
 
+from protocol import eventloop
 from gcs.progress import ProgressPrinter, print_summary
 from gcs.realtime import RealtimeRun, default_connections
 from gcs.rundir import RunDirError, make_run_dir
@@ -69,7 +69,8 @@ def cmd_run(args) -> int:
     run_dir = make_run_dir(args.out, scenario.name)
     for warning in scenario.warnings:
         print(f"formation: warning: {warning}", file=sys.stderr)
-    vehicles = subprocess.Popen(_vehicle_command(scenario), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    loop_args = ["--event-loop", args.event_loop] if args.event_loop else []
+    vehicles = subprocess.Popen(_vehicle_command(scenario) + loop_args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                 text=True, start_new_session=True)  # our Ctrl-C must not reach it directly
     print(f"formation: {scenario.n} simulated {scenario.mission.autopilot} vehicles started (pid {vehicles.pid}); "
           f"run directory {run_dir}", flush=True)
@@ -89,9 +90,9 @@ def cmd_run(args) -> int:
         if dashboard is not None:
             with dashboard:
                 run.on_cycle.append(dashboard)
-                summary = asyncio.run(run.run())
+                summary = eventloop.run(run.run(), args.event_loop)
         else:
-            summary = asyncio.run(run.run())
+            summary = eventloop.run(run.run(), args.event_loop)
     finally:
         vehicles.send_signal(signal.SIGINT)
         try:
@@ -154,6 +155,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--duration", type=float, help="formation phase length, s")
         p.add_argument("--seed", type=int, help="run seed (fault models); default the scenario's")
         p.add_argument("--pcap", action="store_true", help="also write flight.pcap")
+        if name == "run":
+            eventloop.add_argument(p)
         p.add_argument("--no-plots", action="store_true", help="skip the figures")
         if name == "run":
             p.add_argument("--no-dashboard", action="store_true", help="plain progress lines instead")

@@ -17,7 +17,7 @@ import signal
 import sys
 import time
 
-from protocol import layout
+from protocol import eventloop, layout
 from protocol.geo import GeoOrigin
 from protocol.udp import open_link, open_shared_link
 
@@ -89,6 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--physics-rate", type=float, default=500.0, help="physics rate, Hz (default 500)")
     ap.add_argument("--control-rate", type=float, default=100.0, help="autopilot tick, Hz (default 100)")
     ap.add_argument("--duration", type=float, help="stop after this many seconds (default: run until Ctrl-C)")
+    eventloop.add_argument(ap)
     ap.add_argument("--stats-json", metavar="PATH", help="write tick timing and CPU use here at exit (benchmarks)")
     ap.add_argument("--quiet", action="store_true", help="no status lines")
     return ap
@@ -176,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vehicle-sim: --count must be 1..{layout.MAX_VEHICLES}", file=sys.stderr)
         return 2
     try:
-        return asyncio.run(run(args))
+        return eventloop.run(run(args), args.event_loop)
     except ValueError as exc:  # configuration errors: say what is wrong, no traceback
         print(f"vehicle-sim: {exc}", file=sys.stderr)
         return 2

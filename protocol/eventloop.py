@@ -1,0 +1,39 @@
+"""Which asyncio event loop runs a real-time process: the standard one, or uvloop (optional extra).
+
+`--event-loop uvloop` on `vehicle-sim`, `gcs` and `formation run` (or MAVFORMATION_EVENT_LOOP=uvloop,
+which `formation run` also passes to the vehicles it starts). uvloop's datagram transport costs
+less per packet; `formation bench --event-loop uvloop` measures what it buys on this machine.
+"""
+from __future__ import annotations
+
+import asyncio
+import os
+from typing import Any, Coroutine
+
+CHOICES = ("asyncio", "uvloop")
+ENV = "MAVFORMATION_EVENT_LOOP"
+
+
+def default() -> str:
+    return os.environ.get(ENV, "asyncio") or "asyncio"
+
+
+def run(coro: Coroutine[Any, Any, Any], loop: str | None = None) -> Any:
+    """asyncio.run on the chosen loop; a clear error if uvloop is asked for but not installed."""
+    loop = loop or default()
+    if loop not in CHOICES:
+        coro.close()
+        raise ValueError(f"event loop must be one of {', '.join(CHOICES)}, got {loop!r}")
+    if loop == "uvloop":
+        try:
+            import uvloop
+        except ImportError:
+            coro.close()
+            raise ValueError("uvloop is not installed: pip install 'mavformation[uvloop]'") from None
+        return uvloop.run(coro)
+    return asyncio.run(coro)
+
+
+def add_argument(parser) -> None:
+    parser.add_argument("--event-loop", choices=CHOICES, default=None,
+                        help=f"asyncio event loop (default: ${ENV} or asyncio; uvloop is an optional extra)")
