@@ -167,6 +167,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_plot)
     from tools.linkem import add_subparser as add_linkem_parser  # UDP link emulator (tools/linkem.py)
     add_linkem_parser(sub)
+    from tools.wireshark import add_subparser as add_dissector_parser  # Wireshark dissector (tools/wireshark.py)
+    add_dissector_parser(sub)
     return ap
 
 
