@@ -17,7 +17,6 @@ import functools
 import math
 import random
 import re
-import shutil
 import signal
 import socket
 import statistics
@@ -35,6 +34,7 @@ from protocol.codec import mavlink
 from protocol.faults import FaultConfigError, build_model, link_rng
 from protocol.runner import LinkPath
 from tests.helpers import realtime_test, Sender, heartbeat_msg
+from tests.tshark import fields as tshark_fields
 from tools import linkem
 from tools.linkem import DOWNLINK, LINK_NAME, UPLINK, Direction, LinkEmulator, fault_spec, summary_text
 
@@ -490,20 +490,8 @@ def test_statistics_never_raise_and_forward_untouched(datagrams, source):
 
 # --------------------------------------------------------------------------------------------- 5. pcap
 
-def tshark_records(path: Path) -> list[dict[str, str]]:
-    """The UDP records of a pcap as tshark decodes them (checksum validation on), like test_recording."""
-    exe = shutil.which("tshark")
-    if exe is None:
-        pytest.fail("tshark is not installed: run `make system-deps` (apt-get install tshark)")
-    fields = ["ip.src", "ip.dst", "udp.srcport", "udp.dstport", "ip.ttl", "ip.checksum.status",
-              "udp.checksum.status", "udp.payload"]
-    args = [exe, "-r", str(path), "-o", "ip.check_checksum:TRUE", "-o", "udp.check_checksum:TRUE",
-            "-T", "fields", "-E", "separator=,"]
-    for field in fields:
-        args += ["-e", field]
-    proc = subprocess.run(args, capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr
-    return [dict(zip(fields, line.split(","))) for line in proc.stdout.splitlines()]
+PCAP_FIELDS = ["ip.src", "ip.dst", "udp.srcport", "udp.dstport", "ip.ttl", "ip.checksum.status",
+               "udp.checksum.status", "udp.payload"]
 
 
 @realtime_test()
@@ -522,7 +510,7 @@ async def test_pcap_records_both_directions_with_ttl_0_for_dropped(tmp_path):
         client.close()
     assert em.pcap.closed
 
-    records = tshark_records(pcap_path)
+    records = tshark_fields(pcap_path, PCAP_FIELDS, checksums=True)
     assert len(records) == summary["pcap"]["records"]
     listen_port, vehicle_side_port = (str(p) for p in ports)
     to_vehicle = [r for r in records if (r["udp.srcport"], r["udp.dstport"]) == (vehicle_side_port, str(vehicle.address[1]))]

@@ -2,9 +2,7 @@
 from __future__ import annotations
 
 import os
-import shutil
 import struct
-import subprocess
 from fractions import Fraction
 from pathlib import Path
 
@@ -13,55 +11,23 @@ from hypothesis import given, settings, strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from protocol.recording import PcapWriter, TlogWriter, _internet_checksum, read_tlog
+from tests.tshark import CHECKSUM_GOOD, epoch_to_us, fields, frame_numbers as tshark_frame_numbers, tshark
 
 T0_UNIX_S = 1_700_000_000.0
 GCS = ("127.0.0.1", 14550)
 
-# tshark invocations (other tests reuse these): checksum validation is off by default in Wireshark.
-TSHARK_CHECKSUM_PREFS = ["-o", "ip.check_checksum:TRUE", "-o", "udp.check_checksum:TRUE"]
 TSHARK_FIELDS = [
     "frame.number", "frame.time_epoch", "frame.len",
     "eth.src", "eth.dst", "eth.type",
     "ip.src", "ip.dst", "ip.ttl", "ip.id", "ip.flags.df", "ip.proto", "ip.checksum.status",
     "udp.srcport", "udp.dstport", "udp.length", "udp.checksum", "udp.checksum.status", "udp.payload",
 ]
-CHECKSUM_GOOD = "1"   # ip.checksum.status / udp.checksum.status: 0 bad, 1 good, 2 unverified
 
 
 # --- helpers ---------------------------------------------------------------------------------
 
-def tshark(*args: str) -> str:
-    """Run tshark and return stdout; fail (not skip) if it is missing, CI installs it."""
-    exe = shutil.which("tshark")
-    if exe is None:
-        pytest.fail("tshark is not installed: run `make system-deps` (apt-get install tshark)")
-    proc = subprocess.run([exe, *args], capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0, f"tshark {' '.join(args)} failed ({proc.returncode}): {proc.stderr}"
-    return proc.stdout
-
-
 def tshark_fields(path: Path, display_filter: str | None = None) -> list[dict[str, str]]:
-    args = ["-r", str(path), *TSHARK_CHECKSUM_PREFS, "-T", "fields", "-E", "separator=,", "-E", "occurrence=a"]
-    if display_filter is not None:
-        args += ["-Y", display_filter]
-    for field in TSHARK_FIELDS:
-        args += ["-e", field]
-    rows = [line.split(",") for line in tshark(*args).splitlines()]
-    assert all(len(row) == len(TSHARK_FIELDS) for row in rows), rows
-    return [dict(zip(TSHARK_FIELDS, row)) for row in rows]
-
-
-def tshark_frame_numbers(path: Path, display_filter: str) -> list[int]:
-    out = tshark("-r", str(path), *TSHARK_CHECKSUM_PREFS, "-Y", display_filter, "-T", "fields", "-e", "frame.number")
-    return [int(line) for line in out.split()]
-
-
-def epoch_to_us(text: str) -> int:
-    """tshark's frame.time_epoch ("1700000000.123456000") as integer µs, without going through float."""
-    seconds, _, fraction = text.partition(".")
-    nanoseconds = int(fraction.ljust(9, "0"))
-    assert nanoseconds % 1000 == 0, text
-    return int(seconds) * 1_000_000 + nanoseconds // 1000
+    return fields(path, TSHARK_FIELDS, display_filter=display_filter, checksums=True)
 
 
 def exact_us(t_unix_s: float) -> int:

@@ -13,17 +13,15 @@ from __future__ import annotations
 import asyncio
 import functools
 import os
-import shutil
 import socket
-import subprocess
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Callable
 
 import pytest
 
 from tests.helpers import realtime_test
+from tests.tshark import fields as tshark_fields
 
 from protocol import udp
 from protocol.codec import mavlink, new_mav
@@ -738,17 +736,7 @@ async def test_tcp_client_split_frame_heartbeats_command_and_reconnect(monkeypat
 
 # --------------------------------------------------------------------------------------------- 8. recording
 
-def tshark_udp_records(path: Path) -> list[dict[str, str]]:
-    exe = shutil.which("tshark")
-    if exe is None:
-        pytest.fail("tshark is not installed: run `make system-deps` (apt-get install tshark)")
-    fields = ["ip.src", "ip.dst", "udp.srcport", "udp.dstport", "ip.ttl", "frame.time_epoch", "udp.payload"]
-    args = [exe, "-r", str(path), "-T", "fields", "-E", "separator=,"]
-    for field in fields:
-        args += ["-e", field]
-    proc = subprocess.run(args, capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr
-    return [dict(zip(fields, line.split(","))) for line in proc.stdout.splitlines()]
+UDP_FIELDS = ["ip.src", "ip.dst", "udp.srcport", "udp.dstport", "ip.ttl", "frame.time_epoch", "udp.payload"]
 
 
 def test_tlog_and_pcap_recorded_by_the_real_driver(tmp_path, read_with_mavutil):
@@ -801,7 +789,7 @@ def test_tlog_and_pcap_recorded_by_the_real_driver(tmp_path, read_with_mavutil):
     assert info["t_start"] - 0.01 <= stamps[0] and stamps[-1] <= info["t_end"] + 0.01
 
     # pcap: both directions, right addresses and ports, the same bytes, nothing marked dropped.
-    records = tshark_udp_records(pcap_path)
+    records = tshark_fields(pcap_path, UDP_FIELDS)
     out = [r for r in records if (r["udp.srcport"], r["udp.dstport"]) == (str(gcs_port), str(vehicle_port))]
     inc = [r for r in records if (r["udp.srcport"], r["udp.dstport"]) == (str(vehicle_port), str(gcs_port))]
     assert len(out) + len(inc) == len(records) and out and inc

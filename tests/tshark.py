@@ -1,0 +1,160 @@
+"""tshark and dumpcap for the tests: decode capture files to rows of fields, capture live on loopback.
+
+tshark and dumpcap are required, not optional: CI installs them (`make system-deps`), so a missing
+binary fails the test instead of skipping it. What may legitimately be missing is the right to
+capture (not root, no capabilities on dumpcap): live captures skip with the reason then.
+"""
+from __future__ import annotations
+
+import os
+import re
+import select
+import shutil
+import signal
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import pytest
+
+from tools.wireshark import capture_filter, decode_as_args
+
+# Wireshark does not validate IP/UDP checksums unless asked.
+CHECKSUM_PREFS = ["-o", "ip.check_checksum:TRUE", "-o", "udp.check_checksum:TRUE"]
+CHECKSUM_GOOD = "1"   # ip.checksum.status / udp.checksum.status: 0 bad, 1 good, 2 unverified
+AGGREGATOR = "|"      # joins the values of a field that occurs more than once in a frame
+
+
+def _exe(name: str) -> str:
+    exe = shutil.which(name)
+    if exe is None:
+        pytest.fail(f"{name} is not installed: run `make system-deps` (apt-get install tshark)")
+    return exe
+
+
+def tshark(*args: str) -> str:
+    """Run tshark and return stdout; fail (not skip) if it is missing, CI installs it."""
+    proc = subprocess.run([_exe("tshark"), *args], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, f"tshark {' '.join(args)} failed ({proc.returncode}): {proc.stderr}"
+    return proc.stdout
+
+
+def fields(path: Path, names: Sequence[str], *, display_filter: str | None = None, checksums: bool = False,
+           extra: Sequence[str] = ()) -> list[dict[str, str]]:
+    """One dict per frame of `path`: field name -> tshark's text ("" if absent; repeated values joined by "|")."""
+    args = ["-r", str(path), *(CHECKSUM_PREFS if checksums else []), *extra,
+            "-T", "fields", "-E", "separator=/t", "-E", "occurrence=a", "-E", f"aggregator={AGGREGATOR}"]
+    if display_filter is not None:
+        args += ["-Y", display_filter]
+    for name in names:
+        args += ["-e", name]
+    rows = [line.split("\t") for line in tshark(*args).splitlines()]
+    assert all(len(row) == len(names) for row in rows), rows[:5]
+    return [dict(zip(names, row)) for row in rows]
+
+
+def frame_numbers(path: Path, display_filter: str, *, checksums: bool = True, extra: Sequence[str] = ()) -> list[int]:
+    out = tshark("-r", str(path), *(CHECKSUM_PREFS if checksums else []), *extra, "-Y", display_filter,
+                 "-T", "fields", "-e", "frame.number")
+    return [int(line) for line in out.split()]
+
+
+def mavlink_fields(path: Path, lua: Path, ports: Iterable[int], names: Sequence[str], **kw) -> list[dict[str, str]]:
+    """`fields` with the generated MAVLink dissector loaded and UDP on `ports` decoded as MAVLink."""
+    return fields(path, names, extra=decode_as_args(ports, lua), **kw)
+
+
+def epoch_to_us(text: str) -> int:
+    """tshark's frame.time_epoch ("1700000000.123456000") as integer µs, without going through float."""
+    seconds, _, fraction = text.partition(".")
+    nanoseconds = int(fraction.ljust(9, "0"))
+    assert nanoseconds % 1000 == 0, text
+    return int(seconds) * 1_000_000 + nanoseconds // 1000
+
+
+# --- live capture ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class CaptureStats:
+    captured: int   # packets dumpcap wrote
+    received: int   # packets the kernel handed to the capture
+    dropped: int    # packets the kernel dropped before dumpcap could read them
+
+
+_NO_PERMISSION = re.compile(r"permission|not permitted|privileges|capabilit", re.IGNORECASE)
+
+
+def read_until(fd: int, needle: bytes, timeout_s: float, alive=lambda: True) -> bytes:
+    """Read a pipe until `needle` appears; returns what was read. Raises TimeoutError or EOFError."""
+    seen = b""
+    deadline = time.monotonic() + timeout_s
+    while needle not in seen:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError(f"{needle!r} not seen within {timeout_s} s; got {seen!r}")
+        ready, _, _ = select.select([fd], [], [], left)
+        if ready:
+            chunk = os.read(fd, 4096)
+            if not chunk:
+                raise EOFError(seen.decode(errors="replace"))
+            seen += chunk
+        elif not alive():
+            raise EOFError(seen.decode(errors="replace"))
+    return seen
+
+
+class LiveCapture:
+    """dumpcap on `interface` with a BPF filter for `ports`, writing pcapng to `path`.
+
+    `start()` returns once dumpcap reports "Capturing on" (the filter is attached then); it skips the
+    test if this machine does not let us capture. `stop()` sends SIGINT, as Ctrl-C would, so dumpcap
+    flushes and closes the file, and returns its packet counts."""
+
+    def __init__(self, path: Path, ports: Iterable[int], interface: str = "lo") -> None:
+        self.path = Path(path)
+        self.filter = capture_filter(ports)
+        self.interface = interface
+        self.proc: subprocess.Popen | None = None
+        self.stats: CaptureStats | None = None
+
+    def start(self, timeout_s: float = 15.0) -> "LiveCapture":
+        exe = _exe("dumpcap")
+        self.proc = subprocess.Popen([exe, "-i", self.interface, "-f", self.filter, "-w", str(self.path), "-q"],
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        try:
+            read_until(self.proc.stderr.fileno(), b"Capturing on", timeout_s, lambda: self.proc.poll() is None)
+        except EOFError as exc:
+            self.proc.wait(timeout=5)
+            message = str(exc).strip() or f"exit status {self.proc.returncode}"
+            if _NO_PERMISSION.search(message):
+                pytest.skip(f"dumpcap cannot capture on {self.interface} here (needs root or "
+                            f"CAP_NET_RAW+CAP_NET_ADMIN on dumpcap): {message}")
+            pytest.fail(f"dumpcap -i {self.interface} -f {self.filter!r} did not start: {message}")
+        except TimeoutError:
+            self.proc.kill()
+            self.proc.wait()
+            raise
+        return self
+
+    def stop(self) -> CaptureStats:
+        if self.stats is not None:
+            return self.stats
+        assert self.proc is not None, "capture not started"
+        self.proc.send_signal(signal.SIGINT)
+        _, err = self.proc.communicate(timeout=15)
+        text = err.decode(errors="replace")
+        assert self.proc.returncode == 0, f"dumpcap exited with {self.proc.returncode}: {text}"
+        captured = re.search(r"Packets captured: (\d+)", text)
+        counts = re.search(r"received/dropped on interface '[^']*': (\d+)/(\d+)", text)
+        assert captured and counts, f"unexpected dumpcap report: {text}"
+        self.stats = CaptureStats(int(captured.group(1)), int(counts.group(1)), int(counts.group(2)))
+        return self.stats
+
+    def __enter__(self) -> "LiveCapture":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.stop()
