@@ -15,7 +15,7 @@ import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import pytest
 
@@ -86,31 +86,16 @@ class CaptureStats:
 _NO_PERMISSION = re.compile(r"permission|not permitted|privileges|capabilit", re.IGNORECASE)
 
 
-def read_until(fd: int, needle: bytes, timeout_s: float, alive=lambda: True) -> bytes:
-    """Read a pipe until `needle` appears; returns what was read. Raises TimeoutError or EOFError."""
-    seen = b""
-    deadline = time.monotonic() + timeout_s
-    while needle not in seen:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise TimeoutError(f"{needle!r} not seen within {timeout_s} s; got {seen!r}")
-        ready, _, _ = select.select([fd], [], [], left)
-        if ready:
-            chunk = os.read(fd, 4096)
-            if not chunk:
-                raise EOFError(seen.decode(errors="replace"))
-            seen += chunk
-        elif not alive():
-            raise EOFError(seen.decode(errors="replace"))
-    return seen
-
-
 class LiveCapture:
     """dumpcap on `interface` with a BPF filter for `ports`, writing pcapng to `path`.
 
-    `start()` returns once dumpcap reports "Capturing on" (the filter is attached then); it skips the
-    test if this machine does not let us capture. `stop()` sends SIGINT, as Ctrl-C would, so dumpcap
-    flushes and closes the file, and returns its packet counts."""
+    dumpcap says "Capturing on ..." a few tens of ms before its filter really sees packets (measured:
+    the first two of a burst of datagrams 10 ms apart were missed), so `start(probe)` also sends
+    probe datagrams (`probe()` sends one to a filtered port) until dumpcap counts one ("Packets: N"
+    on stderr). Machines that do not let us capture skip the test. `stop()` sends SIGINT, as Ctrl-C
+    would, so dumpcap flushes and closes the file, and returns its packet counts."""
+
+    PROBE_EVERY_S = 0.02
 
     def __init__(self, path: Path, ports: Iterable[int], interface: str = "lo") -> None:
         self.path = Path(path)
@@ -118,13 +103,42 @@ class LiveCapture:
         self.interface = interface
         self.proc: subprocess.Popen | None = None
         self.stats: CaptureStats | None = None
+        self.probes_sent = 0
+        self._stderr = b""
 
-    def start(self, timeout_s: float = 15.0) -> "LiveCapture":
+    def _read_stderr_until(self, needle: bytes, timeout_s: float) -> bool:
+        """Read dumpcap's stderr until `needle` shows up (True) or `timeout_s` passes (False); EOFError if it exits."""
+        deadline = time.monotonic() + timeout_s
+        fd = self.proc.stderr.fileno()
+        while needle not in self._stderr:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            ready, _, _ = select.select([fd], [], [], left)
+            if ready:
+                chunk = os.read(fd, 4096)
+                if not chunk:
+                    raise EOFError(self._stderr.decode(errors="replace"))
+                self._stderr += chunk
+        return True
+
+    def start(self, probe: Callable[[], None] | None = None, timeout_s: float = 15.0) -> "LiveCapture":
         exe = _exe("dumpcap")
-        self.proc = subprocess.Popen([exe, "-i", self.interface, "-f", self.filter, "-w", str(self.path), "-q"],
+        self.proc = subprocess.Popen([exe, "-i", self.interface, "-f", self.filter, "-w", str(self.path)],
                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         try:
-            read_until(self.proc.stderr.fileno(), b"Capturing on", timeout_s, lambda: self.proc.poll() is None)
+            if not self._read_stderr_until(b"Capturing on", timeout_s):
+                raise TimeoutError(f"dumpcap did not start capturing within {timeout_s} s: {self._stderr!r}")
+            if probe is not None:
+                deadline = time.monotonic() + timeout_s
+                while True:
+                    probe()
+                    self.probes_sent += 1
+                    if self._read_stderr_until(b"Packets: ", self.PROBE_EVERY_S):
+                        break
+                    if time.monotonic() > deadline:
+                        raise TimeoutError(f"dumpcap captured none of {self.probes_sent} probes "
+                                           f"(filter {self.filter!r}) within {timeout_s} s")
         except EOFError as exc:
             self.proc.wait(timeout=5)
             message = str(exc).strip() or f"exit status {self.proc.returncode}"
@@ -132,7 +146,7 @@ class LiveCapture:
                 pytest.skip(f"dumpcap cannot capture on {self.interface} here (needs root or "
                             f"CAP_NET_RAW+CAP_NET_ADMIN on dumpcap): {message}")
             pytest.fail(f"dumpcap -i {self.interface} -f {self.filter!r} did not start: {message}")
-        except TimeoutError:
+        except BaseException:
             self.proc.kill()
             self.proc.wait()
             raise
@@ -144,7 +158,7 @@ class LiveCapture:
         assert self.proc is not None, "capture not started"
         self.proc.send_signal(signal.SIGINT)
         _, err = self.proc.communicate(timeout=15)
-        text = err.decode(errors="replace")
+        text = (self._stderr + err).decode(errors="replace")
         assert self.proc.returncode == 0, f"dumpcap exited with {self.proc.returncode}: {text}"
         captured = re.search(r"Packets captured: (\d+)", text)
         counts = re.search(r"received/dropped on interface '[^']*': (\d+)/(\d+)", text)
@@ -152,9 +166,7 @@ class LiveCapture:
         self.stats = CaptureStats(int(captured.group(1)), int(counts.group(1)), int(counts.group(2)))
         return self.stats
 
-    def __enter__(self) -> "LiveCapture":
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
+    def close(self) -> None:
+        """Stop if still running (on the way out of a failed test)."""
         if self.proc is not None and self.proc.poll() is None:
             self.stop()
