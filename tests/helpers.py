@@ -34,10 +34,10 @@ def command_long_msg(target_system: int, command: int, *params: float, target_co
     return mavlink.MAVLink_command_long_message(target_system, target_component, command, 0, *p)
 
 
-def free_consecutive_ports(n: int) -> int:
+def free_consecutive_ports(n: int, first: int = 36000) -> int:
     """A base port with n free consecutive UDP ports on 127.0.0.1 above it (tests of processes that
-    take a base port and count up)."""
-    for base in range(36000, 40000, n):
+    take a base port and count up), searching from `first`."""
+    for base in range(first, first + 4000, n):
         socks = []
         try:
             for k in range(n):

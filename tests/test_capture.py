@@ -43,7 +43,8 @@ UPLINK_LOSS = 0.2
 FORMATION_S = 3.0
 TOLERANCE = 0.10          # rates and intervals: within 10 %
 ALPHA = 1e-3              # binomial check: rejects a correct loss model 1 time in 1000
-PROBE_ID = (250, 250)     # a heartbeat sent before the fleet starts, to prove the capture was live
+PROBE_ID = (250, 250)     # heartbeats sent before the fleet starts, to prove the capture was live
+PORTS_FROM = 24500           # below Linux ephemeral ports (32768+) and clear of protocol/layout.py
 
 # The paper's circle with three vehicles, low (a short climb and landing) and briefly in formation.
 # ATTITUDE is requested at 20 Hz, not the vehicles' default 10 Hz, so that the request shows.
@@ -156,9 +157,11 @@ def start_vehicles(scenario: Scenario, gcs_port: int, vehicle_port: int) -> subp
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
 
-def send_probe(port: int) -> None:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.sendto(Sender(*PROBE_ID).heartbeat(), ("127.0.0.1", port))
+def probe_socket(port: int) -> socket.socket:
+    """Bound to the probe port for the whole capture, so that no other process's traffic can use it."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", port))
+    return s
 
 
 @pytest.fixture(scope="module")
@@ -169,13 +172,16 @@ def flight(tmp_path_factory) -> Flight:
     scenario_path.write_text(SCENARIO_TOML)
     scenario = load(scenario_path)
     assert scenario.n == N
-    base = free_consecutive_ports(2 * N + 1)
+    # Away from where other tests look for ports (36000 up) and from ephemeral source ports: only this
+    # flight's traffic matches the capture filter.
+    base = free_consecutive_ports(2 * N + 1, first=PORTS_FROM)
     gcs_ports = [base + k for k in range(N)]
     vehicle_ports = [base + N + k for k in range(N)]
     probe_port = base + 2 * N
     live_path, run_dir = tmp / "live.pcapng", tmp / "run"
     capture = LiveCapture(live_path, [*gcs_ports, *vehicle_ports, probe_port])
-    capture.start(probe=lambda: send_probe(probe_port))
+    probe, sender = probe_socket(probe_port), Sender(*PROBE_ID)
+    capture.start(probe=lambda: probe.sendto(sender.heartbeat(), ("127.0.0.1", probe_port)))
     try:
         vehicles = start_vehicles(scenario, gcs_ports[0], vehicle_ports[0])
         try:
@@ -188,6 +194,7 @@ def flight(tmp_path_factory) -> Flight:
         stats = capture.stop()
     finally:
         capture.close()
+        probe.close()
     assert gcs.returncode == 0, gcs.stdout + gcs.stderr + vehicle_err
     assert "phase done: all landed" in gcs.stdout, gcs.stdout
     ports = [*gcs_ports, *vehicle_ports, probe_port]
