@@ -13,15 +13,16 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e '.[test]'
 	touch $@
 
-# tshark decodes the pcap files our recorder writes (tests assert on its output).
+# tshark decodes the pcap files our recorder writes and dumpcap captures live flights on lo (tests
+# assert on both). dumpcap comes with wireshark-common; the preseed keeps it non-setuid, no prompt.
 system-deps:
-	@command -v tshark >/dev/null 2>&1 || { \
+	@command -v tshark >/dev/null 2>&1 && command -v dumpcap >/dev/null 2>&1 || { \
 	  if [ "$$(id -u)" = 0 ]; then \
-	    echo "installing tshark (Debian package)"; \
+	    echo "installing tshark and dumpcap (Debian packages tshark, wireshark-common)"; \
 	    echo "wireshark-common wireshark-common/install-setuid boolean false" | debconf-set-selections; \
 	    DEBIAN_FRONTEND=noninteractive apt-get update -qq && \
-	    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends tshark >/dev/null; \
-	  else echo "tshark missing: run 'sudo make system-deps' (apt-get install tshark)"; exit 1; fi; }
+	    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends tshark wireshark-common >/dev/null; \
+	  else echo "tshark/dumpcap missing: run 'sudo make system-deps' (apt-get install tshark)"; exit 1; fi; }
 
 # The main job: the paper's 4-UAV formation, simulated vehicles + ground station over real UDP.
 run: $(VENV)/.installed
