@@ -121,6 +121,24 @@ def start_mavproxy(master_port: int, out_ports: list[int], state_dir: Path, *ext
                             stderr=subprocess.STDOUT, text=True, bufsize=1)
 
 
+def start_listening_mavproxy(out_ports, state_dir: Path, *extra: str, free_ports: int = 1):
+    """MAVProxy with its master port bound, before any vehicle sends to it: (process, console, port).
+
+    `out_ports(master_port)` gives the --out ports; free_ports: how many free consecutive ports
+    from master_port up it may use.
+
+    A port found free can be taken before MAVProxy binds it (other tests on this machine draw from
+    the same range), so a start that fails with EADDRINUSE is retried on another port."""
+    for _attempt in range(3):
+        port = free_consecutive_ports(free_ports)
+        proc = start_mavproxy(port, out_ports(port), state_dir, *extra)
+        console = Console(proc)
+        if "Waiting for heartbeat" in console.expect(r"Waiting for heartbeat|Failed to connect", 20).group(0):
+            return proc, console, port
+        stop(proc)
+    pytest.fail("MAVProxy could not bind a master port; its last lines:\n" + "\n".join(console.lines[-10:]))
+
+
 def stop(proc: subprocess.Popen) -> None:
     if proc.poll() is None:
         proc.terminate()
@@ -135,14 +153,12 @@ class Session:
     """One vehicle, one MAVProxy reading commands from its stdin, one tap on a second output."""
 
     def __init__(self, tmp_path: Path, autopilot: str, *vehicle_args: str) -> None:
-        self.master_port = free_consecutive_ports(1)
         self.tap = Tap()
+        self.mavproxy, self.console, self.master_port = start_listening_mavproxy(
+            lambda _: [self.tap.port], tmp_path, "--state-basedir", str(tmp_path), "--aircraft", "sim",
+            "--default-modules", "param,arm,mode,cmdlong")
         self.vehicles = start_vehicles(1, autopilot, self.master_port, "0,0", tmp_path / "vehicles.log",
                                        *vehicle_args)
-        self.mavproxy = start_mavproxy(self.master_port, [self.tap.port], tmp_path, "--state-basedir",
-                                       str(tmp_path), "--aircraft", "sim", "--default-modules",
-                                       "param,arm,mode,cmdlong")
-        self.console = Console(self.mavproxy)
 
     def send(self, command: str) -> None:
         self.mavproxy.stdin.write(command + "\n")
@@ -238,14 +254,13 @@ def test_mavproxy_mode_guided_arm_and_takeoff_an_ardupilot_vehicle(tmp_path):
 
 def test_ground_station_flies_the_fleet_through_mavproxy(tmp_path):
     """vehicles --shared--> MAVProxy --master; MAVProxy --out --> our ground station (one shared link)."""
-    master_port = free_consecutive_ports(2)
-    gcs_port = master_port + 1
     run_dir = tmp_path / "run"
-    vehicles = start_vehicles(4, "px4", master_port, "0,2;-2,0;0,-2;2,0", tmp_path / "vehicles.log")
     # --streamrate -1: MAVProxy requests no telemetry streams of its own; the ground station sets them.
-    mavproxy = start_mavproxy(master_port, [gcs_port], tmp_path, "--non-interactive", "--no-state",
-                              "--streamrate", "-1", "--default-modules", "")
-    console = Console(mavproxy)
+    mavproxy, console, master_port = start_listening_mavproxy(
+        lambda port: [port + 1], tmp_path, "--non-interactive", "--no-state", "--streamrate", "-1",
+        "--default-modules", "", free_ports=2)
+    gcs_port = master_port + 1
+    vehicles = start_vehicles(4, "px4", master_port, "0,2;-2,0;0,-2;2,0", tmp_path / "vehicles.log")
     try:
         gcs = subprocess.run([sys.executable, "-m", "gcs", "scenarios/paper_4_circle.toml", "--connect",
                               f"udpin:127.0.0.1:{gcs_port}", "--duration", "8", "--out", str(run_dir),
