@@ -13,7 +13,9 @@ is not a valid MAVLink 2 message into a counted drop reason:
 * payload length 0: the spec always sends the first payload byte, and pymavlink would otherwise
   zero-fill and deliver an all-zero message (e.g. "fly to 0,0,0 in frame 0");
 * MAVLink 1 frames, unless accepted explicitly;
-* truncated frames at the end of a datagram.
+* truncated frames at the end of a datagram;
+* with a `verifier` (protocol.signing.SignatureVerifier): frames whose signature, timestamp or
+  lack of signature it refuses, checked on the frame's exact bytes before the message is handed on.
 
 After a frame fails to decode, the parser moves to the byte after that frame's magic, so an
 inflated length byte cannot swallow the valid packets that follow it in the same datagram.
@@ -40,7 +42,10 @@ DROP_REASONS = (
     "bad_crc",
     "bad_length",
     "bad_incompat_flags",
-    "bad_signature",
+    "bad_signature",  # signing: forged, corrupted or signed with another key
+    "unsigned",  # signing: no signature and not on the allow-list
+    "replayed",  # signing: timestamp not newer than its stream's last accepted one
+    "stale_timestamp",  # signing: a new stream more than a minute behind our timestamp
     "undecodable",
     "truncated",
     "unknown_msgid",
@@ -92,20 +97,25 @@ class FrameParser:
 
     `datagram_framing=True` (UDP): every datagram holds whole packets, so bytes left over at its end
     are a truncated frame and are dropped. `False` (TCP): a frame may continue in the next chunk.
+    `verifier`: signing is on; it may be shared by many parsers (one per process).
     """
 
-    __slots__ = ("_mav", "datagram_framing", "accept_mavlink1", "drops", "_resyncing")
+    __slots__ = ("_mav", "datagram_framing", "accept_mavlink1", "drops", "_resyncing", "verifier", "_now")
 
-    def __init__(self, datagram_framing: bool = True, accept_mavlink1: bool = False) -> None:
+    def __init__(self, datagram_framing: bool = True, accept_mavlink1: bool = False, verifier=None) -> None:
         self._mav = new_mav(0, 0)
         self.datagram_framing = datagram_framing
         self.accept_mavlink1 = accept_mavlink1
         self.drops: Counter[str] = Counter()
         self._resyncing = False
+        self.verifier = verifier
+        self._now: float | None = None
 
-    def feed(self, data: bytes) -> list[mavlink.MAVLink_message]:
-        """Valid messages in `data`, in order; everything else is counted in `drops`."""
+    def feed(self, data: bytes, now: float | None = None) -> list[mavlink.MAVLink_message]:
+        """Valid messages in `data`, in order; everything else is counted in `drops`. `now` is only
+        needed with a verifier (the new-stream timestamp rule); without it the verifier's clock is read."""
         out: list[mavlink.MAVLink_message] = []
+        self._now = now
         try:
             if self.datagram_framing:
                 self._resyncing = False
@@ -176,6 +186,8 @@ class FrameParser:
             self.drops["empty_payload"] += 1
         elif m._msgbuf[0] == MAGIC_V1 and not self.accept_mavlink1:
             self.drops["mavlink1"] += 1
+        elif self.verifier is not None and (reason := self.verifier.check(m._msgbuf, self._now)) is not None:
+            self.drops[reason] += 1  # a whole, well-formed frame: the scan goes on after it
         else:
             out.append(m)
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass
-from typing import Callable, Hashable, Iterable
+from typing import Any, Callable, Hashable, Iterable
 
 from .codec import FrameParser, mavlink, new_mav
 from .commands import CommandTracker, PendingCommand
@@ -52,6 +52,10 @@ class EndpointConfig:
     command_retries: int = 3
     accept_mavlink1: bool = False
     """MAVLink 1 frames are dropped (counted as 'mavlink1') unless this is set."""
+    signing: Any = None
+    """A protocol.signing.LinkSigner: sign every frame we send and verify every frame we receive
+    (drops counted per address as 'unsigned', 'bad_signature', 'replayed', 'stale_timestamp').
+    None: no signing."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.system_id <= 255:
@@ -80,6 +84,8 @@ class Endpoint:
         self._broadcast: tuple[Address, ...] = ()
         self._rebuild_broadcast()
         self._outbox: list[tuple[bytes, Address]] = []
+        self._sign = config.signing.sign if config.signing is not None else None
+        self._verifier = config.signing.verifier if config.signing is not None else None
         if config.heartbeat_interval_s is not None:
             self.streams.register(_ID_HEARTBEAT, self._default_heartbeat, config.heartbeat_interval_s, now)
 
@@ -95,12 +101,12 @@ class Endpoint:
     def _receive(self, data: bytes, source: Address, now: float, datagram: bool) -> list[mavlink.MAVLink_message]:
         parser = self._parsers.get(source)
         if parser is None:
-            parser = self._parsers[source] = FrameParser(datagram, self.config.accept_mavlink1)
+            parser = self._parsers[source] = FrameParser(datagram, self.config.accept_mavlink1, self._verifier)
             self.addresses[source] = AddressStats(drops=parser.drops)
         stats = self.addresses[source]
         stats.datagrams += 1
         stats.bytes += len(data)
-        return self.receive_messages(parser.feed(data), source, now)
+        return self.receive_messages(parser.feed(data, now), source, now)
 
     def receive_messages(self, msgs: list, source: Address, now: float) -> list[mavlink.MAVLink_message]:
         """Accept messages another parser already validated (a link shared by many endpoints
@@ -157,6 +163,8 @@ class Endpoint:
         """Encode with our ids and next sequence number; queue for the target (or everyone)."""
         mav = self.mav
         data = msg.pack(mav)
+        if self._sign is not None:
+            data = self._sign(data)  # protocol/signing.py: on the packed bytes
         mav.seq = (mav.seq + 1) & 0xFF
         self.packets_sent += 1
         self.bytes_sent += len(data)

@@ -230,6 +230,7 @@ class SharedLinkRunner:
         self.transmit = transmit
         self.epoch_offset_s = epoch_offset_s
         self.runners: dict[int, EndpointRunner] = {}
+        self.verifier = None  # the endpoints' signature verifier: each frame is verified once, here
         self.parsers: dict[Address, Any] = {}
         self.addresses: dict[Address, Any] = {}
 
@@ -237,6 +238,13 @@ class SharedLinkRunner:
             tlog: PacketLog | None = None, timers: bool = True) -> EndpointRunner:
         if endpoint.system_id in self.runners:
             raise ValueError(f"system {endpoint.system_id} is already on this shared link")
+        signing = endpoint.config.signing
+        verifier = signing.verifier if signing is not None else None
+        if self.runners and verifier is not self.verifier:
+            raise ValueError("every endpoint on a shared link must use the same signing (one Signing per process)")
+        self.verifier = verifier
+        for parser in self.parsers.values():
+            parser.verifier = verifier
         runner = EndpointRunner(endpoint, self.scheduler, self.transmit, on_messages, tlog, self.epoch_offset_s,
                                 timers)
         self.runners[endpoint.system_id] = runner
@@ -245,15 +253,15 @@ class SharedLinkRunner:
     def deliver(self, datagram: bytes, source: Address) -> None:
         parser = self.parsers.get(source)
         if parser is None:
-            parser = self.parsers[source] = self._parser_cls(True)
+            parser = self.parsers[source] = self._parser_cls(True, verifier=self.verifier)
             self.addresses[source] = self._stats_cls(drops=parser.drops)
         stats = self.addresses[source]
         stats.datagrams += 1
         stats.bytes += len(datagram)
-        msgs = parser.feed(datagram)
+        now = self.scheduler.time()
+        msgs = parser.feed(datagram, now)
         if not msgs:
             return
-        now = self.scheduler.time()
         by_target: dict[int | None, list] = {}
         for m in msgs:
             target = getattr(m, "target_system", 0) or None
