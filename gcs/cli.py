@@ -4,6 +4,7 @@
     gcs scenarios/paper_4_circle.toml --connect udpin:0.0.0.0:14550       # all on one shared link
     gcs scenarios/paper_4_circle.toml --connect udpin:0.0.0.0:14540 --connect udpin:0.0.0.0:14541 ...
     gcs scenarios/paper_4_circle.toml --connect tcp:127.0.0.1:5760        # ArduPilot SITL
+    gcs scenarios/paper_4_circle.toml --signing-key fleet.key   # MAVLink 2 signing (vehicles need the key too)
 
 Start the vehicles first (e.g. `vehicle-sim --count 4`, PX4 SITL, ArduPilot SITL, real ones).
 Ctrl-C lands the fleet; a second Ctrl-C stops at once. Logs are closed either way.
@@ -32,6 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--pcap", action="store_true", help="also write flight.pcap")
     ap.add_argument("--dashboard", action=argparse.BooleanOptionalAction, default=None,
                     help="live terminal dashboard (default: when stdout is a terminal)")
+    ap.add_argument("--signing-key", metavar="FILE",
+                    help="sign and verify with this 32-byte key file (overrides the scenario's [signing] key_file)")
     ap.add_argument("--no-spawn-offsets", action="store_true",
                     help="place each vehicle's local frame from its GPS origin/home instead of the scenario's "
                          "spawn points (real vehicles)")
@@ -46,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
             if args.duration <= 0:
                 raise ScenarioError("--duration: must be > 0")
             scenario = scenario.with_overrides(duration_s=args.duration)
+        if args.signing_key:
+            scenario = scenario.with_signing_key(args.signing_key)
         run_dir = make_run_dir(args.out, scenario.name)
     except (ScenarioError, RunDirError) as exc:
         print(f"gcs: {exc}", file=sys.stderr)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 import sys
 
+from .signing_report import summary_line
+
 
 class ProgressPrinter:
     def __init__(self, every_s: float = 5.0, stream=None, prefix: str = "gcs") -> None:
@@ -52,5 +54,8 @@ def print_summary(summary: dict, run_dir, stream=None) -> None:
               f"max tilt {v['max_tilt_deg']} deg", file=stream)
     print(f"  {summary.get('duration_s')} s of formation flight, wall {summary.get('wall_time_s')} s, "
           f"real-time factor {summary.get('realtime_factor')}", file=stream)
+    signing = summary_line(summary.get("signing", {}))
+    if signing:
+        print(signing, file=stream)
     if run_dir:
         print(f"  run directory: {run_dir}", file=stream)

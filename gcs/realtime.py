@@ -5,7 +5,8 @@ dashboard. Shared by `gcs` and `formation run`.
 Links: by default vehicle i is expected on the PX4 layout's ground-station port (udpin on 14540+i).
 One connection string for all vehicles means a shared link (e.g. udpin:0.0.0.0:14550); one per
 vehicle, in sysid order, otherwise. The scenario's fault models are applied at the ground station:
-uplink on what it sends, downlink on what it receives.
+uplink on what it sends, downlink on what it receives. With the scenario's `[signing]` every link
+signs (link id k for the k-th connection) and verifies; one timestamp source serves them all.
 """
 from __future__ import annotations
 
@@ -19,12 +20,14 @@ from protocol import layout
 from protocol.endpoint import Endpoint, EndpointConfig
 from protocol.faults import build_link, link_rng
 from protocol.recording import PcapWriter, TlogWriter
+from protocol.signing import Signing
 from protocol.udp import open_link
 
 from .fleet import Fleet
 from .runlog import RunRecorder, write_json
 from .rundir import write_resolved_scenario
 from .scenario import Scenario
+from .signing_report import SigningMonitor, signing_summary
 from .station import GroundStation
 
 GCS_SYSID, GCS_COMPID = 255, 190
@@ -51,6 +54,7 @@ class RealtimeRun:
         self.pcap = pcap
         self.spawn_offsets = spawn_offsets
         self.links = []
+        self.signing: Signing | None = None
         self.station: GroundStation | None = None
         self.interrupts = 0
         self.on_cycle: list[Callable] = []
@@ -70,13 +74,17 @@ class RealtimeRun:
             if self.run_dir:
                 write_resolved_scenario(self.run_dir, s.as_dict())
             run_start = loop.time()
+            key = s.signing.key()
+            if key is not None:
+                self.signing = Signing(key, loop, time.time() - loop.time(), s.signing.allow_unsigned)
             shared = len(self.connections) == 1 and s.n > 1
             for k, conn in enumerate(self.connections):
                 sysid = s.vehicles[k].sysid
                 cfg = s.link_config(sysid) if not shared else s.links.get("default", {})
                 uplink, downlink = build_link(cfg, f"links (vehicle {sysid})")
                 has_faults = bool(cfg)
-                endpoint = Endpoint(EndpointConfig(GCS_SYSID, GCS_COMPID))
+                endpoint = Endpoint(EndpointConfig(GCS_SYSID, GCS_COMPID,
+                                                   signing=self.signing.link() if self.signing else None))
                 link = await open_link(conn, endpoint, None, tlog=tlog, pcap=pcap, run_start_s=run_start,
                                        faults_out=uplink if has_faults else None,
                                        faults_in=downlink if has_faults else None,
@@ -85,6 +93,8 @@ class RealtimeRun:
                 self.links.append(link)
             station = GroundStation(s, loop, fleet, lambda track: track.runner if track else None, recorder)
             self.station = station
+            if self.signing is not None:
+                station.on_cycle.append(SigningMonitor(self.signing))
             station.on_cycle.extend(self.on_cycle)
             station.on_cycle.append(lambda st, now: st.mission.finished and finished.set())
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -101,6 +111,7 @@ class RealtimeRun:
                 self.station.stop()
                 summary = recorder.summary(self.station, wall_time_s=time.perf_counter() - wall0, clock="real-time",
                                            links=self._link_stats())
+                summary["signing"] = signing_summary(self.signing)
                 if self.interrupts:
                     summary["interrupted"] = self.interrupts
             for link in self.links:

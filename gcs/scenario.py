@@ -22,6 +22,8 @@
     [links.vehicle.2]     # per vehicle (by sysid), on top of links.default
     [vehicle_params]      # autopilot parameters for the simulated vehicles, e.g. COM_OF_LOSS_T = 1.0
     [metrics]             # steady_window_s (60), converged_m (0.5)
+    [signing]             # MAVLink 2 signing: key_file = "fleet.key" (relative to this file),
+                          # allow_unsigned = ["RADIO_STATUS"] (messages accepted unsigned)
 
 Every error names the field and the problem; unknown keys are errors.
 """
@@ -37,6 +39,7 @@ import numpy as np
 
 from protocol.faults import build_link
 from protocol.geo import GeoOrigin
+from protocol.signing import DEFAULT_ALLOW_UNSIGNED, KeyFileError, load_key_file, message_ids
 
 from .biases import BiasSchedule
 from .failover import FailoverSpec
@@ -158,6 +161,28 @@ class MetricsSpec:
 
 
 @dataclass(frozen=True)
+class SigningSpec:
+    key_file: str | None = None
+    """Path of the fleet's 32-byte key (`formation keygen`); None: no signing. Relative paths are
+    resolved against the scenario file's directory when it is loaded."""
+    allow_unsigned: tuple[str, ...] = DEFAULT_ALLOW_UNSIGNED
+    """Messages accepted without a signature when signing is on (by name)."""
+
+    @property
+    def enabled(self) -> bool:
+        return self.key_file is not None
+
+    def key(self) -> bytes | None:
+        """The key bytes (read now, with the file's permissions checked), or None."""
+        if self.key_file is None:
+            return None
+        try:
+            return load_key_file(self.key_file)
+        except KeyFileError as exc:
+            raise ScenarioError(f"signing.key_file: {exc}") from None
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     description: str
@@ -175,6 +200,7 @@ class Scenario:
     vehicle_params: dict
     geo_origin: GeoOrigin
     failover: FailoverSpec = FailoverSpec()
+    signing: SigningSpec = SigningSpec()
     base_dir: str | None = None
     warnings: tuple[str, ...] = field(default=())
 
@@ -227,7 +253,14 @@ class Scenario:
             "links": self.links, "vehicle_params": self.vehicle_params,
             "geo_origin": [self.geo_origin.lat_deg, self.geo_origin.lon_deg, self.geo_origin.alt_amsl_m],
             "failover": {**vars(self.failover), "order": list(self.failover.order)},
+            "signing": {"key_file": self.signing.key_file, "allow_unsigned": list(self.signing.allow_unsigned)},
         }
+
+    def with_signing_key(self, key_file: str | Path) -> "Scenario":
+        """The same scenario signed with `key_file` (checked now), keeping its allow-list."""
+        spec = SigningSpec(str(Path(key_file).expanduser()), self.signing.allow_unsigned)
+        spec.key()
+        return self.with_overrides(signing=spec)
 
     def with_overrides(self, **changes) -> "Scenario":
         from dataclasses import replace
@@ -286,6 +319,7 @@ def from_dict(data: Mapping[str, Any], default_name: str = "scenario", base_dir:
     metrics_t.done()
     links = _links(top.get("links", {}), {v.sysid for v in vehicles})
     failover = _failover(top.table("failover"), {v.sysid for v in vehicles})
+    signing = _signing(top.table("signing"), base_dir)
     params = top.get("vehicle_params", {})
     if not isinstance(params, Mapping) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
                                                   for v in params.values()):
@@ -301,7 +335,8 @@ def from_dict(data: Mapping[str, Any], default_name: str = "scenario", base_dir:
     scenario = Scenario(name=name, description=description, seed=seed, duration_s=duration, altitude_m=altitude,
                         law=law, reference_config=dict(ref_config), vehicles=vehicles,
                         bias_changes=bias_changes, rates=rates, mission=mission, metrics=metrics, links=links,
-                        vehicle_params=dict(params), geo_origin=geo, failover=failover, base_dir=base_dir)
+                        vehicle_params=dict(params), geo_origin=geo, failover=failover, signing=signing,
+                        base_dir=base_dir)
     return scenario.with_overrides(warnings=tuple(_warnings(scenario)))
 
 
@@ -394,6 +429,26 @@ def _failover(t: _Table, sysids: set[int]) -> FailoverSpec:
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None
     t.done()
+    return spec
+
+
+def _signing(t: _Table, base_dir: str | None) -> SigningSpec:
+    key_file = t.string("key_file", None)
+    allow = t.get("allow_unsigned", list(DEFAULT_ALLOW_UNSIGNED))
+    if not isinstance(allow, list) or not all(isinstance(v, str) for v in allow):
+        raise ScenarioError(f"signing.allow_unsigned: expected a list of message names, got {allow!r}")
+    try:
+        message_ids(allow, "signing.allow_unsigned")
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+    t.done()
+    if key_file is None:
+        return SigningSpec(None, tuple(allow))
+    path = Path(key_file).expanduser()
+    if base_dir is not None and not path.is_absolute():
+        path = Path(base_dir) / path
+    spec = SigningSpec(str(path), tuple(allow))
+    spec.key()  # fail now, naming the field, rather than when the vehicles are already waiting
     return spec
 
 

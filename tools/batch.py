@@ -4,7 +4,8 @@ over the in-memory network with full MAVLink encoding and decoding, as fast as t
 `run_batch(scenario, ...)` is what `formation batch` and the tests call. Links: for vehicle i the
 ground station listens on the PX4 layout's GCS port and the vehicle on its own port, exactly as in
 a real-time run; the scenario's fault models sit on the uplink (GCS -> vehicle) and the downlink
-(vehicle -> GCS), each direction with its own seeded generator.
+(vehicle -> GCS), each direction with its own seeded generator. With `[signing]` the vehicles and
+the ground station both sign (each its own timestamp source and link ids, as two processes would).
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from gcs.fleet import Fleet
 from gcs.runlog import RunRecorder, write_json
 from gcs.rundir import make_run_dir, write_resolved_scenario
 from gcs.scenario import Scenario
+from gcs.signing_report import SigningMonitor, signing_summary
 from gcs.station import GroundStation
 from protocol import layout
 from protocol.clock import VirtualScheduler
@@ -26,10 +28,12 @@ from protocol.endpoint import Endpoint, EndpointConfig
 from protocol.faults import build_link
 from protocol.netsim import DEFAULT_EPOCH_S, VirtualNetwork
 from protocol.recording import PcapWriter, TlogWriter
+from protocol.signing import Signing
 from vehicle_sim.host import HostConfig, VehicleHost
 
 HOST = "127.0.0.1"
 GCS_SYSID, GCS_COMPID = 255, 190
+SCENARIO_KEY = object()  # run_batch's vehicle_signing_key default: the scenario's key
 
 
 @dataclass
@@ -54,11 +58,13 @@ def _model_factory(scenario: Scenario):
 
 def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool = True, pcap: bool = False,
               progress: Callable[[float, float, str], None] | None = None, chunk_s: float = 1.0,
-              spawn_offsets: bool = True) -> BatchResult:
+              spawn_offsets: bool = True, vehicle_signing_key=SCENARIO_KEY) -> BatchResult:
     """Fly `scenario` on the virtual clock; returns the summary (and the run directory if written).
 
     spawn_offsets=False makes the ground station place each vehicle's local frame from its GPS
-    origin/home, as it must for real vehicles, instead of from the scenario's spawn points."""
+    origin/home, as it must for real vehicles, instead of from the scenario's spawn points.
+    vehicle_signing_key: the simulated vehicles' key (bytes, or None for unsigned vehicles) when it
+    must differ from the ground station's (a mismatched fleet); by default the scenario's."""
     wall0 = time.perf_counter()
     run_dir = make_run_dir(out, scenario.name, now_unix_s=DEFAULT_EPOCH_S) if (write or out) else None
     sched = VirtualScheduler()
@@ -68,16 +74,23 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
     try:
         net = VirtualNetwork(sched, seed=scenario.seed, pcap=pcap_writer, model_factory=_model_factory(scenario))
         spawns = np.column_stack([scenario.spawns, np.zeros(scenario.n)])
+        key = scenario.signing.key()
+        allow = scenario.signing.allow_unsigned
         host = VehicleHost(HostConfig(count=scenario.n, autopilot=scenario.mission.autopilot, spawn_ned=spawns,
-                                      geo_origin=scenario.geo_origin, params=dict(scenario.vehicle_params)), sched)
+                                      geo_origin=scenario.geo_origin, params=dict(scenario.vehicle_params),
+                                      signing_key=key if vehicle_signing_key is SCENARIO_KEY else vehicle_signing_key,
+                                      allow_unsigned=allow), sched, DEFAULT_EPOCH_S)
         host.attach_virtual(net, HOST, HOST)
         offsets = {v.sysid: spawns[k] for k, v in enumerate(scenario.vehicles)} if spawn_offsets else None
         fleet = Fleet(sched, scenario.geo_origin, offsets)
-        for i in range(scenario.n):
-            ep = Endpoint(EndpointConfig(GCS_SYSID, GCS_COMPID))
+        signing = Signing(key, sched, DEFAULT_EPOCH_S, allow) if key is not None else None
+        for i in range(scenario.n):  # link id i for vehicle i's connection
+            ep = Endpoint(EndpointConfig(GCS_SYSID, GCS_COMPID, signing=signing.link() if signing else None))
             runner = net.attach(ep, (HOST, layout.gcs_port(i)), tlog=tlog)
             runner.on_messages = fleet.runner_handler(runner)
         station = GroundStation(scenario, sched, fleet, lambda track: track.runner if track else None, recorder)
+        if signing is not None:
+            station.on_cycle.append(SigningMonitor(signing))
         if run_dir:
             write_resolved_scenario(run_dir, scenario.as_dict())
         host.start()
@@ -92,6 +105,7 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
         host.stop()
         summary = recorder.summary(station, wall_time_s=time.perf_counter() - wall0, clock="virtual",
                                    links=_link_stats(net, scenario))
+        summary["signing"] = signing_summary(signing, host.signing)
         if run_dir:
             write_json(run_dir / "summary.json", summary)
         return BatchResult(summary, run_dir, station, host, net)

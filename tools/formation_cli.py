@@ -5,9 +5,11 @@
     formation batch SCENARIO    the same components in one process on the virtual clock, as fast
                                 as the machine allows, progress bar; same run directory
     formation plot RUN_DIR      the paper's figures for a run
+    formation keygen PATH       a new MAVLink 2 signing key file (32 random bytes, mode 600)
 
 Common options: --out DIR (run directory, default runs/<scenario>-<UTC time>), --duration SECONDS
-(formation phase, overrides the scenario), --seed N. Exit status: 0 when the mission completed,
+(formation phase, overrides the scenario), --seed N, --signing-key FILE (sign everything, vehicles
+and ground station; overrides the scenario's [signing] key_file). Exit status: 0 when the mission completed,
 1 when it aborted, 2 on bad input.
 """
 from __future__ import annotations
@@ -38,7 +40,11 @@ def _scenario(args) -> Scenario:
         changes["duration_s"] = args.duration
     if args.seed is not None:
         changes["seed"] = args.seed
-    return scenario.with_overrides(**changes) if changes else scenario
+    if changes:
+        scenario = scenario.with_overrides(**changes)
+    if args.signing_key:
+        scenario = scenario.with_signing_key(args.signing_key)
+    return scenario
 
 
 def _plots(run_dir: Path, enabled: bool) -> None:
@@ -60,6 +66,10 @@ def _vehicle_command(scenario: Scenario) -> list[str]:
            "--origin", f"{scenario.geo_origin.lat_deg},{scenario.geo_origin.lon_deg},{scenario.geo_origin.alt_amsl_m}"]
     for name, value in scenario.vehicle_params.items():
         cmd += ["--param", f"{name}={value}"]
+    if scenario.signing.enabled:
+        cmd += ["--signing-key", scenario.signing.key_file]
+        for name in scenario.signing.allow_unsigned:
+            cmd += ["--allow-unsigned", name]
     return cmd
 
 
@@ -140,6 +150,18 @@ def cmd_plot(args) -> int:
     return plots_main([args.run_dir])
 
 
+def cmd_keygen(args) -> int:
+    from protocol.signing import KeyFileError, create_key_file
+    try:
+        create_key_file(args.path)
+    except KeyFileError as exc:
+        print(f"formation: {exc}", file=sys.stderr)
+        return 2
+    print(f"formation: signing key written to {args.path} (mode 600); give it to the vehicles over a "
+          f"secure channel and fly with --signing-key {args.path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="formation", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -154,6 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--seed", type=int, help="run seed (fault models); default the scenario's")
         p.add_argument("--pcap", action="store_true", help="also write flight.pcap")
         p.add_argument("--no-plots", action="store_true", help="skip the figures")
+        p.add_argument("--signing-key", metavar="FILE",
+                       help="MAVLink 2 signing for vehicles and ground station with this key file")
         if name == "run":
             p.add_argument("--no-dashboard", action="store_true", help="plain progress lines instead")
         p.set_defaults(fn=fn)
@@ -165,6 +189,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("plot", help="draw the figures of a run directory")
     p.add_argument("run_dir")
     p.set_defaults(fn=cmd_plot)
+    p = sub.add_parser("keygen", help="create a MAVLink 2 signing key file (32 random bytes, mode 600)",
+                       description="create a MAVLink 2 signing key file: 32 random bytes, readable only by you; "
+                                   "refuses to overwrite an existing file")
+    p.add_argument("path")
+    p.set_defaults(fn=cmd_keygen)
     from tools.linkem import add_subparser as add_linkem_parser  # UDP link emulator (tools/linkem.py)
     add_linkem_parser(sub)
     return ap

@@ -5,6 +5,7 @@
     vehicle-sim --count 4 --autopilot ardupilot
     vehicle-sim --count 20 --shared udpout:127.0.0.1:14550   # all on one link (QGroundControl)
     vehicle-sim --count 100 --first-index 100  # a second host serving vehicles 100..199
+    vehicle-sim --count 4 --signing-key fleet.key  # MAVLink 2 signing (key: `formation keygen fleet.key`)
 
 Ctrl-C stops cleanly. Port layout for more than 40 vehicles: see protocol/layout.py.
 """
@@ -14,9 +15,11 @@ import argparse
 import asyncio
 import signal
 import sys
+import time
 
 from protocol import layout
 from protocol.geo import GeoOrigin
+from protocol.signing import DEFAULT_ALLOW_UNSIGNED, load_key_file
 from protocol.udp import open_link, open_shared_link
 
 from .host import HostConfig, VehicleHost, grid_spawn
@@ -86,6 +89,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--origin", type=parse_origin, default=GeoOrigin(), help="LAT,LON,ALT of the world origin")
     ap.add_argument("--physics-rate", type=float, default=500.0, help="physics rate, Hz (default 500)")
     ap.add_argument("--control-rate", type=float, default=100.0, help="autopilot tick, Hz (default 100)")
+    ap.add_argument("--signing-key", metavar="FILE",
+                    help="sign every frame and refuse unsigned or badly signed ones (32-byte key file, mode 600)")
+    ap.add_argument("--allow-unsigned", action="append", metavar="MESSAGE",
+                    help=f"with --signing-key: accept this message unsigned (repeatable; default "
+                         f"{', '.join(DEFAULT_ALLOW_UNSIGNED)})")
     ap.add_argument("--duration", type=float, help="stop after this many seconds (default: run until Ctrl-C)")
     ap.add_argument("--quiet", action="store_true", help="no status lines")
     return ap
@@ -103,8 +111,10 @@ async def run(args) -> int:
     config = HostConfig(count=args.count, first_index=args.first_index, autopilot=args.autopilot,
                         spawn_ned=args.spawn or grid_spawn(args.count), physics_rate_hz=args.physics_rate,
                         control_rate_hz=args.control_rate, geo_origin=args.origin, params=dict(args.param),
-                        rates_hz=dict(args.rate))
-    host = VehicleHost(config, loop)
+                        rates_hz=dict(args.rate),
+                        signing_key=load_key_file(args.signing_key) if args.signing_key else None,
+                        allow_unsigned=tuple(args.allow_unsigned or DEFAULT_ALLOW_UNSIGNED))
+    host = VehicleHost(config, loop, epoch_unix_s=time.time() - loop.time())
     links = []
     try:
         if args.shared:
@@ -127,8 +137,9 @@ async def run(args) -> int:
     first_v, first_g = ports(args, args.first_index)
     if not args.quiet:
         where = args.shared or f"vehicle 0 on {args.bind_host}:{first_v} -> {args.gcs_host}:{first_g}"
+        signed = f", signed (unsigned accepted: {', '.join(config.allow_unsigned) or 'none'})" if host.signing else ""
         print(f"vehicle-sim: {args.count} {args.autopilot} vehicles, sysids {args.first_index + 1}.."
-              f"{args.first_index + args.count}, {where}", flush=True)
+              f"{args.first_index + args.count}, {where}{signed}", flush=True)
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
@@ -140,8 +151,11 @@ async def run(args) -> int:
         while True:
             await asyncio.sleep(10.0)
             armed = sum(ap.armed for ap in host.autopilots)
+            refused = ""
+            if host.signing is not None and host.signing.verifier.drops:
+                refused = "  refused " + " ".join(f"{k}={v}" for k, v in sorted(host.signing.verifier.drops.items()))
             print(f"vehicle-sim: t={host.sim_time_s:7.1f} s  armed {armed}/{args.count}  "
-                  f"late ticks {host.late_ticks}", flush=True)
+                  f"late ticks {host.late_ticks}{refused}", flush=True)
 
     reporter = None if args.quiet else loop.create_task(status())
     await stop.wait()

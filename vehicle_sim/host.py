@@ -24,6 +24,8 @@ from protocol.clock import Scheduler
 from protocol.codec import mavlink
 from protocol.endpoint import Endpoint, EndpointConfig
 from protocol.geo import GeoOrigin
+from protocol.netsim import DEFAULT_EPOCH_S
+from protocol.signing import DEFAULT_ALLOW_UNSIGNED, KEY_LEN, Signing, message_ids
 
 from .ardupilot import ArduPilotProfile
 from .autopilot import Autopilot
@@ -61,6 +63,11 @@ class HostConfig:
     """Default telemetry rates by message name (e.g. {'LOCAL_POSITION_NED': 50}); 0 disables."""
     quad: QuadParams = QuadParams()
     gains: ControlGains = ControlGains()
+    signing_key: bytes | None = field(default=None, repr=False)
+    """MAVLink 2 signing key (32 bytes, protocol.signing.load_key_file): every vehicle signs what it
+    sends and drops unsigned or badly signed frames. None: no signing."""
+    allow_unsigned: tuple[str, ...] = DEFAULT_ALLOW_UNSIGNED
+    """With signing: messages accepted unsigned (by name)."""
 
     def __post_init__(self) -> None:
         if self.count < 1:
@@ -77,15 +84,24 @@ class HostConfig:
                 raise ValueError(f"rates: no MAVLink message called {name!r}")
             if not (isinstance(hz, (int, float)) and 0 <= hz <= 1000):
                 raise ValueError(f"rates: {name} must be 0..1000 Hz, got {hz!r}")
+        if self.signing_key is not None and len(self.signing_key) != KEY_LEN:
+            raise ValueError(f"signing_key must be {KEY_LEN} bytes, got {len(self.signing_key)}")
+        message_ids(self.allow_unsigned, "allow_unsigned")
         ratio = self.physics_rate_hz / self.control_rate_hz
         if abs(ratio - round(ratio)) > 1e-9 or ratio < 1:
             raise ValueError("physics_rate_hz must be a whole multiple of control_rate_hz")
 
 
 class VehicleHost:
-    def __init__(self, config: HostConfig, scheduler: Scheduler) -> None:
+    """`epoch_unix_s`: UNIX time of the scheduler's zero, for signing timestamps (the virtual
+    clock's by default; on the asyncio loop, time.time() - loop.time())."""
+
+    def __init__(self, config: HostConfig, scheduler: Scheduler, epoch_unix_s: float = DEFAULT_EPOCH_S) -> None:
         self.config = config
         self.scheduler = scheduler
+        # One signing timestamp and verifier for the whole host; vehicle k signs on link id k.
+        self.signing = (Signing(config.signing_key, scheduler, epoch_unix_s, config.allow_unsigned)
+                        if config.signing_key is not None else None)
         spawn = np.asarray(config.spawn_ned if config.spawn_ned is not None else grid_spawn(config.count), float)
         if spawn.shape[1] == 2:
             spawn = np.column_stack([spawn, np.zeros(len(spawn))])
@@ -99,7 +115,8 @@ class VehicleHost:
             index = config.first_index + k
             ep = Endpoint(EndpointConfig(layout.system_id(index), mavlink.MAV_COMP_ID_AUTOPILOT1,
                                          heartbeat_interval_s=None, mav_type=mavlink.MAV_TYPE_QUADROTOR,
-                                         autopilot=profile.mav_autopilot), now)
+                                         autopilot=profile.mav_autopilot,
+                                         signing=self.signing.link() if self.signing else None), now)
             ap = Autopilot(k, self.fleet, ep, scheduler, profile, config.geo_origin, config.params)
             ap.profile.update_period_s = 1.0 / config.control_rate_hz
             for name, hz in config.rates_hz.items():
