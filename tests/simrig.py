@@ -9,20 +9,25 @@ from protocol import layout
 from protocol.clock import VirtualScheduler
 from protocol.codec import mavlink
 from protocol.endpoint import Endpoint, EndpointConfig
-from protocol.netsim import VirtualNetwork
+from protocol.netsim import DEFAULT_EPOCH_S, VirtualNetwork
+from protocol.signing import Signing
 from vehicle_sim.host import HostConfig, VehicleHost
 from vehicle_sim.setpoints import MASK_POSITION
 
 
 class SimRig:
     def __init__(self, count: int = 1, autopilot: str = "px4", seed: int = 1, gcs_heartbeat: bool = True,
-                 **host_kw) -> None:
+                 gcs_signing_key: bytes | None = None, **host_kw) -> None:
+        """gcs_signing_key: the ground-station endpoint signs and verifies with it (the vehicles do
+        when host_kw has signing_key)."""
         self.sched = VirtualScheduler()
+        self.gcs_signing = Signing(gcs_signing_key, self.sched, DEFAULT_EPOCH_S) if gcs_signing_key else None
         self.net = VirtualNetwork(self.sched, seed=seed)
         self.host = VehicleHost(HostConfig(count=count, autopilot=autopilot, **host_kw), self.sched)
         self.host.attach_virtual(self.net)
         self.gcs = Endpoint(EndpointConfig(255, 190, heartbeat_interval_s=1.0 if gcs_heartbeat else None,
-                                           command_timeout_s=0.3, command_retries=3))
+                                           command_timeout_s=0.3, command_retries=3,
+                                           signing=self.gcs_signing.link() if self.gcs_signing else None))
         self.last: dict[tuple[int, str], object] = {}
         self.received: dict[tuple[int, str], list] = defaultdict(list)
         first = ("127.0.0.1", layout.gcs_port(0))

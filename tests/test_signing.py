@@ -1,0 +1,555 @@
+"""MAVLink 2 signing: the spec's frame format against pymavlink's own implementation, key files,
+the process timestamp, every rejected input at an endpoint (with genuine traffic still flowing),
+the allow-list, a signed formation flight on the virtual clock, a ground station with the wrong
+key, and vehicle-sim over real UDP against a client signing with pymavlink."""
+import dataclasses
+import hashlib
+import io
+import os
+import socket
+import stat
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from gcs.progress import print_summary
+from gcs.scenario import ScenarioError, SigningSpec, load
+from protocol.clock import VirtualScheduler
+from protocol.codec import DROP_REASONS, mavlink, new_mav
+from protocol.endpoint import Endpoint, EndpointConfig
+from protocol.netsim import DEFAULT_EPOCH_S, VirtualNetwork
+from protocol.signing import (MAVLINK_EPOCH_UNIX_S, NEW_STREAM_WINDOW_TICKS, KeyFileError, Signing,
+                              SignatureVerifier, SigningTimestamp, create_key_file, load_key_file, sign_frame,
+                              signature_fields)
+from tests.helpers import Sender, command_long_msg, free_consecutive_ports, heartbeat_msg
+from tests.simrig import SimRig
+from tools.batch import run_batch
+
+ROOT = Path(__file__).resolve().parent.parent
+KEY = bytes(range(32))
+OTHER_KEY = bytes(range(100, 132))
+VEHICLE = ("127.0.0.1", 14580)
+GCS = ("127.0.0.1", 14540)
+
+
+def radio_status_msg():
+    return mavlink.MAVLink_radio_status_message(200, 180, 90, 40, 35, 0, 0)
+
+
+# ----------------------------------------------------------------------------- the frame format
+def test_frame_signed_by_pymavlink_verifies_with_ours_and_is_byte_identical():
+    sched = VirtualScheduler(10.0)
+    verifier = Signing(KEY, sched, DEFAULT_EPOCH_S).verifier
+    theirs = new_mav(1, 1)
+    theirs.signing.secret_key, theirs.signing.sign_outgoing, theirs.signing.link_id = KEY, True, 7
+    ts = verifier.timestamp.current()
+    theirs.signing.timestamp = ts
+    signed = heartbeat_msg().pack(theirs)
+    assert verifier.check(signed) is None
+    assert signature_fields(signed) == (7, ts)
+    unsigned = heartbeat_msg().pack(new_mav(1, 1))
+    assert sign_frame(unsigned, KEY, 7, ts) == signed
+
+
+def test_frame_signed_by_us_verifies_with_pymavlink():
+    sched = VirtualScheduler(3.0)
+    link = Signing(KEY, sched, DEFAULT_EPOCH_S).link()
+    tx = Endpoint(EndpointConfig(255, 190, remotes=(VEHICLE,), heartbeat_interval_s=None, signing=link))
+    tx.send(command_long_msg(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, target_component=1))
+    (data, _), = tx.datagrams_to_send()
+    assert data[2] & 0x01 and len(data) == 10 + data[1] + 2 + 13
+    theirs = new_mav(0, 0)
+    theirs.signing.secret_key = KEY
+    msg = theirs.decode(bytearray(data))
+    assert msg.get_type() == "COMMAND_LONG" and msg.param1 == 1.0
+    assert theirs.signing.goodsig_count == 1 and theirs.signing.badsig_count == 0
+    wrong = new_mav(0, 0)
+    wrong.signing.secret_key = OTHER_KEY
+    with pytest.raises(mavlink.MAVError, match="signature"):
+        wrong.decode(bytearray(data))
+
+
+def test_timestamp_units_and_epoch():
+    # virtual t = 0 is DEFAULT_EPOCH_S in UNIX time; ticks are 10 µs since 2015-01-01.
+    stamp = SigningTimestamp(VirtualScheduler(1.5), DEFAULT_EPOCH_S)
+    assert stamp.current() == round((DEFAULT_EPOCH_S - MAVLINK_EPOCH_UNIX_S) * 100_000) + 150_000
+    with pytest.raises(ValueError, match="2015"):
+        SigningTimestamp(VirtualScheduler(), 0.0)
+
+
+def test_sign_frame_refuses_what_it_cannot_sign():
+    frame = heartbeat_msg().pack(new_mav(1, 1))
+    with pytest.raises(ValueError, match="MAVLink 2"):
+        sign_frame(heartbeat_msg().pack(new_mav(1, 1), force_mavlink1=True), KEY, 0, 1)
+    with pytest.raises(ValueError, match="already signed"):
+        sign_frame(sign_frame(frame, KEY, 0, 1), KEY, 0, 2)
+    with pytest.raises(ValueError, match="32 bytes"):
+        sign_frame(frame, KEY[:16], 0, 1)
+
+
+# ----------------------------------------------------------------------------- key files
+def test_keygen_file_is_32_private_bytes_and_never_overwritten(tmp_path):
+    path = tmp_path / "fleet.key"
+    old_umask = os.umask(0)  # even with nothing masked the file is created 0600
+    try:
+        key = create_key_file(path)
+    finally:
+        os.umask(old_umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    assert path.read_bytes() == key and len(key) == 32
+    assert load_key_file(path) == key
+    assert create_key_file(tmp_path / "other.key") != key
+    with pytest.raises(KeyFileError, match="already exists"):
+        create_key_file(path)
+    assert path.read_bytes() == key
+
+
+def test_formation_keygen_command(tmp_path):
+    from tools.formation_cli import main
+    path = tmp_path / "k"
+    assert main(["keygen", str(path)]) == 0
+    assert len(load_key_file(path)) == 32
+    assert main(["keygen", str(path)]) == 2
+
+
+@pytest.mark.parametrize("mode", [0o644, 0o640, 0o604, 0o660])
+def test_key_file_readable_by_others_is_refused(tmp_path, mode):
+    path = tmp_path / "fleet.key"
+    path.write_bytes(KEY)
+    path.chmod(mode)
+    with pytest.raises(KeyFileError, match=r"group/others .*chmod 600"):
+        load_key_file(path)
+
+
+@pytest.mark.parametrize("size", [0, 31, 33, 64])
+def test_key_file_of_wrong_size_is_refused(tmp_path, size):
+    path = tmp_path / "fleet.key"
+    path.write_bytes(b"k" * size)
+    path.chmod(0o600)
+    with pytest.raises(KeyFileError, match="exactly 32 bytes"):
+        load_key_file(path)
+
+
+def test_missing_key_file_says_how_to_make_one(tmp_path):
+    with pytest.raises(KeyFileError, match="formation keygen"):
+        load_key_file(tmp_path / "nope.key")
+
+
+# ----------------------------------------------------------------------------- the timestamp
+def test_timestamp_strictly_increasing_across_links_and_follows_the_clock():
+    sched = VirtualScheduler(5.0)
+    signing = Signing(KEY, sched, DEFAULT_EPOCH_S)
+    links = [signing.link() for _ in range(3)]
+    assert [link.link_id for link in links] == [0, 1, 2]
+    frame = heartbeat_msg().pack(new_mav(1, 1))
+    stamps = [signature_fields(links[k % 3].sign(frame))[1] for k in range(30)]  # all at one virtual instant
+    assert all(b > a for a, b in zip(stamps, stamps[1:]))
+    assert stamps[0] == signing.timestamp.clock_ticks()
+    sched.run_for(2.0)
+    later = signature_fields(links[1].sign(frame))[1]
+    assert later == signing.timestamp.clock_ticks() and later > stamps[-1]
+
+
+def test_local_timestamp_takes_a_verified_newer_timestamp_only():
+    sched = VirtualScheduler(5.0)
+    signing = Signing(KEY, sched, DEFAULT_EPOCH_S)
+    now_ticks = signing.timestamp.current()
+    frame = heartbeat_msg().pack(new_mav(1, 1))
+    ahead = now_ticks + 500_000
+    assert signing.verifier.check(sign_frame(frame, OTHER_KEY, 0, ahead + 10**9)) == "bad_signature"
+    assert signing.timestamp.current() == now_ticks  # the forgery moved nothing
+    assert signing.verifier.check(sign_frame(frame, KEY, 0, ahead)) is None
+    assert signing.timestamp.current() == ahead
+    assert signature_fields(signing.link().sign(frame))[1] == ahead + 1
+
+
+# ----------------------------------------------------------------------------- endpoint level
+class Pair:
+    """A signed receiver (the vehicle) and a genuine signed sender (the ground station), each with
+    its own Signing as two processes would have, on one virtual clock."""
+
+    def __init__(self, allow_unsigned=("RADIO_STATUS",)) -> None:
+        self.sched = VirtualScheduler(100.0)
+        self.rx_signing = Signing(KEY, self.sched, DEFAULT_EPOCH_S, allow_unsigned)
+        self.rx = Endpoint(EndpointConfig(1, 1, heartbeat_interval_s=None, signing=self.rx_signing.link()))
+        self.tx_signing = Signing(KEY, self.sched, DEFAULT_EPOCH_S)
+        self.tx = Endpoint(EndpointConfig(255, 190, remotes=(VEHICLE,), heartbeat_interval_s=None,
+                                          signing=self.tx_signing.link()))
+        self.param = 0.0
+
+    def genuine(self) -> bytes:
+        """A real signed COMMAND_LONG from the ground station's send path."""
+        self.param += 1.0
+        self.tx.send(command_long_msg(1, mavlink.MAV_CMD_REQUEST_MESSAGE, self.param, target_component=1))
+        self.sched.run_for(0.01)
+        (data, _), = self.tx.datagrams_to_send()
+        return data
+
+    def deliver(self, data: bytes) -> list:
+        return self.rx.receive_datagram(data, GCS, self.sched.time())
+
+    def accepts_genuine(self, n: int = 3) -> None:
+        for _ in range(n):
+            msgs = self.deliver(self.genuine())
+            assert [m.param1 for m in msgs] == [self.param]
+
+    def peer_received(self) -> int:
+        peer = self.rx.peers.get((255, 190))
+        return peer.received if peer else 0
+
+
+def _check_dropped(pair: Pair, data: bytes, reason: str) -> None:
+    received_before = pair.peer_received()
+    streams_before = dict(pair.rx_signing.verifier.streams)
+    assert pair.deliver(data) == []
+    assert pair.rx.malformed[reason] >= 1 and reason in DROP_REASONS
+    assert pair.rx.addresses[GCS].drops[reason] >= 1  # per address, where the other drops are
+    # refused before any peer or stream state was touched
+    assert pair.peer_received() == received_before
+    assert pair.rx_signing.verifier.streams == streams_before
+
+
+def test_forged_signature_dropped_genuine_keeps_flowing():
+    pair = Pair()
+    pair.accepts_genuine()
+    frame = bytearray(pair.genuine())
+    frame[-6:] = b"\x13\x37\xde\xad\xbe\xef"  # right structure (flag, link id, timestamp), garbage signature
+    _check_dropped(pair, bytes(frame), "bad_signature")
+    pair.accepts_genuine()
+
+
+def test_tampered_payload_dropped():
+    pair = Pair()
+    frame = bytearray(pair.genuine())
+    frame[10 + 4] ^= 0x40  # change param1 ...
+    from protocol.codec import _x25
+    crc = _x25(bytes(frame[1:-15]) + bytes((mavlink.MAVLink_command_long_message.crc_extra,)))
+    frame[-15:-13] = crc.to_bytes(2, "little")  # ... and fix the CRC, as an attacker can
+    _check_dropped(pair, bytes(frame), "bad_signature")
+    pair.accepts_genuine()
+
+
+def test_replayed_frame_dropped_genuine_keeps_flowing():
+    pair = Pair()
+    captured = pair.genuine()
+    assert len(pair.deliver(captured)) == 1
+    pair.accepts_genuine()
+    _check_dropped(pair, captured, "replayed")  # an older genuine frame
+    last = pair.genuine()
+    assert len(pair.deliver(last)) == 1
+    _check_dropped(pair, last, "replayed")  # the newest one again (equal timestamp)
+    pair.accepts_genuine()
+
+
+def test_replay_from_another_address_is_still_a_replay():
+    pair = Pair()
+    captured = pair.genuine()
+    assert len(pair.deliver(captured)) == 1
+    assert pair.rx.receive_datagram(captured, ("10.0.0.66", 5555), pair.sched.time()) == []
+    assert pair.rx.addresses[("10.0.0.66", 5555)].drops["replayed"] == 1
+    pair.accepts_genuine()
+
+
+def test_unsigned_dropped_genuine_keeps_flowing():
+    pair = Pair()
+    unsigned = Sender(255, 190).pack(command_long_msg(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0,
+                                                      target_component=1))
+    _check_dropped(pair, unsigned, "unsigned")
+    pair.accepts_genuine()
+    _check_dropped(pair, Sender(255, 190).pack(heartbeat_msg(), mavlink1=True), "unsigned")
+    pair.accepts_genuine()
+
+
+def test_wrong_key_dropped_genuine_keeps_flowing():
+    pair = Pair()
+    stranger = Signing(OTHER_KEY, pair.sched, DEFAULT_EPOCH_S)
+    tx = Endpoint(EndpointConfig(255, 190, remotes=(VEHICLE,), heartbeat_interval_s=None, signing=stranger.link()))
+    for _ in range(3):
+        tx.send(command_long_msg(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, target_component=1))
+        (data, _), = tx.datagrams_to_send()
+        _check_dropped(pair, data, "bad_signature")
+        pair.accepts_genuine(1)
+    assert pair.rx_signing.verifier.bad_signature_by_sysid == {255: 3}
+
+
+def test_far_future_forgery_does_not_lock_out_the_genuine_sender():
+    pair = Pair()
+    pair.accepts_genuine()
+    genuine_link = pair.tx.config.signing.link_id
+    far = pair.rx_signing.timestamp.current() + 20 * 365 * 86400 * 100_000  # 20 years ahead
+    unsigned = Sender(255, 190).pack(command_long_msg(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0,
+                                                      target_component=1))
+    forged = bytearray(sign_frame(unsigned, OTHER_KEY, genuine_link, far))  # the genuine stream's id
+    forged[-6:] = bytes(6)
+    local_before = pair.rx_signing.timestamp.current()
+    _check_dropped(pair, bytes(forged), "bad_signature")
+    assert pair.rx_signing.timestamp.current() == local_before
+    pair.accepts_genuine(5)
+
+
+def test_pymavlink_is_locked_out_by_the_same_forgery():
+    """The pitfall we avoid: pymavlink records the stream's timestamp before checking the
+    signature, so after one forged far-future frame it refuses the genuine sender."""
+    pair = Pair()
+    first = pair.genuine()
+    theirs = new_mav(0, 0)
+    theirs.signing.secret_key = KEY
+    theirs.decode(bytearray(first))
+    link_id, ts = signature_fields(first)
+    forged = bytearray(sign_frame(Sender(255, 190).pack(heartbeat_msg()), OTHER_KEY, link_id, ts + 10**12))
+    with pytest.raises(mavlink.MAVError):
+        theirs.decode(forged)
+    with pytest.raises(mavlink.MAVError):
+        theirs.decode(bytearray(pair.genuine()))  # genuine, yet refused
+    assert len(pair.deliver(first)) == 1
+    assert pair.deliver(bytes(forged)) == []
+    pair.accepts_genuine()  # ours is not
+
+
+def test_new_stream_more_than_a_minute_behind_is_stale():
+    pair = Pair()
+    unsigned = Sender(255, 190).pack(heartbeat_msg())
+    now_ticks = pair.rx_signing.timestamp.current()
+    _check_dropped(pair, sign_frame(unsigned, KEY, 9, now_ticks - NEW_STREAM_WINDOW_TICKS - 1), "stale_timestamp")
+    assert len(pair.deliver(sign_frame(unsigned, KEY, 9, now_ticks - NEW_STREAM_WINDOW_TICKS + 100))) == 1
+    pair.accepts_genuine()
+
+
+def test_forged_frame_in_a_datagram_does_not_hide_the_genuine_one_behind_it():
+    pair = Pair()
+    forged = bytearray(pair.genuine())
+    forged[-1] ^= 0xFF
+    msgs = pair.deliver(bytes(forged) + pair.genuine())
+    assert [m.param1 for m in msgs] == [pair.param]
+    assert pair.rx.malformed["bad_signature"] == 1
+
+
+def test_allow_list_radio_status_unsigned_but_not_heartbeat():
+    pair = Pair()
+    radio = Sender(51, 68)
+    msgs = pair.deliver(radio.pack(radio_status_msg()))
+    assert [m.get_type() for m in msgs] == ["RADIO_STATUS"]
+    assert pair.deliver(radio.pack(heartbeat_msg())) == []
+    assert pair.rx.malformed == {"unsigned": 1}
+    # a *signed* RADIO_STATUS must verify: the allow-list is for unsigned frames only
+    bad = bytearray(sign_frame(radio.pack(radio_status_msg()), OTHER_KEY, 0, pair.rx_signing.timestamp.current()))
+    assert pair.deliver(bytes(bad)) == []
+    assert pair.rx.malformed["bad_signature"] == 1
+    strict = Pair(allow_unsigned=())
+    assert strict.deliver(radio.pack(radio_status_msg())) == []
+    assert strict.rx.malformed == {"unsigned": 1}
+
+
+def test_endpoint_without_signing_still_accepts_unsigned():
+    rx = Endpoint(EndpointConfig(1, 1, heartbeat_interval_s=None))
+    assert len(rx.receive_datagram(Sender(255, 190).heartbeat(), GCS, 0.0)) == 1
+
+
+def test_stream_transport_verifies_too():
+    pair = Pair()
+    data = pair.genuine() + Sender(255, 190).heartbeat() + pair.genuine()
+    msgs = pair.rx.receive_bytes(data[:20], GCS, pair.sched.time()) + pair.rx.receive_bytes(data[20:], GCS,
+                                                                                            pair.sched.time())
+    assert [m.get_type() for m in msgs] == ["COMMAND_LONG", "COMMAND_LONG"]
+    assert pair.rx.malformed == {"unsigned": 1}
+
+
+def test_shared_link_verifies_each_frame_once():
+    sched = VirtualScheduler(50.0)
+    net = VirtualNetwork(sched)
+    vehicles = Signing(KEY, sched, DEFAULT_EPOCH_S)
+    shared = net.attach_shared(("127.0.0.1", 14550))
+    got = {1: [], 2: []}
+    for sysid in (1, 2):
+        ep = Endpoint(EndpointConfig(sysid, 1, heartbeat_interval_s=None, signing=vehicles.link()))
+        shared.add(ep, lambda msgs, src, s=sysid: got[s].extend(msgs))
+    gcs_signing = Signing(KEY, sched, DEFAULT_EPOCH_S)
+    gcs = Endpoint(EndpointConfig(255, 190, remotes=(("127.0.0.1", 14550),), heartbeat_interval_s=None,
+                                  signing=gcs_signing.link()))
+    gcs_runner = net.attach(gcs, GCS)
+    gcs_runner.send(heartbeat_msg(mavlink.MAV_TYPE_GCS))  # to everyone on the link
+    gcs.send(heartbeat_msg(mavlink.MAV_TYPE_GCS))
+    (captured, dst), = gcs.datagrams_to_send()
+    net.inject(captured, GCS, dst)
+    net.inject(captured, GCS, dst)  # replayed
+    sched.run_for(0.1)
+    assert len(got[1]) == len(got[2]) == 2
+    assert vehicles.verifier.accepted_signed == 2  # once per frame, not once per endpoint
+    assert vehicles.verifier.drops == {"replayed": 1}
+    assert shared.addresses[GCS].drops == {"replayed": 1}
+    with pytest.raises(ValueError, match="same signing"):
+        shared.add(Endpoint(EndpointConfig(3, 1, heartbeat_interval_s=None)))
+
+
+# ----------------------------------------------------------------------------- scenario surface
+def test_scenario_signing_table(tmp_path):
+    key = tmp_path / "fleet.key"
+    create_key_file(key)
+    base = (ROOT / "scenarios" / "paper_4_circle.toml").read_text()
+    path = tmp_path / "s.toml"
+    path.write_text(base + '\n[signing]\nkey_file = "fleet.key"\nallow_unsigned = ["RADIO_STATUS", "ADSB_VEHICLE"]\n')
+    s = load(path)
+    assert s.signing == SigningSpec(str(key), ("RADIO_STATUS", "ADSB_VEHICLE"))
+    assert s.as_dict()["signing"]["key_file"] == str(key)  # the path, never the key
+    for extra, message in (('key_file = "missing.key"', r"signing\.key_file: .*cannot read"),
+                           ('key_file = "fleet.key"\nallow_unsigned = ["NOPE"]', r"signing\.allow_unsigned: .*'NOPE'"),
+                           ('key_file = "fleet.key"\nallow_unsigned = "RADIO_STATUS"', r"signing\.allow_unsigned: expected"),
+                           ('key = "fleet.key"', r"signing\.key: unknown key")):
+        path.write_text(base + "\n[signing]\n" + extra + "\n")
+        with pytest.raises(ScenarioError, match=message):
+            load(path)
+    key.chmod(0o644)
+    path.write_text(base + '\n[signing]\nkey_file = "fleet.key"\n')
+    with pytest.raises(ScenarioError, match=r"signing\.key_file: .*chmod 600"):
+        load(path)
+
+
+# ----------------------------------------------------------------------------- whole flights
+def _short_scenario(tmp_path, key_path, **mission):
+    s = load(ROOT / "scenarios" / "paper_4_circle.toml").with_overrides(duration_s=4.0)
+    if mission:
+        s = s.with_overrides(mission=dataclasses.replace(s.mission, **mission))
+    return s.with_signing_key(key_path)
+
+
+def _pcap_datagrams(path: Path) -> list[bytes]:
+    buf = path.read_bytes()
+    out, offset = [], 24  # pcap file header
+    while offset < len(buf):
+        incl_len = struct.unpack_from("<I", buf, offset + 8)[0]
+        record = buf[offset + 16:offset + 16 + incl_len]
+        out.append(record[14 + 20 + 8:])  # Ethernet + IPv4 + UDP headers
+        offset += 16 + incl_len
+    return out
+
+
+def test_signed_formation_flight_on_the_virtual_clock(tmp_path):
+    key_path = tmp_path / "fleet.key"
+    key = create_key_file(key_path)
+    result = run_batch(_short_scenario(tmp_path, key_path), tmp_path / "run", pcap=True)
+    s = result.summary
+    assert s["mission"]["phase"] == "done", s["mission"]
+    assert s["formation_rms_error_m"] < 1.0 and s["max_components"] == 1
+    datagrams = _pcap_datagrams(tmp_path / "run" / "flight.pcap")
+    assert len(datagrams) > 1000
+    link_ids = set()
+    for frame in datagrams:  # every frame on the wire, both directions: one signed MAVLink 2 frame
+        assert frame[0] == 0xFD and frame[2] & 0x01 and len(frame) == 10 + frame[1] + 2 + 13
+        assert hashlib.sha256(key + frame[:-6]).digest()[:6] == frame[-6:]
+        link_ids.add((frame[5], frame[-13]))
+    assert {(255, k) for k in range(4)} | {(k + 1, k) for k in range(4)} == link_ids
+    assert s["signing"]["enabled"] and s["signing"]["drops"] == {}
+    assert s["signing"]["accepted_signed"] > 500 and s["signing"]["vehicles"]["drops"] == {}
+
+
+def test_ground_station_with_the_wrong_key_is_reported_clearly(tmp_path):
+    key_path = tmp_path / "gcs.key"
+    create_key_file(key_path)
+    scenario = _short_scenario(tmp_path, key_path, wait_timeout_s=5.0)
+    result = run_batch(scenario, write=False, vehicle_signing_key=bytes(range(200, 232)))
+    s = result.summary
+    assert s["mission"]["phase"] == "aborted" and "not heard" in s["mission"]["abort_reason"]
+    assert not any(ap.armed for ap in result.host.autopilots)
+    # it heard every vehicle, believed none, and says why
+    assert s["signing"]["drops"]["bad_signature"] > 4 and s["signing"]["accepted_signed"] == 0
+    assert "sysids 1, 2, 3, 4" in s["signing"]["hint"] and "same key file" in s["signing"]["hint"]
+    assert s["signing"]["vehicles"]["accepted_signed"] == 0
+    events = [text for _, text in s["mission"]["events"]]
+    assert any("signing: refusing frames (bad_signature)" in text for text in events)
+    out = io.StringIO()
+    print_summary(s, None, out)
+    assert "refused: bad_signature" in out.getvalue() and "same key file" in out.getvalue()
+
+
+def test_vehicle_refuses_commands_signed_with_the_wrong_key():
+    """A ground station that sends to the vehicle's address (udpout) with another key: nothing it
+    sends is accepted, the vehicle does not arm; with the right key the same commands work."""
+    results = {}
+    for name, gcs_key in (("wrong", OTHER_KEY), ("right", KEY)):
+        rig = SimRig(count=1, signing_key=KEY, gcs_signing_key=gcs_key)
+        rig.gcs.add_remote(("127.0.0.1", 14580))  # udpout: it need not hear the vehicle first
+        rig.run(1.0)
+        arm = rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, settle_s=1.5)
+        results[name] = (arm, rig.autopilot(1).armed, rig.host.signing.verifier.drops.get("bad_signature", 0),
+                         rig.gcs_signing.verifier.drops.get("bad_signature", 0))
+    arm, armed, vehicle_refused, gcs_refused = results["wrong"]
+    assert arm is not None and arm.outcome == "timed_out" and not armed
+    assert vehicle_refused >= 4 and gcs_refused >= 1  # heartbeats + ARM and its retries; its telemetry
+    arm, armed, vehicle_refused, gcs_refused = results["right"]
+    assert arm is not None and arm.accepted and armed and vehicle_refused == 0 and gcs_refused == 0
+
+
+# ----------------------------------------------------------------------------- real UDP, pymavlink peer
+def _pymavlink_mav(key: bytes | None, link_id: int = 5):
+    mav = new_mav(255, 190)
+    if key is not None:
+        mav.signing.secret_key = key
+        mav.signing.sign_outgoing = True
+        mav.signing.link_id = link_id
+        mav.signing.timestamp = int((time.time() - MAVLINK_EPOCH_UNIX_S) * 100_000)
+    return mav
+
+
+@pytest.mark.realtime
+def test_vehicle_sim_signed_over_udp_with_a_pymavlink_client(tmp_path):
+    key_path = tmp_path / "fleet.key"
+    key = create_key_file(key_path)
+    base = free_consecutive_ports(2)
+    vport, gport = base, base + 1
+    vehicle = subprocess.Popen([sys.executable, "-m", "vehicle_sim", "--count", "1", "--vehicle-port", str(vport),
+                                "--gcs-port", str(gport), "--duration", "20", "--quiet",
+                                "--signing-key", str(key_path)], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind(("127.0.0.1", gport))
+        sock.settimeout(0.2)
+        signed = _pymavlink_mav(key)          # pymavlink's own signing and verification
+        unsigned = _pymavlink_mav(None)
+        stranger = _pymavlink_mav(bytes(32))
+        deadline = time.monotonic() + 15.0
+        frames, acks, armed_seen = [], [], None
+        step = "listen"
+
+        def send(mav, msg):
+            sock.sendto(msg.pack(mav), ("127.0.0.1", vport))
+
+        while time.monotonic() < deadline and step != "done":
+            try:
+                data, _ = sock.recvfrom(4096)
+            except socket.timeout:
+                continue
+            frames.append(data)
+            msg = signed.decode(bytearray(data))  # raises on a bad or missing signature
+            if msg.get_type() == "COMMAND_ACK":
+                acks.append((msg.command, msg.result))
+            if msg.get_type() == "HEARTBEAT":
+                armed_seen = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                if step == "listen":
+                    # Unsigned and wrong-key ARM first, then a signed request behind them: when its
+                    # ACK comes back, the vehicle has already handled (and refused) both.
+                    arm = command_long_msg(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, target_component=1)
+                    send(unsigned, arm)
+                    send(stranger, arm)
+                    send(signed, command_long_msg(1, mavlink.MAV_CMD_REQUEST_MESSAGE,
+                                                  mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, target_component=1))
+                    step = "refused"
+                elif step == "armed" and armed_seen:
+                    step = "done"
+            if step == "refused" and (mavlink.MAV_CMD_REQUEST_MESSAGE, 0) in acks:
+                assert not any(c == mavlink.MAV_CMD_COMPONENT_ARM_DISARM for c, _ in acks)
+                assert armed_seen is False
+                send(signed, command_long_msg(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, target_component=1))
+                step = "armed"
+        assert step == "done", f"stuck at {step}; acks {acks}"
+        assert (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0) in acks
+        assert all(f[2] & 0x01 for f in frames) and signed.signing.badsig_count == 0
+        assert signed.signing.goodsig_count == len(frames)
+    finally:
+        sock.close()
+        vehicle.terminate()
+        _, err = vehicle.communicate(timeout=10)
+    assert vehicle.returncode in (0, -15), err
