@@ -40,6 +40,7 @@ import hmac
 import os
 import secrets
 import stat
+import struct
 from collections import Counter
 from pathlib import Path
 from typing import Iterable, Protocol
@@ -57,8 +58,16 @@ DEFAULT_ALLOW_UNSIGNED = ("RADIO_STATUS",)
 
 _MAGIC_V2 = 0xFD
 _HEADER_LEN = 10
-_CRC_EXTRA = {msg_id: cls.crc_extra for msg_id, cls in mavlink.mavlink_map.items()}
-_x25 = mavlink.x25crc
+_CRC_EXTRA = {msg_id: bytes((cls.crc_extra,)) for msg_id, cls in mavlink.mavlink_map.items()}
+_CRC_LINK_TIMESTAMP = struct.Struct("<HBQ")  # CRC, link id, timestamp (the top 2 bytes cut off: 48 bits)
+_mcrf4xx = getattr(mavlink, "mcrf4xx", None)  # pymavlink's C CRC (fastcrc) when installed
+
+
+def _crc16(data: bytes) -> int:
+    """CRC-16/MCRF4XX (MAVLink's X.25 checksum)."""
+    if _mcrf4xx is not None:
+        return _mcrf4xx(data, 0xFFFF)
+    return mavlink.x25crc(data).crc
 
 
 class KeyFileError(ValueError):
@@ -191,15 +200,11 @@ def sign_frame(frame: bytes, key: bytes, link_id: int, timestamp: int) -> bytes:
     crc_extra = _CRC_EXTRA.get(msg_id)
     if crc_extra is None:
         raise ValueError(f"unknown message id {msg_id}: no CRC_EXTRA to sign it with")
-    out = bytearray(frame[:-2])
-    out[2] |= IFLAG_SIGNED
-    crc = _x25(out[1:])
-    crc.accumulate(bytes((crc_extra,)))
-    out += crc.crc.to_bytes(2, "little")
-    out.append(link_id)
-    out += timestamp.to_bytes(6, "little")
-    out += hashlib.sha256(key + out).digest()[:6]
-    return bytes(out)
+    # The flag is in the CRC'd header, so the CRC is computed afresh (not patched from the old one).
+    body = bytearray(frame[:-2])
+    body[2] |= IFLAG_SIGNED
+    signed = body + _CRC_LINK_TIMESTAMP.pack(_crc16(body[1:] + crc_extra), link_id, timestamp)[:9]
+    return bytes(signed + hashlib.sha256(key + signed).digest()[:6])
 
 
 def signature_fields(frame: bytes) -> tuple[int, int]:
