@@ -84,15 +84,14 @@ class RunRecorder:
         metrics = cyc.metrics if cyc is not None else None
         sysids = station.sysids
         tracks = station.fleet.tracks(sysids)
-        for k, t in enumerate(tracks):
-            if t is None:
-                continue
-            roll, pitch = (math.degrees(a) for a in t.attitude_rad[:2])
-            if formation:
-                self.max_roll_deg[k] = max(self.max_roll_deg[k], abs(roll))
-                self.max_pitch_deg[k] = max(self.max_pitch_deg[k], abs(pitch))
-                tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(t.attitude_rad[0]) * math.cos(t.attitude_rad[1])))))
-                self.max_tilt_deg[k] = max(self.max_tilt_deg[k], tilt)
+        heard = [k for k, t in enumerate(tracks) if t is not None]
+        att_deg = np.degrees(np.array([tracks[k].attitude_rad[:2] for k in heard], float).reshape(-1, 2))
+        if formation and heard:
+            roll, pitch = np.abs(att_deg[:, 0]), np.abs(att_deg[:, 1])
+            tilt = np.degrees(np.arccos(np.clip(np.cos(np.radians(roll)) * np.cos(np.radians(pitch)), -1.0, 1.0)))
+            self.max_roll_deg[heard] = np.maximum(self.max_roll_deg[heard], roll)
+            self.max_pitch_deg[heard] = np.maximum(self.max_pitch_deg[heard], pitch)
+            self.max_tilt_deg[heard] = np.maximum(self.max_tilt_deg[heard], tilt)
         if formation and metrics is not None:
             if self.setpoints_at_formation_start is None:
                 self.setpoints_at_formation_start = station.setpoints_sent
@@ -108,23 +107,30 @@ class RunRecorder:
             return
         phase = mission.phase
         ft_out = _fmt(ft) if ft is not None else ""
-        neighbor_lists = cyc.adjacency.to_lists() if cyc is not None else None
-        for k, t in enumerate(tracks):
-            if t is None:
-                continue
-            stats = t.link_stats()
-            neighbors = ";".join(str(sysids[j]) for j in neighbor_lists[k]) if neighbor_lists else ""
-            target = station.targets_common[k] if formation else (np.nan, np.nan)
-            self._vehicle_csv.writerow([
-                _fmt(t_run), phase, ft_out, t.system_id, "leader" if station.leaders[k] else "follower",
-                _fmt(float(p[k, 0])), _fmt(float(p[k, 1])), _fmt(float(z[k])), _fmt(float(target[0])),
-                _fmt(float(target[1])), _fmt(float(metrics.errors_m[k])) if metrics is not None else "",
-                int(cyc.targets.n_neighbors[k]) if cyc is not None else "", neighbors,
-                _fmt(math.degrees(float(t.attitude_rad[0])), 3), _fmt(math.degrees(float(t.attitude_rad[1])), 3),
-                t.mode, int(t.armed), _fmt(float(age[k]), 3), _fmt(stats.loss_ratio if stats else None)])
+        t_out = _fmt(t_run)
+        if heard:
+            # Column by column: one numpy pass per quantity instead of a formatting call per cell
+            # (the table has a row per vehicle per cycle: 5,000 rows/s for 250 vehicles).
+            idx = np.array(heard)
+            target = station.targets_common[idx] if formation else np.full((len(idx), 2), np.nan)
+            errors = metrics.errors_m[idx] if metrics is not None else None
+            neighbor_lists = cyc.adjacency.to_lists() if cyc is not None else None
+            n_neighbors = cyc.targets.n_neighbors[idx].tolist() if cyc is not None else [""] * len(idx)
+            stats = [tracks[k].link_stats() for k in heard]
+            columns = zip(
+                [sysids[k] for k in heard], ["leader" if station.leaders[k] else "follower" for k in heard],
+                _fmt_column(p[idx, 0]), _fmt_column(p[idx, 1]), _fmt_column(z[idx]),
+                _fmt_column(target[:, 0]), _fmt_column(target[:, 1]),
+                _fmt_column(errors) if errors is not None else [""] * len(idx), n_neighbors,
+                [";".join(str(sysids[j]) for j in neighbor_lists[k]) for k in heard] if neighbor_lists
+                else [""] * len(idx),
+                _fmt_column(att_deg[:, 0], 3), _fmt_column(att_deg[:, 1], 3),
+                [tracks[k].mode for k in heard], [int(tracks[k].armed) for k in heard], _fmt_column(age[idx], 3),
+                [_fmt(st.loss_ratio) if st else "" for st in stats])
+            self._vehicle_csv.writerows([t_out, phase, ft_out, *row] for row in columns)
         if metrics is not None:
             self._cycle_csv.writerow([
-                _fmt(t_run), phase, ft_out, _fmt(float(station.r_ne_m[0])), _fmt(float(station.r_ne_m[1])),
+                t_out, phase, ft_out, _fmt(float(station.r_ne_m[0])), _fmt(float(station.r_ne_m[1])),
                 _fmt(metrics.rms_error_m), _fmt(metrics.max_error_m), metrics.n_edges, metrics.n_components,
                 metrics.n_leaderless_components, _fmt(metrics.algebraic_connectivity),
                 _fmt(metrics.min_separation_m), len(metrics.edges_added), len(metrics.edges_broken),
@@ -207,6 +213,12 @@ class RunRecorder:
             "failover": station.failover.report(),
             "warnings": list(s.warnings),
         }
+
+
+def _fmt_column(values: np.ndarray, digits: int = 4) -> list:
+    """`_fmt` of every element: rounded floats, '' for NaN/inf."""
+    values = np.asarray(values, dtype=float)
+    return ["" if v != v or v in (np.inf, -np.inf) else round(v, digits) for v in values.tolist()]
 
 
 def _round(value, digits: int = 4):
