@@ -121,15 +121,13 @@ class GroundStation:
         self.adjacency = cycle.adjacency
         self.last_cycle = cycle
         targets = cycle.targets
-        for k in range(self.scenario.n):
-            if targets.has_target[k]:
-                self.targets_common[k] = targets.p_target_ne_m[k]
-                self.target_vel[k] = targets.v_target_ne_m_s[k]
-            else:
-                # A follower with no neighbours holds: keep its last target (or where it is now).
-                if not np.isfinite(self.targets_common[k]).all():
-                    self.targets_common[k] = p[k]
-                self.target_vel[k] = 0.0
+        has = np.asarray(targets.has_target, dtype=bool)
+        self.targets_common[has] = targets.p_target_ne_m[has]
+        self.target_vel[has] = targets.v_target_ne_m_s[has]
+        # A follower with no neighbours holds: keep its last target (or where it is now).
+        unset = ~has & ~np.isfinite(self.targets_common).all(axis=1)
+        self.targets_common[unset] = p[unset]
+        self.target_vel[~has] = 0.0
 
     def _send_timesync(self, now: float) -> None:
         """TIMESYNC requests (tc1 = 0, ts1 = our clock): the answers give each link's round trip."""
