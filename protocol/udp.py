@@ -26,16 +26,58 @@ from .runner import (Address, EndpointRunner, LinkPath, MessagesHandler, PacketL
 TCP_RECONNECT_S = 1.0
 
 
-class _Datagrams(asyncio.DatagramProtocol):
-    def __init__(self, link: "_SocketLink") -> None:
-        self.link = link
+DRAIN_MAX_DATAGRAMS = 64
+"""Datagrams read per wake-up of a UDP socket before the loop runs other work."""
 
-    def datagram_received(self, data: bytes, addr: Any) -> None:
-        self.link._received(data, addr[:2])
 
-    def error_received(self, exc: Exception) -> None:
-        # ICMP port unreachable and the like: the peer is not (yet) listening. Count, carry on.
-        self.link.socket_errors += 1
+class _DatagramSocket:
+    """A non-blocking UDP socket on the event loop, read by draining.
+
+    asyncio's datagram transport reads one datagram per wake-up and wraps every send in buffer
+    bookkeeping; a ground station with hundreds of vehicle links receives thousands of datagrams a
+    second, so here one wake-up reads everything queued (up to DRAIN_MAX_DATAGRAMS) and a send is
+    one `sendto`. UDP semantics stay: a send the kernel cannot take now is lost (and counted)."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, address: tuple, link: "_SocketLink") -> None:
+        family = socket.AF_INET6 if ":" in str(address[0]) else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            sock.bind(address)
+        except OSError:
+            sock.close()
+            raise
+        self._sock, self._loop, self._link = sock, loop, link
+        self._closing = False
+        loop.add_reader(sock.fileno(), self._drain)
+
+    def _drain(self) -> None:
+        recv, received = self._sock.recvfrom, self._link._received
+        for _ in range(DRAIN_MAX_DATAGRAMS):
+            try:
+                data, addr = recv(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                # ICMP port unreachable and the like: the peer is not (yet) listening. Count, carry on.
+                self._link.socket_errors += 1
+                continue
+            received(data, addr[:2])
+
+    def sendto(self, data: bytes, address: Address) -> None:
+        self._sock.sendto(data, address)
+
+    def get_extra_info(self, name: str) -> Any:
+        return self._sock.getsockname() if name == "sockname" else None
+
+    def is_closing(self) -> bool:
+        return self._closing
+
+    def close(self) -> None:
+        if not self._closing:
+            self._closing = True
+            self._loop.remove_reader(self._sock.fileno())
+            self._sock.close()
 
 
 class _Stream(asyncio.Protocol):
@@ -79,11 +121,8 @@ class _SocketLink:
         if spec.kind == "tcp":
             await self._connect_tcp()
             return
-        if spec.kind == "udpin":
-            transport, _ = await self.loop.create_datagram_endpoint(lambda: _Datagrams(self), local_addr=spec.address)
-        else:
-            transport, _ = await self.loop.create_datagram_endpoint(
-                lambda: _Datagrams(self), local_addr=spec.bind or ("0.0.0.0", 0))
+        local = spec.address if spec.kind == "udpin" else (spec.bind or ("0.0.0.0", 0))
+        transport = _DatagramSocket(self.loop, local, self)
         self._transport = transport
         self.local_address = transport.get_extra_info("sockname")[:2]
 
@@ -129,7 +168,7 @@ class _SocketLink:
             return True
         try:
             transport.sendto(data, dst)
-        except OSError:
+        except OSError:  # no route, peer's ICMP error, or the send buffer full: lost, counted
             self.socket_errors += 1
             return False
         return True
