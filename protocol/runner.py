@@ -267,11 +267,15 @@ class SharedLinkRunner:
             target = getattr(m, "target_system", 0) or None
             by_target.setdefault(target, []).append(m)
         everyone = by_target.pop(None, [])
+        if not everyone:  # only targeted messages (setpoints, commands): O(targets), not O(systems)
+            for sysid, mine in by_target.items():
+                runner = self.runners.get(sysid)
+                if runner is not None:
+                    runner.deliver_messages(mine, source, now)
+            return
         for sysid, runner in self.runners.items():
             mine = by_target.get(sysid)
-            batch = everyone + mine if mine else everyone
-            if batch:
-                runner.deliver_messages(batch, source, now)
+            runner.deliver_messages(everyone + mine if mine else everyone, source, now)
 
     def close(self) -> None:
         for runner in self.runners.values():
