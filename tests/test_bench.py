@@ -23,9 +23,9 @@ def test_grid_scenario_survives_toml_and_loads_as_a_scenario():
     assert scenario.sysids == list(range(1, 11))
     assert scenario.leaders.sum() == 1 and scenario.leaders[0]
     assert scenario.vehicles[3].connect == "udpin:127.0.0.1:23003"
-    # the biases are the spawn grid shifted to its centre: the formation is where they start
-    assert np.allclose(scenario.spawns - scenario.biases, scenario.spawns[0] - scenario.biases[0])
-    assert np.allclose(scenario.biases[0], [-4.5, -4.5])  # 4 x 4 grid, 3 m: centre at 4.5 m
+    # the fleet starts in formation: spawn = r(0) + bias, r(0) = (0, 3) on the 3 m circle
+    assert np.allclose(scenario.spawns - scenario.biases, [0.0, 3.0])
+    assert np.allclose(scenario.biases[0], [-4.5, -4.5])  # 4 x 4 grid, 3 m: centred
 
 
 def test_to_toml_rejects_what_it_cannot_write():

@@ -25,7 +25,7 @@ from gcs.station import GroundStation
 from protocol import layout
 from protocol.clock import VirtualScheduler
 from protocol.endpoint import Endpoint, EndpointConfig
-from protocol.faults import build_link
+from protocol.faults import Ideal, build_link
 from protocol.netsim import DEFAULT_EPOCH_S, VirtualNetwork
 from protocol.recording import PcapWriter, TlogWriter
 from protocol.signing import Signing
@@ -53,8 +53,9 @@ def _model_factory(scenario: Scenario):
     for i, v in enumerate(scenario.vehicles):
         gcs_addr, veh_addr = (HOST, layout.gcs_port(i)), (HOST, layout.vehicle_port(i))
         uplink, downlink = build_link(scenario.link_config(v.sysid), f"links (vehicle {v.sysid})")
-        by_address[(gcs_addr, veh_addr)] = uplink
-        by_address[(veh_addr, gcs_addr)] = downlink
+        # An ideal link needs no model at all: the path then skips the per-datagram model call.
+        by_address[(gcs_addr, veh_addr)] = None if isinstance(uplink, Ideal) else uplink
+        by_address[(veh_addr, gcs_addr)] = None if isinstance(downlink, Ideal) else downlink
     return lambda src, dst: by_address.get((src, dst))
 
 

@@ -9,28 +9,30 @@ import math
 from typing import Any
 
 SPACING_M = 3.0
-SENSING_RANGE_M = 4.0  # the grid's direct neighbours (3 m) are in range, the diagonals (4.24 m) not
+SENSING_RANGE_M = 4.0
+CIRCLE_RADIUS_M = 3.0  # the grid's direct neighbours (3 m) are in range, the diagonals (4.24 m) not
 
 
 def grid_scenario(n: int, *, duration_s: float = 30.0, spacing_m: float = SPACING_M, name: str | None = None,
                   connect: list[str] | None = None, leaders_every: int = 100) -> dict[str, Any]:
-    """n vehicles spawned on a square grid (spacing_m) that is also the formation's bias pattern,
-    centred on a slow circle r(t); one leader per `leaders_every` vehicles."""
+    """n vehicles on a square grid (spacing_m) that is also the formation's bias pattern, spawned
+    in formation around r(0) of a slow circle r(t); one leader per `leaders_every` vehicles."""
     if n < 1:
         raise ValueError(f"n must be at least 1, got {n}")
     side = math.ceil(math.sqrt(n))
     half = (side - 1) * spacing_m / 2
+    r0 = (0.0, CIRCLE_RADIUS_M)  # the circle's r(0): the fleet starts in formation around it
     vehicles = []
     for k in range(n):
-        x, y = (k // side) * spacing_m, (k % side) * spacing_m
-        v = {"spawn_ne_m": [x, y], "bias_ne_m": [x - half, y - half], "leader": k % leaders_every == 0}
+        x, y = (k // side) * spacing_m - half, (k % side) * spacing_m - half
+        v = {"spawn_ne_m": [x + r0[0], y + r0[1]], "bias_ne_m": [x, y], "leader": k % leaders_every == 0}
         if connect is not None:
             v["connect"] = connect[k]
         vehicles.append(v)
     return {"name": name or f"grid_{n}", "description": f"{n} vehicles on a {spacing_m:g} m grid",
             "duration_s": duration_s, "altitude_m": 5.0, "seed": 1,
             "law": {"sensing_range_m": SENSING_RANGE_M},
-            "reference": {"type": "circle", "radius_m": 3.0, "rate_rad_s": 0.05},
+            "reference": {"type": "circle", "radius_m": CIRCLE_RADIUS_M, "rate_rad_s": 0.05},
             "mission": {"wait_timeout_s": 60.0, "takeoff_timeout_s": 60.0},
             "vehicles": vehicles}
 
