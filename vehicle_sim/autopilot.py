@@ -265,6 +265,8 @@ class Autopilot:
 
     def _on_command(self, cmd) -> None:
         now = self.now()
+        if cmd.get_type() == "COMMAND_INT":
+            cmd = _CommandIntParams(cmd)  # the handlers read param1..param7
         handler = self._commands.get(cmd.command)
         if handler is not None:
             result = handler(cmd, now)
@@ -333,7 +335,8 @@ class Autopilot:
                 return mavlink.MAV_RESULT_DENIED
             self.arm(now)
             return mavlink.MAV_RESULT_ACCEPTED
-        if self.armed and not self.landed(now) and int(cmd.param2) != FORCE_DISARM_MAGIC:
+        forced = math.isfinite(cmd.param2) and int(cmd.param2) == FORCE_DISARM_MAGIC
+        if self.armed and not self.landed(now) and not forced:
             self.say(mavlink.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
             return mavlink.MAV_RESULT_DENIED
         self.disarm(now, "command")
@@ -441,6 +444,20 @@ class Autopilot:
         return mavlink.MAVLink_autopilot_version_message(
             caps, self.profile.sw_version, 0, 0, 0, b"\0" * 8, b"\0" * 8, b"\0" * 8, 0x1209, 0x5741,
             0x5349_4D00_0000_0000 | self.system_id)
+
+
+class _CommandIntParams:
+    """A COMMAND_INT seen as COMMAND_LONG parameters: x, y, z are its param5, param6, param7
+    (x and y stay the wire's scaled integers)."""
+
+    __slots__ = ("_msg", "param5", "param6", "param7")
+
+    def __init__(self, msg) -> None:
+        self._msg = msg
+        self.param5, self.param6, self.param7 = float(msg.x), float(msg.y), msg.z
+
+    def __getattr__(self, name: str):
+        return getattr(self._msg, name)
 
 
 _NAN3 = np.full(3, np.nan)

@@ -114,6 +114,8 @@ class PX4Profile(ProfileBase):
             ap.set_nav(NAV_EXTERNAL, now)
 
     def cmd_set_mode(self, cmd, now: float) -> int:
+        if not all(math.isfinite(p) and abs(p) < 256 for p in (cmd.param1, cmd.param2, cmd.param3)):
+            return mavlink.MAV_RESULT_DENIED  # int() of NaN/inf raises; modes are small integers
         if not (int(cmd.param1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
             return mavlink.MAV_RESULT_DENIED
         return self.set_mode((int(cmd.param2), int(cmd.param3)), now)
