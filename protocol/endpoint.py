@@ -217,9 +217,9 @@ class Endpoint:
 
         Returns the MAV_RESULT to ACK with, or None if `cmd` is not one of these."""
         command = cmd.command
-        msg_id = int(cmd.param1) if cmd.param1 == cmd.param1 else -1  # NaN -> invalid
+        msg_id = int(cmd.param1) if abs(cmd.param1) < 1 << 24 else -1  # NaN, inf, absurd -> invalid
         if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            if cmd.param2 != cmd.param2:
+            if not abs(cmd.param2) < 2 ** 31 - 1:  # NaN, inf, beyond MESSAGE_INTERVAL's int32 us
                 return mavlink.MAV_RESULT_DENIED
             ok = self.streams.set_interval(msg_id, cmd.param2, now)
             return mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_UNSUPPORTED
