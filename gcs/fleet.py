@@ -9,11 +9,18 @@ Common frame: each vehicle reports LOCAL_POSITION_NED from its own origin (where
 as on a real PX4/ArduPilot). Its offset into the common frame comes from a known spawn offset
 (simulation, surveyed pads) or, when none is given, from its GPS origin/home relative to the
 common frame's geodetic origin.
+
+Hostile or broken input must not become state: telemetry with non-finite or absurd values is
+counted in the track's `rejected` and dropped. A track is bound to the address it was discovered
+from; a message for its sysid from another address while the bound one is still talking is two
+systems claiming one id (or a routing loop): it is dropped and reported in `duplicate_sysids`
+(and the summary). An address that stayed silent for REBIND_AFTER_S gives the id up (a vehicle
+that reconnected from a new port).
 """
 from __future__ import annotations
 
 import math
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -24,6 +31,9 @@ from protocol.codec import mavlink
 from protocol.geo import GeoOrigin
 
 PX4, ARDUPILOT, UNKNOWN = "px4", "ardupilot", "unknown"
+REBIND_AFTER_S = 3.0
+MAX_LOCAL_M = 1e5  # beyond 100 km of its own origin a reported position is garbage
+MAX_SPEED_M_S = 1e3
 
 
 def profile_of(autopilot: int) -> str:
@@ -39,6 +49,7 @@ class VehicleTrack:
     system_id: int
     component_id: int = 1
     runner: Any = None  # the EndpointRunner (link) this vehicle was heard on
+    address: Any = None  # the source address it is bound to (see the module docstring)
     profile: str = UNKNOWN
     mav_type: int = 0
     base_mode: int = 0
@@ -59,6 +70,7 @@ class VehicleTrack:
     rtt_s: float = math.nan  # last TIMESYNC round trip
     position_time_boot_ms: int = 0  # the vehicle's clock on the newest LOCAL_POSITION_NED
     out_of_order: int = 0  # older positions that arrived after newer ones (dropped)
+    rejected: Counter = field(default_factory=Counter)  # dropped messages by reason
     statustexts: deque = field(default_factory=lambda: deque(maxlen=20))
     mode_history: list = field(default_factory=list)  # (t, mode name) on every change
 
@@ -98,6 +110,7 @@ class Fleet:
         self.vehicles: dict[int, VehicleTrack] = {}
         self.on_new_vehicle: Callable[[VehicleTrack], None] | None = None
         self.duplicate_sysid_warnings: list[str] = []
+        self.duplicate_sysids: dict[int, list[str]] = {}  # sysid -> every address that claimed it
         self._handlers = {
             "HEARTBEAT": self._heartbeat,
             "LOCAL_POSITION_NED": self._local_position,
@@ -128,16 +141,21 @@ class Fleet:
                     continue  # vehicles are discovered by their autopilot's heartbeat
                 if m.get_srcComponent() != mavlink.MAV_COMP_ID_AUTOPILOT1:
                     continue
-                track = self._discover(sysid, m, runner, now)
-            elif runner is not None and track.runner is not runner and m.get_type() == "HEARTBEAT":
-                self._check_duplicate(track, runner, source)
+                track = self._discover(sysid, m, runner, source, now)
+            elif source is not None and source != track.address:
+                if now - track.last_heard_s < REBIND_AFTER_S:
+                    self._report_duplicate(track, source)
+                    track.rejected["duplicate_sysid"] += 1
+                    continue
+                track.address = source  # its old address went silent: it moved (reconnected)
+                track.runner = runner if runner is not None else track.runner
             track.last_heard_s = now
             handler = self._handlers.get(m.get_type())
             if handler is not None:
                 handler(track, m, now)
 
-    def _discover(self, sysid, hb, runner, now) -> VehicleTrack:
-        track = VehicleTrack(sysid, hb.get_srcComponent(), runner, profile_of(hb.autopilot), first_heard_s=now)
+    def _discover(self, sysid, hb, runner, source, now) -> VehicleTrack:
+        track = VehicleTrack(sysid, hb.get_srcComponent(), runner, source, profile_of(hb.autopilot), first_heard_s=now)
         if sysid in self.spawn_offsets:
             track.offset_ned_m = self.spawn_offsets[sysid].copy()
             track.offset_source = "spawn"
@@ -146,11 +164,13 @@ class Fleet:
             self.on_new_vehicle(track)
         return track
 
-    def _check_duplicate(self, track, runner, source) -> None:
-        # The same sysid heard on two links: two vehicles claim one id (or a routing loop).
-        text = f"sysid {track.system_id} heard on two links ({source})"
-        if text not in self.duplicate_sysid_warnings:
-            self.duplicate_sysid_warnings.append(text)
+    def _report_duplicate(self, track, source) -> None:
+        addresses = self.duplicate_sysids.setdefault(track.system_id, [_fmt_address(track.address)])
+        if _fmt_address(source) not in addresses:
+            addresses.append(_fmt_address(source))
+            self.duplicate_sysid_warnings.append(
+                f"sysid {track.system_id} claimed from {_fmt_address(source)} while {_fmt_address(track.address)} "
+                f"is using it (two vehicles with one id?)")
 
     # ------------------------------------------------------------------ message handlers
     def _heartbeat(self, t: VehicleTrack, m, now) -> None:
@@ -163,6 +183,9 @@ class Fleet:
             t.mode_history.append((now, t.mode))
 
     def _local_position(self, t: VehicleTrack, m, now) -> None:
+        if not (_plausible(MAX_LOCAL_M, m.x, m.y, m.z) and _plausible(MAX_SPEED_M_S, m.vx, m.vy, m.vz)):
+            t.rejected["LOCAL_POSITION_NED"] += 1
+            return
         # A reordering link can deliver an older position after a newer one: keep the newest
         # (a jump back of more than 10 s is a reboot, not reordering).
         if 0 < t.position_time_boot_ms - m.time_boot_ms < 10_000:
@@ -174,15 +197,24 @@ class Fleet:
         t.last_position_s = now
 
     def _attitude(self, t: VehicleTrack, m, now) -> None:
+        if not _plausible(100.0, m.roll, m.pitch, m.yaw):
+            t.rejected["ATTITUDE"] += 1
+            return
         t.attitude_rad = np.array([m.roll, m.pitch, m.yaw], float)
 
     def _extended_sys_state(self, t: VehicleTrack, m, now) -> None:
         t.landed_state = m.landed_state
 
     def _global_position(self, t: VehicleTrack, m, now) -> None:
+        if not _on_earth(m.lat, m.lon):
+            t.rejected["GLOBAL_POSITION_INT"] += 1
+            return
         t.global_geo = (m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3)
 
     def _home_position(self, t: VehicleTrack, m, now) -> None:
+        if not (_on_earth(m.latitude, m.longitude) and _plausible(MAX_LOCAL_M, m.x, m.y, m.z)):
+            t.rejected["HOME_POSITION"] += 1
+            return
         t.home_geo = (m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
         # HOME_POSITION also gives home's local coordinates: origin = home - local(home).
         if t.offset_source not in ("spawn", "gps_origin"):
@@ -191,6 +223,9 @@ class Fleet:
             t.offset_source = "home"
 
     def _gps_origin(self, t: VehicleTrack, m, now) -> None:
+        if not _on_earth(m.latitude, m.longitude):
+            t.rejected["GPS_GLOBAL_ORIGIN"] += 1
+            return
         t.origin_geo = (m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
         if t.offset_source != "spawn":
             t.offset_ned_m = np.array(self.geo_origin.to_ned(*t.origin_geo))
@@ -226,3 +261,17 @@ class Fleet:
             v[k] = t.v_ned_m_s[:2]
             age[k] = now - t.last_position_s
         return p, v, z, age
+
+
+def _plausible(limit: float, *values: float) -> bool:
+    return all(abs(v) <= limit for v in values)  # False for NaN and inf too
+
+
+def _on_earth(lat_e7: int, lon_e7: int) -> bool:
+    return abs(lat_e7) <= 900_000_000 and abs(lon_e7) <= 1_800_000_000
+
+
+def _fmt_address(address) -> str:
+    if isinstance(address, tuple) and len(address) == 2:
+        return f"{address[0]}:{address[1]}"
+    return str(address)

@@ -11,7 +11,8 @@ summary.json fields (names are stable; scripts read them):
     formation_rms_error_m, steady_window_s, convergence_time_s, min_separation_m, edge_breaks,
     edge_additions, max_components, links {uplink, downlink: {sent, received, lost, duplicated,
     mean_latency_ms}}, setpoint_rate_hz, wall_time_s, realtime_factor, mission {phase, abort_reason,
-    events}, failover {enabled, rule, rejoin, leaders_now, events, reform_times_s}, warnings
+    events}, failover {enabled, rule, rejoin, leaders_now, events, reform_times_s}, warnings,
+    duplicate_sysids {sysid: [addresses that claimed it]} (two systems with one id; empty if none)
 """
 from __future__ import annotations
 
@@ -203,6 +204,7 @@ class RunRecorder:
                         "vehicles": {str(k): vm.events for k, vm in station.mission.vehicles.items()}},
             "failover": station.failover.report(),
             "warnings": list(s.warnings),
+            "duplicate_sysids": {str(k): list(v) for k, v in getattr(station.fleet, "duplicate_sysids", {}).items()},
         }
 
 
