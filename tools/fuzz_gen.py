@@ -117,16 +117,19 @@ class Generator:
     """Base messages and the (sysid, compid) they claim to come from.
 
     `victim_sysid` is the system under attack, `peer_sysids` the systems it genuinely talks to
-    (the ground station for a vehicle; the vehicles for a ground station)."""
+    (the ground station for a vehicle), which the hostile frames also claim to be; `protected`
+    sysids are never claimed (see DatagramFactory)."""
 
     def __init__(self, rng: FastRandom, victim_sysid: int, peer_sysids: tuple[int, ...],
-                 kinds: str = "vehicle", near_ned=(0.0, 0.0, -5.0)) -> None:
+                 kinds: str = "vehicle", near_ned=(0.0, 0.0, -5.0), protected: tuple[int, ...] = ()) -> None:
         self.rng = rng
         self.v = Values(rng)
         self.victim = victim_sysid
         self.peers = peer_sysids
         self.near = near_ned
         self.mav = new_mav(1, 1)
+        self.protected = frozenset(protected)
+        self.free_sysids = [s for s in range(1, 256) if s not in self.protected]
         own = _VEHICLE_SIDE if kinds == "vehicle" else _GCS_SIDE
         other = _GCS_SIDE if kinds == "vehicle" else _VEHICLE_SIDE
         # Mostly what this side handles, some of what the other side handles (type confusion).
@@ -148,7 +151,7 @@ class Generator:
         elif r < 0.35 and self.peers:
             sysid = self.v.pick(self.peers)
         else:
-            sysid = 1 + self.rng.below(255)
+            sysid = self.v.pick(self.free_sysids)
         r = self.rng.random()
         compid = 1 if r < 0.5 else 190 if r < 0.65 else 0 if r < 0.75 else self.rng.below(256)
         return sysid, compid
@@ -447,6 +450,12 @@ class DatagramFactory:
         self.frames = 0
         self.crc_valid_frames = 0
 
+    def _unprotect(self, frame: bytearray) -> None:
+        """A mutation may have made the frame claim a protected sysid: give it another one."""
+        i = 5 if frame[0] == 0xFD else 3
+        if len(frame) > i and frame[i] in self.gen.protected:
+            frame[i] = self.gen.v.pick(self.gen.free_sysids)
+
     def _base(self) -> bytearray:
         k = self.rng.below(len(self.pool))
         if self.rng.random() < self.fresh:
@@ -470,6 +479,8 @@ class DatagramFactory:
                 frame = self._base()
                 for _ in range(rng.choice((0, 1, 1, 1, 2, 2, 3))):
                     frame = mutate(frame, rng, self.mutations)
+                if self.gen.protected:
+                    self._unprotect(frame)
                 if fix:
                     frame = fix_crc(frame, rng)
                 if rng.random() < 0.1:  # garbage between frames
