@@ -77,7 +77,8 @@ def obeyable(m, victim: int, param_names) -> bool:
         if c == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             return _finite(m.param1, m.param2) and m.param1 < 0.5 and int(m.param2) == FORCE_DISARM
         if c == mavlink.MAV_CMD_DO_SET_MODE:
-            return _finite(m.param1, m.param2, m.param3) and int(m.param1) & 1 == 1
+            # param3 (PX4's sub mode) may be anything: ArduPilot ignores it
+            return _finite(m.param1, m.param2) and (int(m.param1) & 1) == 1
         return False
     if kind == "SET_MODE":
         return m.target_system == victim
@@ -90,8 +91,9 @@ def obeyable(m, victim: int, param_names) -> bool:
         fields = ((m.x, 1e4), (m.y, 1e4), (m.z, 1e4), (m.vx, 50), (m.vy, 50), (m.vz, 50), (m.afx, 50),
                   (m.afy, 50), (m.afz, 50))
         used = [(value, limit) for bit, (value, limit) in enumerate(fields) if not m.type_mask & (1 << bit)]
+        controls_something = bool(used)  # yaw alone is not a setpoint
         used += [(value, math.inf) for bit, value in ((10, m.yaw), (11, m.yaw_rate)) if not m.type_mask & (1 << bit)]
-        return bool(used) and all(math.isfinite(value) and abs(value) <= limit for value, limit in used)
+        return controls_something and all(math.isfinite(value) and abs(value) <= limit for value, limit in used)
     return False
 
 
@@ -495,7 +497,8 @@ def make_target(args):
     return GcsTarget(args.seed, args.scenario, duration, args.tolerance_m)
 
 
-def print_report(r: dict, stream=sys.stdout) -> None:
+def print_report(r: dict, stream=None) -> None:
+    stream = stream or sys.stdout
     inv = r["invariants"]
     rows = [("target", r["target"]), ("seed", r["seed"]), ("datagrams", f"{r['datagrams']:,}"),
             ("valid-CRC datagrams", f"{r['crc_valid_fraction']:.1%}"), ("exceptions", r["exceptions"]),
