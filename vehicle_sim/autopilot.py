@@ -15,7 +15,7 @@ what both share. Navigation is a small set of behaviours the profiles map their 
 from __future__ import annotations
 
 import math
-from collections import Counter
+from collections import Counter, deque
 from typing import Callable
 
 import numpy as np
@@ -35,6 +35,7 @@ TAKEOFF_DONE_M = 0.2  # within this of the takeoff altitude = takeoff complete
 RTL_ARRIVED_M = 0.5
 FORCE_DISARM_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: disarm even in flight
 STATUSTEXT_MAX = 50
+STATUSTEXTS_KEPT = 200
 
 
 class Autopilot:
@@ -66,7 +67,8 @@ class Autopilot:
         self.failsafe: str | None = None  # why the vehicle is in a failsafe, for the heartbeat/statustext
         self.setpoint_dirty = True  # the fleet arrays need rewriting (behaviour or target changed)
         self.counters: Counter[str] = Counter()
-        self.statustexts: list[tuple[float, int, str]] = []
+        # The latest STATUSTEXTs (bounded: a flood of refused requests must not grow memory).
+        self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=STATUSTEXTS_KEPT)
         self._said_at: dict[str, float] = {}
         self.profile = profile_cls(self)
         self.params = ParamServer(self.profile.param_specs(), self.profile.param_encoding, self._send,
@@ -317,9 +319,9 @@ class Autopilot:
     def _on_param(self, m) -> None:
         if getattr(m, "target_system", self.system_id) not in (0, self.system_id):
             return
-        before = len(self.params.refusals)
+        self.params.refusals.clear()  # said already; kept, they would grow without bound under a flood
         self.params.handle(m)
-        for text in self.params.refusals[before:]:
+        for text in self.params.refusals:
             self.say(mavlink.MAV_SEVERITY_WARNING, text)
 
     # ------------------------------------------------------------------ commands
