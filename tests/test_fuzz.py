@@ -68,6 +68,8 @@ def test_command_line_writes_json_and_rejects_bad_input(tmp_path, capsys):
     assert '"exceptions": 0' in out.read_text() and "valid-CRC datagrams" in capsys.readouterr().out
     assert main(["--datagrams", "0"]) == 2
     assert main(["--udp", "nonsense"]) == 2
+    from tools.formation_cli import main as formation
+    assert formation(["fuzz", "--target", "gcs", "--datagrams", "500", "--crash-dir", str(tmp_path)]) == 0
 
 
 # ---------------------------------------------------------------------- vehicle properties

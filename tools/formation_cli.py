@@ -5,6 +5,7 @@
     formation batch SCENARIO    the same components in one process on the virtual clock, as fast
                                 as the machine allows, progress bar; same run directory
     formation plot RUN_DIR      the paper's figures for a run
+    formation fuzz              hostile MAVLink against a flying vehicle or the ground station
 
 Common options: --out DIR (run directory, default runs/<scenario>-<UTC time>), --duration SECONDS
 (formation phase, overrides the scenario), --seed N. Exit status: 0 when the mission completed,
@@ -167,6 +168,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_plot)
     from tools.linkem import add_subparser as add_linkem_parser  # UDP link emulator (tools/linkem.py)
     add_linkem_parser(sub)
+    from tools.fuzz import add_arguments as add_fuzz_arguments  # hostile-input fuzzer (tools/fuzz.py)
+    p = sub.add_parser("fuzz", help="fire mutated MAVLink at a flying simulated vehicle or the ground station",
+                       description="seeded mutation fuzzer (tools/fuzz.py): exceptions, hangs, receive times, "
+                                   "invariants")
+    add_fuzz_arguments(p)
     return ap
 
 

@@ -35,8 +35,9 @@ exceptions, no hangs and every invariant held; 1 otherwise; 2 on bad arguments.
 """
 from __future__ import annotations
 
-import argparse
 import _thread
+import argparse
+import heapq
 import json
 import math
 import sys
@@ -58,6 +59,7 @@ SETPOINT_HZ = 20.0
 ARDUPILOT_GUIDED = 4
 FORCE_DISARM = 21196
 MAX_TRACEBACKS = 20
+MAX_SLOW_KEPT = 10
 
 
 # ---------------------------------------------------------------------- what a correct vehicle obeys
@@ -317,6 +319,13 @@ class GcsTarget:
             c["track_wrong"] += not err <= self.tolerance_m
 
     def finish(self) -> dict:
+        self.hostile_until_phase = self.station.mission.phase
+        # A short run may end before the formation flies: fly on (quietly) until it has for 2 s.
+        while self.sched.time() < 120.0 and not (self.station.mission.phase == "formation"
+                                                 and (self.station.formation_time_s or 0.0) >= 2.0):
+            if self.station.mission.finished:
+                break
+            self.advance(0.1)
         self.sample()
         mission = self.station.mission
         c = self.checks
@@ -328,6 +337,7 @@ class GcsTarget:
             if st is not None:
                 hostile[f"{address[0]}:{address[1]}"] = {"datagrams": st.datagrams, "drops": dict(st.drops)}
         return {"ok": bool(ok), "mission_phase": mission.phase, "abort_reason": mission.abort_reason,
+                "hostile_traffic_until_phase": self.hostile_until_phase,
                 "during_run": dict(c), "max_track_error_m": round(self.max_track_error_m, 3),
                 "virtual_time_s": round(self.sched.time(), 3), "tracks": len(self.fleet.vehicles),
                 "duplicate_sysids": getattr(self.fleet, "duplicate_sysids", None),
@@ -404,7 +414,7 @@ class Watchdog:
 
 
 def run(target, datagrams: int, seed: int, rate_hz: float, hang_s: float = 1.0, p_fix_crc: float = 0.65,
-        crash_dir: Path | None = None, progress=None) -> dict:
+        crash_dir: Path | None = None, progress=None, slow_ms: float = 20.0) -> dict:
     rng = FastRandom(np.random.default_rng(seed))
     if target.name == "gcs":
         # Forged telemetry from a genuine vehicle's sysid is indistinguishable from the real thing
@@ -418,6 +428,7 @@ def run(target, datagrams: int, seed: int, rate_hz: float, hang_s: float = 1.0, 
     batch = max(1, int(round(rate_hz * 0.01)))  # one control tick's worth of datagrams
     step_s = batch / rate_hz
     exceptions, hangs, tracebacks = 0, 0, {}
+    slow_ns, slowest = int(slow_ms * 1e6), []  # (ns, index, datagram) of the slowest deliveries
     watchdog = Watchdog(hang_s)
     clock = time.perf_counter_ns
     wall0 = time.perf_counter()
@@ -453,7 +464,11 @@ def run(target, datagrams: int, seed: int, rate_hz: float, hang_s: float = 1.0, 
                 if key in tracebacks:
                     tracebacks[key]["count"] += 1
             watchdog.started_ns = 0
-            times_ns[k] = clock() - t0
+            elapsed = times_ns[k] = clock() - t0
+            if elapsed > slow_ns:
+                heapq.heappush(slowest, (elapsed, k, data))
+                if len(slowest) > MAX_SLOW_KEPT:
+                    heapq.heappop(slowest)
             if (k + 1) % batch == 0:
                 watchdog.started_ns = clock()
                 try:
@@ -466,10 +481,12 @@ def run(target, datagrams: int, seed: int, rate_hz: float, hang_s: float = 1.0, 
                 watchdog.started_ns = 0
             if progress is not None and (k + 1) % 100_000 == 0:
                 progress(k + 1, datagrams, time.perf_counter() - wall0)
+        wall_s = time.perf_counter() - wall0
+        for elapsed, k, data in slowest:
+            save("slow", k, data, f"delivery took {elapsed / 1e6:.1f} ms\n")
         invariants = target.finish()
     finally:
         watchdog.stop()
-    wall_s = time.perf_counter() - wall0
     us = times_ns / 1e3
     return {
         "target": target.name, "seed": seed, "datagrams": datagrams, "rate_per_virtual_s": rate_hz,
@@ -478,6 +495,9 @@ def run(target, datagrams: int, seed: int, rate_hz: float, hang_s: float = 1.0, 
         "exceptions": exceptions, "hangs": hangs, "hang_threshold_s": hang_s,
         "receive_us": {"p50": round(float(np.percentile(us, 50)), 1), "p99": round(float(np.percentile(us, 99)), 1),
                        "max": round(float(us.max()), 1), "mean": round(float(us.mean()), 1)},
+        "slow_over_ms": slow_ms, "slow": int((times_ns > slow_ns).sum()),
+        "slowest": [{"index": k, "ms": round(ns / 1e6, 2), "datagram_hex": data.hex()}
+                    for ns, k, data in sorted(slowest, reverse=True)],
         "wall_time_s": round(wall_s, 2), "datagrams_per_s": round(datagrams / wall_s),
         "mutations": factory.mutations, "generator_errors": gen.generator_errors,
         "invariants": invariants, "tracebacks": list(tracebacks.values()),
@@ -504,6 +524,7 @@ def print_report(r: dict, stream=None) -> None:
             ("valid-CRC datagrams", f"{r['crc_valid_fraction']:.1%}"), ("exceptions", r["exceptions"]),
             ("hangs (> %g s)" % r["hang_threshold_s"], r["hangs"]),
             ("receive p50 / p99 / max", "{p50} / {p99} / {max} us".format(**r["receive_us"])),
+            (f"slower than {r['slow_over_ms']:g} ms", r["slow"]),
             ("wall time", f"{r['wall_time_s']} s ({r['datagrams_per_s']:,} datagrams/s)"),
             ("invariants", "hold" if inv.get("ok") else "VIOLATED")]
     width = max(len(k) for k, _ in rows)
@@ -525,6 +546,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="gcs target: the scenario to fly")
     p.add_argument("--tolerance-m", type=float, default=1.0)
     p.add_argument("--hang-s", type=float, default=1.0, help="one delivery longer than this is a hang")
+    p.add_argument("--slow-ms", type=float, default=20.0, help="the slowest deliveries above this are saved")
     p.add_argument("--crc-fraction", type=float, default=0.65, help="datagrams whose checksums are recomputed")
     p.add_argument("--crash-dir", default="fuzz-crashes", help="inputs that raised or hung are saved here")
     p.add_argument("--json", help="write the result here")
@@ -544,7 +566,7 @@ def main_args(args) -> int:
     def progress(done, total, wall):
         print(f"fuzz: {done:,}/{total:,} datagrams, {wall:.0f} s", file=sys.stderr, flush=True)
     r = run(target, args.datagrams, args.seed, args.rate, args.hang_s, args.crc_fraction, Path(args.crash_dir),
-            progress)
+            progress, args.slow_ms)
     print_report(r)
     if args.json:
         Path(args.json).write_text(json.dumps(r, indent=2, default=str) + "\n")
