@@ -437,8 +437,8 @@ def mutate(frame: bytearray, rng: FastRandom, counts: dict) -> bytearray:
 class DatagramFactory:
     """Builds hostile datagrams; keeps the counts the report shows."""
 
-    def __init__(self, gen: Generator, rng: FastRandom, p_fix_crc: float = 0.65, pool_size: int = 1024,
-                 fresh: float = 0.25) -> None:
+    def __init__(self, gen: Generator, rng: FastRandom, p_fix_crc: float = 0.65, pool_size: int = 2048,
+                 fresh: float = 0.15) -> None:
         self.gen = gen
         self.rng = rng
         self.p_fix_crc = p_fix_crc
