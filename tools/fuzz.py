@@ -142,6 +142,7 @@ class VehicleTarget:
         self.checks = {"samples": 0, "not_armed": 0, "not_external": 0, "off_setpoint": 0,
                        "setpoint_replaced": 0, "probes": 0, "probes_answered": 0}
         self.max_error_m = 0.0
+        self.probe = None  # a command probe in flight (started every 10 virtual seconds)
         self._take_off()
 
     def _stream(self) -> None:
@@ -192,7 +193,7 @@ class VehicleTarget:
         if int(self.sched.time()) != int(t0):  # once per virtual second
             self.sample()
             if int(self.sched.time()) % 10 == 0:
-                self.probe_started = self._probe_start()
+                self.probe = self._probe_start()
 
     def sample(self) -> None:
         c = self.checks
@@ -204,9 +205,9 @@ class VehicleTarget:
         c["off_setpoint"] += not err <= self.tolerance_m
         sp = self.ap.setpoint
         c["setpoint_replaced"] += sp is None or not np.allclose(sp.pos_ned, HOLD_LOCAL_NED)
-        if getattr(self, "probe_started", None) is not None:
-            self._probe_finish(self.probe_started)
-            self.probe_started = None
+        if self.probe is not None:  # answered within the second since it was sent?
+            self._probe_finish(self.probe)
+            self.probe = None
 
     def _probe_start(self):
         before = sum(1 for m in self.genuine if m.get_type() == "AUTOPILOT_VERSION")
@@ -226,7 +227,9 @@ class VehicleTarget:
 
     def finish(self) -> dict:
         self.sample()
-        answered = self._probe_finish((lambda p: (self._run(0.5), p)[1])(self._probe_start()))
+        probe = self._probe_start()
+        self.sched.run_for(0.5)
+        answered = self._probe_finish(probe)
         c = self.checks
         final = {"armed": self.ap.armed, "external_mode": self._external(), "error_m": round(self.error_m(), 3),
                  "answers_command": answered}
@@ -241,9 +244,6 @@ class VehicleTarget:
                 "endpoint_drops": dict(ep.drops), "hostile_address": {
                     "datagrams": hostile.datagrams if hostile else 0,
                     "drops": dict(hostile.drops) if hostile else {}}}
-
-    def _run(self, seconds: float) -> None:
-        self.sched.run_for(seconds)
 
 
 class GcsTarget:
@@ -347,7 +347,8 @@ class GcsTarget:
 
 
 class UdpTarget:
-    """A real process over loopback: no invariants beyond 'still answers a command'."""
+    """A real process over loopback: no invariants beyond 'still answers a command', and the times
+    measured are of sendto only (the receive path runs in the other process)."""
 
     name = "udp"
 
@@ -371,9 +372,8 @@ class UdpTarget:
         """Still answering: REQUEST_MESSAGE AUTOPILOT_VERSION must be ACKed within 2 s."""
         from protocol.codec import FrameParser, new_mav
         mav = new_mav(255, 190)
-        sysid = 1 + (self.target[1] - layout.vehicle_port(0)) if self.target[1] >= layout.vehicle_port(0) else 1
         self.sock.sendto(mavlink.MAVLink_command_long_message(
-            sysid, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+            0, 0, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
             0, 0, 0, 0, 0, 0).pack(mav), self.target)
         parser = FrameParser()
         self.sock.settimeout(0.2)
