@@ -13,7 +13,8 @@ summary.json fields (names are stable; scripts read them):
     mean_latency_ms}}, setpoint_rate_hz, cycle_timing {period_ms, runs, late, late_fraction,
     lateness_ms, duration_ms: {p50, p95, p99, max}} (real time: snapshot to last setpoint out),
     wall_time_s, realtime_factor, mission {phase, abort_reason,
-    events}, failover {enabled, rule, rejoin, leaders_now, events, reform_times_s}, warnings
+    events}, failover {enabled, rule, rejoin, leaders_now, events, reform_times_s}, warnings,
+    duplicate_sysids {sysid: [addresses that claimed it]} (two systems with one id; empty if none)
 """
 from __future__ import annotations
 
@@ -212,6 +213,7 @@ class RunRecorder:
                         "vehicles": {str(k): vm.events for k, vm in station.mission.vehicles.items()}},
             "failover": station.failover.report(),
             "warnings": list(s.warnings),
+            "duplicate_sysids": {str(k): list(v) for k, v in getattr(station.fleet, "duplicate_sysids", {}).items()},
         }
 
 

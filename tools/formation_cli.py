@@ -7,6 +7,7 @@
     formation plot RUN_DIR      the paper's figures for a run
     formation bench             every benchmark against its baseline (--help for options)
     formation keygen PATH       a new MAVLink 2 signing key file (32 random bytes, mode 600)
+    formation fuzz              hostile MAVLink against a flying vehicle or the ground station
 
 Common options: --out DIR (run directory, default runs/<scenario>-<UTC time>), --duration SECONDS
 (formation phase, overrides the scenario), --seed N, --signing-key FILE (sign everything, vehicles
@@ -204,6 +205,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_dissector_parser(sub)
     sub.add_parser("bench", help="run every benchmark against its baseline (tools/bench_suite.py; "
                                  "see formation bench --help)")
+    from tools.fuzz import add_arguments as add_fuzz_arguments  # hostile-input fuzzer (tools/fuzz.py)
+    p = sub.add_parser("fuzz", help="fire mutated MAVLink at a flying simulated vehicle or the ground station",
+                       description="seeded mutation fuzzer (tools/fuzz.py): exceptions, hangs, receive times, "
+                                   "invariants")
+    add_fuzz_arguments(p)
     return ap
 
 

@@ -15,7 +15,7 @@ what both share. Navigation is a small set of behaviours the profiles map their 
 from __future__ import annotations
 
 import math
-from collections import Counter
+from collections import Counter, deque
 from typing import Callable
 
 import numpy as np
@@ -35,6 +35,7 @@ TAKEOFF_DONE_M = 0.2  # within this of the takeoff altitude = takeoff complete
 RTL_ARRIVED_M = 0.5
 FORCE_DISARM_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: disarm even in flight
 STATUSTEXT_MAX = 50
+STATUSTEXTS_KEPT = 200
 
 
 class Autopilot:
@@ -66,7 +67,8 @@ class Autopilot:
         self.failsafe: str | None = None  # why the vehicle is in a failsafe, for the heartbeat/statustext
         self.setpoint_dirty = True  # the fleet arrays need rewriting (behaviour or target changed)
         self.counters: Counter[str] = Counter()
-        self.statustexts: list[tuple[float, int, str]] = []
+        # The latest STATUSTEXTs (bounded: a flood of refused requests must not grow memory).
+        self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=STATUSTEXTS_KEPT)
         self._said_at: dict[str, float] = {}
         self.profile = profile_cls(self)
         self.params = ParamServer(self.profile.param_specs(), self.profile.param_encoding, self._send,
@@ -265,6 +267,8 @@ class Autopilot:
 
     def _on_command(self, cmd) -> None:
         now = self.now()
+        if cmd.get_type() == "COMMAND_INT":
+            cmd = _CommandIntParams(cmd)  # the handlers read param1..param7
         handler = self._commands.get(cmd.command)
         if handler is not None:
             result = handler(cmd, now)
@@ -315,9 +319,9 @@ class Autopilot:
     def _on_param(self, m) -> None:
         if getattr(m, "target_system", self.system_id) not in (0, self.system_id):
             return
-        before = len(self.params.refusals)
+        self.params.refusals.clear()  # said already; kept, they would grow without bound under a flood
         self.params.handle(m)
-        for text in self.params.refusals[before:]:
+        for text in self.params.refusals:
             self.say(mavlink.MAV_SEVERITY_WARNING, text)
 
     # ------------------------------------------------------------------ commands
@@ -333,7 +337,8 @@ class Autopilot:
                 return mavlink.MAV_RESULT_DENIED
             self.arm(now)
             return mavlink.MAV_RESULT_ACCEPTED
-        if self.armed and not self.landed(now) and int(cmd.param2) != FORCE_DISARM_MAGIC:
+        forced = math.isfinite(cmd.param2) and int(cmd.param2) == FORCE_DISARM_MAGIC
+        if self.armed and not self.landed(now) and not forced:
             self.say(mavlink.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
             return mavlink.MAV_RESULT_DENIED
         self.disarm(now, "command")
@@ -441,6 +446,20 @@ class Autopilot:
         return mavlink.MAVLink_autopilot_version_message(
             caps, self.profile.sw_version, 0, 0, 0, b"\0" * 8, b"\0" * 8, b"\0" * 8, 0x1209, 0x5741,
             0x5349_4D00_0000_0000 | self.system_id)
+
+
+class _CommandIntParams:
+    """A COMMAND_INT seen as COMMAND_LONG parameters: x, y, z are its param5, param6, param7
+    (x and y stay the wire's scaled integers)."""
+
+    __slots__ = ("_msg", "param5", "param6", "param7")
+
+    def __init__(self, msg) -> None:
+        self._msg = msg
+        self.param5, self.param6, self.param7 = float(msg.x), float(msg.y), msg.z
+
+    def __getattr__(self, name: str):
+        return getattr(self._msg, name)
 
 
 _NAN3 = np.full(3, np.nan)
