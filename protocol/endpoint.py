@@ -34,6 +34,8 @@ _TARGETED: dict[int, tuple[bool, bool]] = {
     for msg_id, cls in mavlink.mavlink_map.items()
 }
 _ID_COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
+ROUTE_HOLD_S = 3.0
+"""A sysid's route moves to a new address only after the old one was silent this long."""
 _ID_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 
 
@@ -73,7 +75,7 @@ class Endpoint:
         self.mav = new_mav(config.system_id, config.component_id)  # our encoder; owns our seq
         self.peers: dict[tuple[int, int], PeerStats] = {}
         self.addresses: dict[Address, AddressStats] = {}
-        self.drops: Counter[str] = Counter()  # well-formed packets we refuse: not_for_us, bad_sysid, own_echo
+        self.drops: Counter[str] = Counter()  # well-formed packets we refuse or do not follow: not_for_us, bad_sysid, own_echo, route_kept, ack_wrong_source
         self.packets_sent = 0
         self.bytes_sent = 0
         self.commands = CommandTracker(config.command_timeout_s, config.command_retries)
@@ -81,6 +83,7 @@ class Endpoint:
         self.on_valid_packet: Callable[[bytes], None] | None = None  # tap for recorders (.tlog)
         self._parsers: dict[Address, FrameParser] = {}
         self._routes: dict[int, Address] = {}
+        self._route_heard_s: dict[int, float] = {}
         self._remotes: tuple[Address, ...] = tuple(config.remotes)
         self._broadcast: tuple[Address, ...] = ()
         self._rebuild_broadcast()
@@ -135,7 +138,10 @@ class Endpoint:
                     self.drops["not_for_us"] += 1
                     continue
             if header.msgId == _ID_COMMAND_ACK:
-                self.commands.on_ack(m, src_sys, src_comp, now)
+                if self._routes.get(src_sys) == source:
+                    self.commands.on_ack(m, src_sys, src_comp, now)
+                else:
+                    self.drops["ack_wrong_source"] += 1  # not from where that system lives
             out.append(m)
         return out
 
@@ -147,9 +153,17 @@ class Endpoint:
             peer.observe(seq, now)
             peer.address = source
         peer.by_type[msg_id] += 1
-        if self._routes.get(sysid) != source:
-            self._routes[sysid] = source
+        route = self._routes.get(sysid)
+        if route == source:
+            self._route_heard_s[sysid] = now
+        elif route is None or now - self._route_heard_s[sysid] > ROUTE_HOLD_S:
+            self._routes[sysid] = source  # first heard, or the old address went quiet (a restart)
+            self._route_heard_s[sysid] = now
             self._rebuild_broadcast()
+        else:
+            # Another address claims a sysid whose route is alive: a second system with the same id
+            # or a forgery. Keep sending where the live one is; one packet must not redirect us.
+            self.drops["route_kept"] += 1
 
     @property
     def malformed(self) -> Counter:

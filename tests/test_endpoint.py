@@ -274,3 +274,34 @@ class TestCommands:
         (m,) = decode([(data, dst)])
         assert dst == ("127.0.0.1", 14540)
         assert (m.command, m.result, m.target_system, m.target_component) == (400, 0, 255, 190)
+
+
+def test_one_forged_packet_does_not_redirect_a_live_route():
+    """A second address claiming a live sysid is not followed; after the first goes quiet (a
+    restart on a new port) the route moves."""
+    from protocol.endpoint import ROUTE_HOLD_S
+    ep = gcs()
+    genuine, forger = Sender(1, 1), Sender(1, 1)
+    ep.receive_datagram(genuine.heartbeat(), VEHICLE, 0.0)
+    ep.receive_datagram(forger.heartbeat(), OTHER, 0.5)
+    ep.send(command_long_msg(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0), target_system=1)
+    assert [dst for _, dst in ep.datagrams_to_send()] == [VEHICLE]
+    assert ep.drops["route_kept"] == 1
+    ep.receive_datagram(genuine.heartbeat(), VEHICLE, 1.0)  # still alive
+    ep.receive_datagram(forger.heartbeat(), OTHER, 1.0 + ROUTE_HOLD_S - 0.1)
+    assert ep.address_of(1) == VEHICLE
+    ep.receive_datagram(forger.heartbeat(), OTHER, 1.0 + ROUTE_HOLD_S + 0.1)  # the old one went quiet
+    assert ep.address_of(1) == OTHER
+
+
+def test_a_command_ack_counts_only_from_where_the_system_lives():
+    ep = gcs()
+    vehicle = Sender(1, 1)
+    ep.receive_datagram(vehicle.heartbeat(), VEHICLE, 0.0)
+    pending = ep.command_long(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1.0], now=0.1)
+    ack = mavlink.MAVLink_command_ack_message(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_RESULT_ACCEPTED,
+                                              0, 0, 255, 190)
+    ep.receive_datagram(Sender(1, 1).pack(ack), OTHER, 0.2)  # forged from elsewhere
+    assert pending.result is None and ep.drops["ack_wrong_source"] == 1
+    ep.receive_datagram(vehicle.pack(ack), VEHICLE, 0.3)
+    assert pending.result is not None and pending.result.outcome == "accepted"
