@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from operator import attrgetter
+from typing import Callable
 
 import numpy as np
 
@@ -42,6 +44,31 @@ class Setpoint:
         return "position+velocity" if p and v else "position" if p else "velocity" if v else "acceleration"
 
 
+# The nine vector fields in type_mask bit order, with the limit of each.
+_VECTOR_FIELDS = tuple((name, limit) for names, limit in ((("x", "y", "z"), MAX_POSITION_M),
+                                                          (("vx", "vy", "vz"), MAX_SPEED_M_S),
+                                                          (("afx", "afy", "afz"), MAX_ACCEL_M_S2))
+                       for name in names)
+# Vector bits of type_mask (at most 512 keys) -> (getter of the used fields, their (bit, name, limit)).
+_VECTOR_BITS = 0x1FF
+_PLANS: dict[int, tuple[Callable, tuple[tuple[int, str, float], ...]]] = {}
+_NAN = math.nan
+
+
+def _plan(mask: int):
+    mask &= _VECTOR_BITS
+    plan = _PLANS.get(mask)
+    if plan is None:
+        used = tuple((bit, name, limit) for bit, (name, limit) in enumerate(_VECTOR_FIELDS)
+                     if not mask & (1 << bit))
+        getter = attrgetter(*(name for _, name, _ in used)) if used else None
+        if len(used) == 1:  # attrgetter of one name returns the value, not a 1-tuple
+            one = getter
+            getter = lambda msg: (one(msg),)  # noqa: E731
+        plan = _PLANS[mask] = (getter, used)
+    return plan
+
+
 def parse_local_ned(msg, supported_frames=(mavlink.MAV_FRAME_LOCAL_NED,)) -> Setpoint | str:
     """The setpoint in `msg`, or a short reason (for STATUSTEXT) why it is refused."""
     mask = int(msg.type_mask)
@@ -49,26 +76,22 @@ def parse_local_ned(msg, supported_frames=(mavlink.MAV_FRAME_LOCAL_NED,)) -> Set
         return f"setpoint frame {msg.coordinate_frame} unsupported"
     if mask & _FORCE_BIT:
         return "force setpoints unsupported"
-    groups = []
-    for first_bit, fields, limit in ((0, ("x", "y", "z"), MAX_POSITION_M), (3, ("vx", "vy", "vz"), MAX_SPEED_M_S),
-                                     (6, ("afx", "afy", "afz"), MAX_ACCEL_M_S2)):
-        values = np.full(3, np.nan)
-        for k, name in enumerate(fields):
-            if not mask & (1 << (first_bit + k)):
-                value = float(getattr(msg, name))
-                if not math.isfinite(value):
-                    return f"setpoint {name} is not finite"
-                if abs(value) > limit:
-                    return f"setpoint {name}={value:.3g} out of range"
-                values[k] = value
-        groups.append(values)
-    pos, vel, acc = groups
-    if not (np.isfinite(pos).any() or np.isfinite(vel).any() or np.isfinite(acc).any()):
+    getter, used = _plan(mask)
+    if not used:
         return "setpoint ignores every field"
+    values = [_NAN] * 9
+    for (bit, name, limit), raw in zip(used, getter(msg)):
+        value = float(raw)
+        if not -limit <= value <= limit:  # False for NaN too
+            if not math.isfinite(value):
+                return f"setpoint {name} is not finite"
+            return f"setpoint {name}={value:.3g} out of range"
+        values[bit] = value
     yaw = math.nan if mask & _YAW_BIT else float(msg.yaw)
     yaw_rate = math.nan if mask & _YAW_RATE_BIT else float(msg.yaw_rate)
     if not mask & _YAW_BIT and not math.isfinite(yaw):
         return "setpoint yaw is not finite"
     if not mask & _YAW_RATE_BIT and not math.isfinite(yaw_rate):
         return "setpoint yaw_rate is not finite"
-    return Setpoint(pos, vel, acc, yaw, yaw_rate, mask, int(msg.coordinate_frame))
+    return Setpoint(np.array(values[0:3]), np.array(values[3:6]), np.array(values[6:9]), yaw, yaw_rate, mask,
+                    int(msg.coordinate_frame))
