@@ -71,6 +71,7 @@ class ParamServer:
         self.on_change = on_change
         self.refusals: list[str] = []
 
+    # `values` is updated in place (never rebound), so an owner may keep it and read it per tick.
     def __getitem__(self, name: str) -> float:
         return self.values[name]
 

@@ -58,6 +58,7 @@ def assert_same(got, want) -> None:
         assert type(a) is float and (a == b or (math.isnan(a) and math.isnan(b)))
     assert (got.type_mask, got.frame) == (want.type_mask, want.frame)
     assert got.kind == want.kind
+    assert got.has_position is bool(np.isfinite(want.pos_ned).any())
 
 
 LIMITS = (MAX_POSITION_M, MAX_SPEED_M_S, MAX_ACCEL_M_S2)

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from protocol import modes as m
 from protocol.codec import mavlink
 from protocol.params import C_CAST, INT32, REAL32, ParamSpec
@@ -151,16 +149,17 @@ class ArduPilotProfile(ProfileBase):
         sp = ap.setpoint
         if sp is None:
             return None
-        if not np.isfinite(sp.pos_ned).any() and now - ap.last_setpoint_s > self.p("GUID_TIMEOUT"):
+        if not sp.has_position and now - ap.last_setpoint_s > ap.params.values["GUID_TIMEOUT"]:
             return None  # a velocity target timed out: stop and hold
         return sp
 
     # ------------------------------------------------------------------ failsafes and streams
     def update(self, now: float) -> None:
         ap = self.ap
-        action = FS_GCS_ACTIONS.get(int(self.p("FS_GCS_ENABLE")))
+        pv = ap.params.values  # read every tick: the live dict, not a call per parameter
+        action = FS_GCS_ACTIONS.get(int(pv["FS_GCS_ENABLE"]))
         if (action and ap.armed and not ap.on_ground and ap.last_gcs_heartbeat_s is not None
-                and now - ap.last_gcs_heartbeat_s > self.p("FS_GCS_TIMEOUT") and ap.failsafe != "GCS lost"):
+                and now - ap.last_gcs_heartbeat_s > pv["FS_GCS_TIMEOUT"] and ap.failsafe != "GCS lost"):
             ap.apply_failsafe(action, "GCS lost", now)
         if ap.nav == NAV_EXTERNAL and ap.setpoint is not None and self.active_setpoint(now) is None:
             ap.hold_local = ap.p_local()  # GUID_TIMEOUT: stop where it is

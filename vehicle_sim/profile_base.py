@@ -27,7 +27,7 @@ class ProfileBase:
 
     def p(self, name: str) -> float:
         """The vehicle's current value of parameter `name`."""
-        return self.ap.params[name]
+        return self.ap.params.values[name]  # the live dict (ParamServer updates it in place): no call chain
 
     # Controller gains are parameters too, under the names the profile's autopilot uses.
     def gain_param_names(self) -> dict[str, str]:

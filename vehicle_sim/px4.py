@@ -166,11 +166,12 @@ class PX4Profile(ProfileBase):
     # ------------------------------------------------------------------ failsafes
     def update(self, now: float) -> None:
         ap = self.ap
-        if self.mode == OFFBOARD and now - ap.last_setpoint_s > self.p("COM_OF_LOSS_T"):
-            self._trigger("no offboard setpoints", OBL_ACTIONS[int(self.p("COM_OBL_RC_ACT"))], now)
-        dll = DLL_ACTIONS.get(int(self.p("NAV_DLL_ACT")))
+        pv = ap.params.values  # read every tick: the live dict, not a call per parameter
+        if self.mode == OFFBOARD and now - ap.last_setpoint_s > pv["COM_OF_LOSS_T"]:
+            self._trigger("no offboard setpoints", OBL_ACTIONS[int(pv["COM_OBL_RC_ACT"])], now)
+        dll = DLL_ACTIONS.get(int(pv["NAV_DLL_ACT"]))
         if (dll and ap.armed and not ap.on_ground and ap.last_gcs_heartbeat_s is not None
-                and now - ap.last_gcs_heartbeat_s > self.p("COM_DL_LOSS_T") and ap.failsafe != "datalink lost"):
+                and now - ap.last_gcs_heartbeat_s > pv["COM_DL_LOSS_T"] and ap.failsafe != "datalink lost"):
             self._trigger("datalink lost", dll, now)
         if self._failsafe_action is not None and now >= self._failsafe_action_at_s:
             action, self._failsafe_action = self._failsafe_action, None

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from operator import attrgetter
 from typing import Callable
 
@@ -38,9 +39,14 @@ class Setpoint:
     type_mask: int
     frame: int
 
+    @cached_property
+    def has_position(self) -> bool:
+        """Any position component controlled (asked every tick in ArduPilot GUIDED: computed once)."""
+        return bool(np.isfinite(self.pos_ned).any())
+
     @property
     def kind(self) -> str:
-        p, v = np.isfinite(self.pos_ned).any(), np.isfinite(self.vel_ned).any()
+        p, v = self.has_position, np.isfinite(self.vel_ned).any()
         return "position+velocity" if p and v else "position" if p else "velocity" if v else "acceleration"
 
 
