@@ -49,6 +49,7 @@ class Autopilot:
         self.boot_s = clock.time()
         # Geodetic origin of this vehicle's local frame: where it was spawned (its EKF origin).
         north, east, down = (float(v) for v in fleet.spawn_ned[index])
+        self._spawn_ned = (north, east, down)  # the local frame's origin, fixed like `origin`
         self.origin = GeoOrigin(*geo_origin.to_geodetic(north, east, down))
         self.armed = False
         self.nav = NAV_IDLE
@@ -379,24 +380,25 @@ class Autopilot:
                    | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE)
         return mavlink.MAVLink_sys_status_message(sensors, sensors, sensors, 100, 16200, -1, -1, 0, 0, 0, 0, 0, 0)
 
+    # The streamed providers read the fleet's state row once, as Python floats (no numpy scalars).
     def attitude(self, now: float):
-        roll, pitch, yaw = self.fleet.euler_rad[self.i].tolist()
-        p, q, r = self.fleet.omega_body_rad_s[self.i].tolist()
-        return mavlink.MAVLink_attitude_message(self.time_boot_ms(now), roll, pitch, yaw, p, q, r)
+        s = self.fleet.state[self.i].tolist()
+        return _ATTITUDE(int((now - self.boot_s) * 1000) & 0xFFFFFFFF, s[6], s[7], s[8], s[9], s[10], s[11])
 
     def local_position_ned(self, now: float):
-        x, y, z = self.p_local().tolist()
-        vx, vy, vz = self.fleet.v_ned[self.i].tolist()
-        return mavlink.MAVLink_local_position_ned_message(self.time_boot_ms(now), x, y, z, vx, vy, vz)
+        s = self.fleet.state[self.i].tolist()
+        n0, e0, d0 = self._spawn_ned
+        return _LOCAL_POSITION_NED(int((now - self.boot_s) * 1000) & 0xFFFFFFFF, s[0] - n0, s[1] - e0, s[2] - d0,
+                                   s[3], s[4], s[5])
 
     def global_position_int(self, now: float):
-        x, y, z = self.p_local().tolist()
+        s = self.fleet.state[self.i].tolist()
+        n0, e0, d0 = self._spawn_ned
+        x, y, z = s[0] - n0, s[1] - e0, s[2] - d0
         lat, lon, alt = self.origin.to_geodetic(x, y, z)
-        vx, vy, vz = self.fleet.v_ned[self.i].tolist()
-        hdg = int(round(math.degrees(float(self.fleet.euler_rad[self.i, 2])) * 100)) % 36000
-        return mavlink.MAVLink_global_position_int_message(
-            self.time_boot_ms(now), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-            int(round(-z * 1000)), _cm(vx), _cm(vy), _cm(vz), hdg)
+        hdg = round(math.degrees(s[8]) * 100) % 36000
+        return _GLOBAL_POSITION_INT(int((now - self.boot_s) * 1000) & 0xFFFFFFFF, round(lat * 1e7), round(lon * 1e7),
+                                    round(alt * 1000), round(-z * 1000), _cm(s[3]), _cm(s[4]), _cm(s[5]), hdg)
 
     def home_position(self, now: float):
         o = self.origin
@@ -424,16 +426,14 @@ class Autopilot:
 
     def position_target_local_ned(self, now: float):
         f, i = self.fleet, self.i
-        pos, vel, acc = f.sp_pos_ned[i], f.sp_vel_ned[i], f.sp_acc_ned[i]
-        mask = 0
-        for first_bit, values in ((0, pos), (3, vel), (6, acc)):
-            for k in range(3):
-                if not math.isfinite(values[k]):
-                    mask |= 1 << (first_bit + k)
-        mask |= 1 << 11  # yaw rate not part of the active setpoint
-        clean = [0.0 if not math.isfinite(v) else float(v) for v in (*pos, *vel, *acc)]
-        return mavlink.MAVLink_position_target_local_ned_message(
-            self.time_boot_ms(now), mavlink.MAV_FRAME_LOCAL_NED, mask, *clean, float(f.sp_yaw_rad[i]), 0.0)
+        values = f.sp_pos_ned[i].tolist() + f.sp_vel_ned[i].tolist() + f.sp_acc_ned[i].tolist()
+        mask = 1 << 11  # yaw rate not part of the active setpoint
+        for bit, v in enumerate(values):
+            if not math.isfinite(v):  # unused (NaN): flagged ignored, sent as 0
+                mask |= 1 << bit
+                values[bit] = 0.0
+        return _POSITION_TARGET_LOCAL_NED(int((now - self.boot_s) * 1000) & 0xFFFFFFFF, mavlink.MAV_FRAME_LOCAL_NED,
+                                          mask, *values, float(f.sp_yaw_rad[i]), 0.0)
 
     def autopilot_version(self, now: float):
         caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -442,6 +442,11 @@ class Autopilot:
             caps, self.profile.sw_version, 0, 0, 0, b"\0" * 8, b"\0" * 8, b"\0" * 8, 0x1209, 0x5741,
             0x5349_4D00_0000_0000 | self.system_id)
 
+
+_ATTITUDE = mavlink.MAVLink_attitude_message
+_LOCAL_POSITION_NED = mavlink.MAVLink_local_position_ned_message
+_GLOBAL_POSITION_INT = mavlink.MAVLink_global_position_int_message
+_POSITION_TARGET_LOCAL_NED = mavlink.MAVLink_position_target_local_ned_message
 
 _NAN3 = np.full(3, np.nan)
 _NAN3.flags.writeable = False
