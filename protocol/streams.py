@@ -81,13 +81,19 @@ class StreamTable:
         At most one message per stream per call. A stream less than CATCH_UP_SLOTS behind keeps its
         schedule, so it catches up one slot per call and the average rate stays exact when the
         caller polls late; further behind, it restarts from now instead of bursting."""
+        if self._next_valid and (self._next is None or self._next > now):
+            return []  # the usual case: asked every tick, most ticks send nothing
         out = []
-        if self._next is not None and self._next_valid and self._next > now:
-            return out
-        self._next_valid = False
+        earliest = None  # the new next deadline, found in the same pass (next_deadline asks every tick)
         for s in self._streams.values():
-            if s.next_due_s is not None and s.next_due_s <= now:
+            due_s = s.next_due_s
+            if due_s is None:
+                continue
+            if due_s <= now:
                 out.append(s)
-                nxt = s.next_due_s + s.interval_s
-                s.next_due_s = nxt if nxt > now - CATCH_UP_SLOTS * s.interval_s else now + s.interval_s
+                nxt = due_s + s.interval_s
+                due_s = s.next_due_s = nxt if nxt > now - CATCH_UP_SLOTS * s.interval_s else now + s.interval_s
+            if earliest is None or due_s < earliest:
+                earliest = due_s
+        self._next, self._next_valid = earliest, True
         return out
