@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from protocol import layout
+from protocol import eventloop, layout
 from protocol.endpoint import Endpoint, EndpointConfig
 from protocol.faults import build_link, link_rng
 from protocol.recording import PcapWriter, TlogWriter
@@ -99,6 +99,7 @@ class RealtimeRun:
             station.on_cycle.append(lambda st, now: st.mission.finished and finished.set())
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, self._interrupt, finished)
+            eventloop.freeze_heap()
             station.start()
             await finished.wait()
         finally:

@@ -7,6 +7,7 @@ less per packet; `formation bench --event-loop uvloop` measures what it buys on 
 from __future__ import annotations
 
 import asyncio
+import gc
 import os
 from typing import Any, Coroutine
 
@@ -37,3 +38,14 @@ def run(coro: Coroutine[Any, Any, Any], loop: str | None = None) -> Any:
 def add_argument(parser) -> None:
     parser.add_argument("--event-loop", choices=CHOICES, default=None,
                         help=f"asyncio event loop (default: ${ENV} or asyncio; uvloop is an optional extra)")
+
+
+def freeze_heap() -> None:
+    """Call once a real-time process is set up, before its loop starts ticking.
+
+    The interpreter's full garbage collections walk every live object; with numpy, scipy and
+    numba loaded that took 12-30 ms and stalled host ticks (10 ms) every second or so. Objects
+    made during start-up live for the whole run, so they are collected once and frozen out of
+    later collections; what the run allocates is still collected as usual."""
+    gc.collect()
+    gc.freeze()

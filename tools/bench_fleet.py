@@ -118,6 +118,8 @@ def _tlog_rates(path: Path, n: int) -> dict:
 def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | None = None,
              event_loop: str = "asyncio") -> dict:
     """One fleet size, end to end; returns the measured figures and whether they pass."""
+    if keep is not None:
+        keep.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f"bench-fleet-{n}-", dir=keep))
     connect = [f"udpin:127.0.0.1:{GCS_PORT_BASE + i}" for i in range(n)]
     table = grid_scenario(n, duration_s=formation_s, connect=connect)
@@ -131,7 +133,7 @@ def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | No
         sims.append(subprocess.Popen(
             [sys.executable, "-m", "vehicle_sim", "--count", str(count), "--first-index", str(first),
              "--vehicle-port", str(VEHICLE_PORT_BASE + first), "--gcs-port", str(GCS_PORT_BASE + first),
-             "--spawn", spawn, "--rate", "LOCAL_POSITION_NED=50", "--rate", "ATTITUDE=10", "--quiet",
+             f"--spawn={spawn}", "--rate", "LOCAL_POSITION_NED=50", "--rate", "ATTITUDE=10", "--quiet",
              "--duration", str(formation_s + 150), "--stats-json", str(tmp / f"host{k}.json"),
              "--event-loop", event_loop],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
@@ -149,17 +151,21 @@ def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | No
     gcs_err = gcs.stderr.read()
     for p in sims:
         p.send_signal(subprocess.signal.SIGINT)
-    host_stats = []
+    host_stats, sim_errors = [], []
     for k, p in enumerate(sims):
         try:
-            p.wait(timeout=30)
+            _, err = p.communicate(timeout=30)
         except subprocess.TimeoutExpired:
             p.kill()
-            p.wait()
+            _, err = p.communicate()
+        if p.returncode not in (0, -subprocess.signal.SIGINT) and err.strip():
+            sim_errors.append(err.strip()[-400:])
         path = tmp / f"host{k}.json"
         host_stats.append(json.loads(path.read_text()) if path.exists() else {})
     watcher.join(timeout=5)
     result: dict = {"n": n, "shards": shards, "event_loop": event_loop, "dir": str(tmp)}
+    if sim_errors:
+        result["vehicle_sim_errors"] = sim_errors
     summary_path = run_dir / "summary.json"
     if not summary_path.exists():
         result.update(ok=False, error=f"gcs wrote no summary (exit {gcs.returncode}): {gcs_err.strip()[-400:]}")

@@ -64,7 +64,7 @@ def _plots(run_dir: Path, enabled: bool) -> None:
 def _vehicle_command(scenario: Scenario) -> list[str]:
     spawn = ";".join(f"{v.spawn_ne_m[0]:g},{v.spawn_ne_m[1]:g}" for v in scenario.vehicles)
     cmd = [sys.executable, "-m", "vehicle_sim", "--count", str(scenario.n), "--autopilot", scenario.mission.autopilot,
-           "--spawn", spawn, "--quiet",
+           f"--spawn={spawn}", "--quiet",
            "--origin", f"{scenario.geo_origin.lat_deg},{scenario.geo_origin.lon_deg},{scenario.geo_origin.alt_amsl_m}"]
     for name, value in scenario.vehicle_params.items():
         cmd += ["--param", f"{name}={value}"]

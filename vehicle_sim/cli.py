@@ -148,6 +148,7 @@ async def run(args) -> int:
         loop.add_signal_handler(sig, stop.set)
     if args.duration:
         loop.call_later(args.duration, stop.set)
+    eventloop.freeze_heap()
     host.start()
 
     async def status() -> None:
