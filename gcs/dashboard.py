@@ -626,7 +626,8 @@ def _events(snap: _Snapshot, notes: Sequence[tuple[float, str, str]], count: int
             continue
         for t, text in list(getattr(vm, "events", ()))[-per_vehicle:]:
             text = str(text)
-            style = "red" if text.startswith("failed") else ("yellow" if text.startswith("left") else "")
+            style = ("red" if text.startswith("failed") else "bold red" if text.startswith("failsafe")
+                     else "yellow" if text.startswith("left") else "")
             items.append((_f(t), snap.sysids[k], text, style))
     for k, track in enumerate(snap.tracks):
         if track is None:

@@ -60,7 +60,8 @@ class VehicleTrack:
     position_time_boot_ms: int = 0  # the vehicle's clock on the newest LOCAL_POSITION_NED
     out_of_order: int = 0  # older positions that arrived after newer ones (dropped)
     statustexts: deque = field(default_factory=lambda: deque(maxlen=20))
-    mode_history: list = field(default_factory=list)  # (t, mode name) on every change
+    statustexts_received: int = 0  # all ever received (the deque keeps the latest)
+    mode_history: deque = field(default_factory=lambda: deque(maxlen=64))  # (t, mode name), latest changes
 
     @property
     def armed(self) -> bool:
@@ -198,6 +199,7 @@ class Fleet:
 
     def _statustext(self, t: VehicleTrack, m, now) -> None:
         t.statustexts.append((now, m.severity, m.text))
+        t.statustexts_received += 1
 
     def _timesync(self, t: VehicleTrack, m, now) -> None:
         if m.tc1 != 0:  # the vehicle's answer to our request: ts1 is our send time

@@ -46,6 +46,8 @@ class VehicleMission:
     rejoins: int = 0  # times it came back into the formation after leaving it
     away_since_s: float | None = None
     step_index: int = 0
+    was_external: bool = False  # last seen in OFFBOARD/GUIDED (leaving it uncommanded is a failsafe)
+    statustexts_seen: int = 0
 
     def note(self, now: float, text: str) -> None:
         self.events.append((round(now, 3), text))
@@ -64,6 +66,8 @@ class Mission:
         self.formation_start_s: float | None = None
         self.abort_reason: str | None = None
         self.events: list[tuple[float, str]] = []
+        # Failsafes the vehicles declared, as the ground station saw them: {sysid, t_s, kind, mode | text}.
+        self.failsafes: list[dict] = []
         self._land_requested = False
 
     # ------------------------------------------------------------------ fleet phase
@@ -107,6 +111,7 @@ class Mission:
         for sysid, vm in self.vehicles.items():
             track = tracks[sysid]
             if track is not None:
+                self._watch_failsafes(vm, track, now)
                 self._step_vehicle(vm, track, now, runner_of(track))
         if self.phase == "takeoff":
             states = [vm.state for vm in self.vehicles.values()]
@@ -134,6 +139,31 @@ class Mission:
                 vm.state = LANDING
                 vm.pending = []
                 vm.note(now, "landing")
+
+    # ------------------------------------------------------------------ failsafes
+    def _watch_failsafes(self, vm: VehicleMission, t: VehicleTrack, now: float) -> None:
+        """Notice a vehicle's own failsafe: it left OFFBOARD/GUIDED without being told to (we only
+        ever command land), or it said so in a STATUSTEXT. Both are reported, once each."""
+        if _in_external_mode(t):
+            vm.was_external = True
+        elif vm.was_external and vm.state not in (LANDING, LANDED):
+            vm.was_external = False
+            self._failsafe(vm, now, "mode_change", mode=t.mode, armed=t.armed)
+        new = min(t.statustexts_received - vm.statustexts_seen, len(t.statustexts))
+        vm.statustexts_seen = t.statustexts_received
+        for _, _, text in list(t.statustexts)[len(t.statustexts) - new:]:
+            if "failsafe" in text.lower():
+                self._failsafe(vm, now, "statustext", text=text)
+
+    def _failsafe(self, vm: VehicleMission, now: float, kind: str, **what) -> None:
+        self.failsafes.append({"sysid": vm.sysid, "t_s": round(now - (self.started_s or 0.0), 3), "kind": kind,
+                               **what})
+        if kind == "mode_change":
+            text = f"failsafe: {what['mode']}{'' if what['armed'] else ', disarmed'} (not commanded)"
+        else:
+            text = f"failsafe: says {what['text']!r}"
+        vm.note(now, text)
+        self.events.append((round(now, 3), f"vehicle {vm.sysid} {text}"))
 
     # ------------------------------------------------------------------ one vehicle
     def _step_vehicle(self, vm: VehicleMission, t: VehicleTrack, now: float, runner) -> None:

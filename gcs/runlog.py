@@ -11,7 +11,10 @@ summary.json fields (names are stable; scripts read them):
     formation_rms_error_m, steady_window_s, convergence_time_s, min_separation_m, edge_breaks,
     edge_additions, max_components, links {uplink, downlink: {sent, received, lost, duplicated,
     mean_latency_ms}}, setpoint_rate_hz, wall_time_s, realtime_factor, mission {phase, abort_reason,
-    events}, failover {enabled, rule, rejoin, leaders_now, events, reform_times_s}, warnings
+    events}, failover {enabled, rule, rejoin, leaders_now, events, reform_times_s}, warnings,
+    failsafes: [{sysid, t_s, kind, ...}]   failsafes the vehicles declared, as the ground station saw
+                   them; t_s is run time (as in metrics.csv); kind "mode_change" (left OFFBOARD/GUIDED
+                   uncommanded: + mode, armed) or "statustext" (+ text)
 """
 from __future__ import annotations
 
@@ -202,6 +205,7 @@ class RunRecorder:
                         "events": station.mission.events,
                         "vehicles": {str(k): vm.events for k, vm in station.mission.vehicles.items()}},
             "failover": station.failover.report(),
+            "failsafes": list(station.mission.failsafes),
             "warnings": list(s.warnings),
         }
 
