@@ -125,6 +125,24 @@ def test_gcs_failsafe_lands():
     assert last + 3.0 <= rig.now() <= last + 3.5
 
 
+@pytest.mark.parametrize("timeout_s", [2.5, 9.0])
+def test_gcs_failsafe_lands_within_its_timeout(timeout_s):
+    """Issue 9: FS_GCS_ENABLE = 5 (land) within FS_GCS_TIMEOUT + 0.5 s of the last GCS heartbeat, for
+    non-default timeouts; the vehicle then lands and disarms."""
+    rig = SimRig(autopilot="ardupilot", params={"FS_GCS_ENABLE": 5, "FS_GCS_TIMEOUT": timeout_s})
+    rig.run(2.0)
+    guided_takeoff(rig)
+    rig.gcs.streams.set_interval(mavlink.MAVLINK_MSG_ID_HEARTBEAT, -1, rig.now())
+    ap = rig.autopilot()
+    last = ap.last_gcs_heartbeat_s
+    while ap.profile.mode != LAND and rig.now() < last + timeout_s + 3:
+        rig.run(0.01)
+    assert ap.profile.mode == LAND and ap.failsafe == "GCS lost"
+    assert last + timeout_s <= rig.now() <= last + timeout_s + 0.5
+    rig.run(15.0)
+    assert not rig.armed() and rig.position()[2] == pytest.approx(0.0, abs=0.05)
+
+
 def test_shared_link_serves_several_vehicles():
     from protocol.clock import VirtualScheduler
     from protocol.endpoint import Endpoint, EndpointConfig

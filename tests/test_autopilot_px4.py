@@ -181,6 +181,61 @@ def test_datalink_loss_lands_when_configured():
     assert last_hb + 5 <= rig.now() <= last_hb + 5 + 0.5
 
 
+def _statustext_time(rig, needle: str, since: float) -> float | None:
+    """When the ground-station side received the first STATUSTEXT containing `needle` after `since`."""
+    return next((t for t, m in rig.received[(1, "STATUSTEXT")] if t >= since and needle in m.text), None)
+
+
+def _run_until(rig, done, limit_s: float, step_s: float = 0.01) -> None:
+    end = rig.now() + limit_s
+    while not done() and rig.now() < end:
+        rig.run(step_s)
+
+
+@pytest.mark.parametrize("loss_t, act_t", [(2.5, 0.0), (0.4, 1.5), (1.0, 4.0)])
+def test_offboard_loss_holds_within_loss_time_then_lands(loss_t, act_t):
+    """Issue 9: hold within COM_OF_LOSS_T + 0.2 s of the last setpoint, then the configured action
+    (COM_OBL_RC_ACT = 4, land) after COM_FAIL_ACT_T; non-default timeouts, so a fixed one would fail."""
+    rig = SimRig(params={"COM_OF_LOSS_T": loss_t, "COM_OBL_RC_ACT": 4, "COM_FAIL_ACT_T": act_t})
+    rig.run(2.0)
+    takeoff(rig)
+    enter_offboard(rig, z=-5.0)
+    rig.stream(1.0, x=1.0, z=-5.0)
+    ap = rig.autopilot()
+    last_setpoint_s = ap.last_setpoint_s
+    hold, land = (modes.PX4_AUTO, modes.PX4_AUTO_LOITER), (modes.PX4_AUTO, modes.PX4_AUTO_LAND)
+    _run_until(rig, lambda: ap.profile.mode != (modes.PX4_OFFBOARD, 0), loss_t + 1.0)
+    held_at = rig.now()
+    assert last_setpoint_s + loss_t <= held_at <= last_setpoint_s + loss_t + 0.2
+    assert ap.profile.mode == (land if act_t == 0 else hold)
+    said = _statustext_time(rig, "Failsafe: no offboard setpoints, hold", last_setpoint_s)
+    assert said is not None and said <= last_setpoint_s + loss_t + 0.2  # the ground station is told at once
+    _run_until(rig, lambda: ap.profile.mode == land, act_t + 1.0)
+    step_s = 0.02  # held_at and now are observed at the loop's steps, each up to one step late
+    assert held_at + act_t - step_s <= rig.now() <= held_at + act_t + 0.2
+    assert _statustext_time(rig, "Failsafe: no offboard setpoints, land", last_setpoint_s) is not None
+    rig.run(12.0)
+    assert not rig.armed() and rig.position()[2] == pytest.approx(0.0, abs=0.05)
+
+
+@pytest.mark.parametrize("dl_loss_t, act_t", [(7, 0.0), (5, 2.0)])
+def test_gcs_heartbeat_loss_lands_within_timeout(dl_loss_t, act_t):
+    """Issue 9: no GCS heartbeat for COM_DL_LOSS_T -> land (NAV_DLL_ACT = 3) within the timeout
+    (+ COM_FAIL_ACT_T) + 0.5 s, with the timeout's value read from the parameter."""
+    rig = SimRig(params={"NAV_DLL_ACT": 3, "COM_DL_LOSS_T": dl_loss_t, "COM_FAIL_ACT_T": act_t})
+    rig.run(2.0)
+    takeoff(rig)
+    ap = rig.autopilot()
+    rig.gcs.streams.set_interval(mavlink.MAVLINK_MSG_ID_HEARTBEAT, -1, rig.now())  # the GCS goes silent
+    last_hb = ap.last_gcs_heartbeat_s
+    land = (modes.PX4_AUTO, modes.PX4_AUTO_LAND)
+    _run_until(rig, lambda: ap.profile.mode == land, dl_loss_t + act_t + 3.0)
+    assert ap.failsafe == "datalink lost"
+    assert last_hb + dl_loss_t + act_t <= rig.now() <= last_hb + dl_loss_t + act_t + 0.5
+    rig.run(12.0)
+    assert not rig.armed() and rig.position()[2] == pytest.approx(0.0, abs=0.05)
+
+
 def test_preflight_auto_disarm_and_disarm_in_flight_refused(rig):
     assert rig.command(ARM, 1).accepted
     rig.run(9.0)
