@@ -21,6 +21,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -44,8 +45,13 @@ def _fmt(value, digits: int = 4):
 class RunRecorder:
     """Writes the metrics tables as the run goes, and builds summary.json at the end."""
 
-    def __init__(self, run_dir: Path | None, scenario, every_n_cycles: int = 1) -> None:
+    def __init__(self, run_dir: Path | None, scenario, every_n_cycles: int = 1, history: bool = True) -> None:
+        """history: keep every formation cycle's errors in memory (t_formation, errors, rms, min_sep,
+        components) for analysis after the run. Without it memory stays bounded however long the
+        run (the summary needs only the last steady window and running extremes), as a long
+        real-time flight or a soak needs."""
         self.scenario = scenario
+        self.history = history
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.every = max(1, every_n_cycles)
         self._files = []
@@ -59,6 +65,14 @@ class RunRecorder:
         self.rms: list[float] = []
         self.min_sep: list[float] = []
         self.components: list[int] = []
+        # What the summary needs, kept bounded: (t, errors) of the last steady window, and running values.
+        self._recent: deque[tuple[float, np.ndarray]] = deque()
+        self._flown_s = 0.0
+        self._cycles_in_formation = 0
+        self._any_unconverged = False
+        self._converged_at_s: float | None = None
+        self._min_sep_m = math.inf
+        self._max_components: int | None = None
         self.edge_breaks = 0
         self.edge_additions = 0
         self.max_roll_deg = np.zeros(n)
@@ -98,11 +112,7 @@ class RunRecorder:
             if self.setpoints_at_formation_start is None:
                 self.setpoints_at_formation_start = station.setpoints_sent
             self.setpoints_at_formation_end = station.setpoints_sent
-            self.t_formation.append(ft)
-            self.errors.append(metrics.errors_m.copy())
-            self.rms.append(metrics.rms_error_m)
-            self.min_sep.append(metrics.min_separation_m)
-            self.components.append(metrics.n_components)
+            self._note_formation_cycle(ft, metrics)
             self.edge_breaks += len(metrics.edges_broken)
             self.edge_additions += len(metrics.edges_added)
         if self._vehicle_csv is None or (self._n - 1) % self.every:
@@ -133,6 +143,29 @@ class RunRecorder:
         else:
             self._cycle_csv.writerow([_fmt(t_run), phase, ft_out] + [""] * (len(CYCLE_COLUMNS) - 3))
 
+    def _note_formation_cycle(self, ft: float, metrics) -> None:
+        errors = metrics.errors_m.copy()
+        if self.history:
+            self.t_formation.append(ft)
+            self.errors.append(errors)
+            self.rms.append(metrics.rms_error_m)
+            self.min_sep.append(metrics.min_separation_m)
+            self.components.append(metrics.n_components)
+        self._cycles_in_formation += 1
+        self._flown_s = ft
+        self._recent.append((ft, errors))
+        while self._recent[0][0] < ft - self.scenario.metrics.steady_window_s:
+            self._recent.popleft()
+        # Convergence: the first cycle below the band after the last one that was not (0 if never out).
+        if not (metrics.rms_error_m < self.scenario.metrics.converged_m):
+            self._any_unconverged = True
+            self._converged_at_s = None
+        elif self._converged_at_s is None:
+            self._converged_at_s = ft if self._any_unconverged else 0.0
+        if math.isfinite(metrics.min_separation_m):
+            self._min_sep_m = min(self._min_sep_m, metrics.min_separation_m)
+        self._max_components = max(self._max_components or 0, int(metrics.n_components))
+
     def flush(self) -> None:
         for f in self._files:
             f.flush()
@@ -145,39 +178,31 @@ class RunRecorder:
     # ------------------------------------------------------------------ summary
     def summary(self, station, *, wall_time_s: float, clock: str, links: dict | None = None) -> dict:
         s = self.scenario
-        t = np.array(self.t_formation)
-        errors = np.array(self.errors) if self.errors else np.zeros((0, s.n))
-        rms = np.array(self.rms)
-        flown = float(t[-1]) if len(t) else 0.0
+        flown = self._flown_s if self._cycles_in_formation else 0.0
         # The steady-state window is the scenario's, unless the flight was too short for it to
         # exclude the initial transient: then the last third of the flight (stated in the summary).
+        # Either way it lies within the last steady_window_s, which is what _recent keeps.
         window = s.metrics.steady_window_s if flown >= 2 * s.metrics.steady_window_s else round(flown / 3.0, 3)
-        steady = t >= max(0.0, flown - window) if len(t) else np.zeros(0, bool)
+        steady_errors = np.array([e for t, e in self._recent if t >= max(0.0, flown - window)]).reshape(-1, s.n)
 
         def rms_of(values):
             values = values[np.isfinite(values)]
             return float(np.sqrt(np.mean(values ** 2))) if len(values) else None
 
+        last_errors = self._recent[-1][1] if self._recent else None
         vehicles = []
         for k, v in enumerate(s.vehicles):
-            col = errors[:, k] if len(errors) else np.zeros(0)
+            final = float(last_errors[k]) if last_errors is not None else math.nan
             vehicles.append({
                 "sysid": v.sysid, "role": "leader" if v.leader else "follower",
-                "rms_error_m": _round(rms_of(col[steady]) if len(col) else None),
-                "final_error_m": _round(float(col[-1]) if len(col) and math.isfinite(col[-1]) else None),
+                "rms_error_m": _round(rms_of(steady_errors[:, k]) if len(steady_errors) else None),
+                "final_error_m": _round(final if math.isfinite(final) else None),
                 "max_tilt_deg": _round(float(self.max_tilt_deg[k])),
                 "max_roll_deg": _round(float(self.max_roll_deg[k])),
                 "max_pitch_deg": _round(float(self.max_pitch_deg[k])),
                 "rejoins": station.mission.vehicles[v.sysid].rejoins,
             })
-        steady_errors = errors[steady] if len(errors) else errors
-        convergence = None
-        if len(rms):
-            above = np.nonzero(~(rms < s.metrics.converged_m))[0]
-            if len(above) == 0:
-                convergence = 0.0
-            elif above[-1] + 1 < len(rms):
-                convergence = float(t[above[-1] + 1])
+        convergence = self._converged_at_s if self._cycles_in_formation else None
         sent = (self.setpoints_at_formation_end or 0) - (self.setpoints_at_formation_start or 0)
         setpoint_rate = sent / flown / s.n if flown > 0 else None
         sim_s = station.scheduler.time() - (station.mission.started_s or 0.0)
@@ -193,10 +218,10 @@ class RunRecorder:
             "steady_window_s": window,
             "convergence_time_s": _round(convergence),
             "converged_below_m": s.metrics.converged_m,
-            "min_separation_m": _round(float(np.nanmin(self.min_sep)) if self.min_sep else None),
+            "min_separation_m": _round(self._min_sep_m if math.isfinite(self._min_sep_m) else None),
             "edge_breaks": self.edge_breaks,
             "edge_additions": self.edge_additions,
-            "max_components": int(max(self.components)) if self.components else None,
+            "max_components": self._max_components,
             "links": links or {},
             "setpoint_rate_hz": _round(setpoint_rate),
             "wall_time_s": _round(wall_time_s),

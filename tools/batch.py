@@ -54,22 +54,27 @@ def _model_factory(scenario: Scenario):
 
 def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool = True, pcap: bool = False,
               progress: Callable[[float, float, str], None] | None = None, chunk_s: float = 1.0,
-              spawn_offsets: bool = True) -> BatchResult:
+              spawn_offsets: bool = True, history: bool = True,
+              observe: Callable[["BatchResult"], None] | None = None, host_config: dict | None = None) -> BatchResult:
     """Fly `scenario` on the virtual clock; returns the summary (and the run directory if written).
 
     spawn_offsets=False makes the ground station place each vehicle's local frame from its GPS
-    origin/home, as it must for real vehicles, instead of from the scenario's spawn points."""
+    origin/home, as it must for real vehicles, instead of from the scenario's spawn points.
+    history=False keeps the recorder's memory bounded (no per-cycle series on the result).
+    observe(result) is called after every chunk_s of virtual time with the run so far (summary
+    still empty): what a soak samples. host_config: extra HostConfig fields (e.g. physics_rate_hz)."""
     wall0 = time.perf_counter()
     run_dir = make_run_dir(out, scenario.name, now_unix_s=DEFAULT_EPOCH_S) if (write or out) else None
     sched = VirtualScheduler()
     tlog = TlogWriter(run_dir / "flight.tlog") if run_dir else None
     pcap_writer = PcapWriter(run_dir / "flight.pcap") if (run_dir and pcap) else None
-    recorder = RunRecorder(run_dir, scenario)
+    recorder = RunRecorder(run_dir, scenario, history=history)
     try:
         net = VirtualNetwork(sched, seed=scenario.seed, pcap=pcap_writer, model_factory=_model_factory(scenario))
         spawns = np.column_stack([scenario.spawns, np.zeros(scenario.n)])
         host = VehicleHost(HostConfig(count=scenario.n, autopilot=scenario.mission.autopilot, spawn_ned=spawns,
-                                      geo_origin=scenario.geo_origin, params=dict(scenario.vehicle_params)), sched)
+                                      geo_origin=scenario.geo_origin, params=dict(scenario.vehicle_params),
+                                      **(host_config or {})), sched)
         host.attach_virtual(net, HOST, HOST)
         offsets = {v.sysid: spawns[k] for k, v in enumerate(scenario.vehicles)} if spawn_offsets else None
         fleet = Fleet(sched, scenario.geo_origin, offsets)
@@ -84,10 +89,13 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
         station.start()
         limit_s = (scenario.mission.wait_timeout_s + scenario.mission.takeoff_timeout_s + scenario.duration_s
                    + scenario.mission.land_timeout_s + 5.0)
+        so_far = BatchResult({}, run_dir, station, host, net)
         while not station.mission.finished and sched.time() < limit_s:
             sched.run_for(chunk_s)
             if progress is not None:
                 progress(sched.time(), limit_s, station.mission.phase)
+            if observe is not None:
+                observe(so_far)
         station.stop()
         host.stop()
         summary = recorder.summary(station, wall_time_s=time.perf_counter() - wall0, clock="virtual",
