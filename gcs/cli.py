@@ -6,13 +6,20 @@
     gcs scenarios/paper_4_circle.toml --connect tcp:127.0.0.1:5760        # ArduPilot SITL
 
 Start the vehicles first (e.g. `vehicle-sim --count 4`, PX4 SITL, ArduPilot SITL, real ones).
-Ctrl-C lands the fleet; a second Ctrl-C stops at once. Logs are closed either way.
+Ctrl-C or SIGTERM lands the fleet; a second one stops at once. Logs are closed either way, also on
+an error; summary.json's "ended" says how the run ended.
+
+Exit status: 0 mission completed, 1 mission aborted, 2 bad input or a pre-flight check failed (run
+directory not writable, too little free space), 3 a log could not be written during the flight
+(the fleet was landed), 4 an unexpected error, 130 / 143 interrupted by SIGINT / SIGTERM.
 """
 from __future__ import annotations
 
 import argparse
 import asyncio
+import signal
 import sys
+import traceback
 
 from .dashboard import Dashboard, use_dashboard
 from .progress import ProgressPrinter, print_summary
@@ -63,10 +70,30 @@ def main(argv: list[str] | None = None) -> int:
         else:
             run.on_cycle.append(ProgressPrinter(prefix="gcs"))
             summary = asyncio.run(run.run())
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError) as exc:  # links that cannot open, too little space: before any flight
         print(f"gcs: {exc}", file=sys.stderr)
         return 2
+    except Exception:
+        print(f"gcs: unexpected error; logs closed in {run_dir}\n{run.error or traceback.format_exc()}",
+              file=sys.stderr)
+        return EXIT_ERROR
+    if run.error:
+        print(f"gcs: unexpected error; logs closed in {run_dir}\n{run.error}", file=sys.stderr)
+        return EXIT_ERROR
     print_summary(summary, run_dir)
+    return exit_status(summary)
+
+
+EXIT_LOG_ERROR, EXIT_ERROR = 3, 4
+EXIT_SIGNAL = {"sigint": 128 + signal.SIGINT, "sigterm": 128 + signal.SIGTERM}
+
+
+def exit_status(summary: dict) -> int:
+    ended = summary.get("ended")
+    if ended == "log_error" or "log_errors" in summary:
+        return EXIT_LOG_ERROR
+    if ended in EXIT_SIGNAL:
+        return EXIT_SIGNAL[ended]
     return 0 if summary.get("mission", {}).get("phase") == "done" else 1
 
 

@@ -10,8 +10,11 @@ uplink on what it sends, downlink on what it receives.
 from __future__ import annotations
 
 import asyncio
+import math
 import signal
+import sys
 import time
+import traceback
 from pathlib import Path
 from typing import Callable
 
@@ -22,12 +25,14 @@ from protocol.recording import PcapWriter, TlogWriter
 from protocol.udp import open_link
 
 from .fleet import Fleet
+from .logguard import LogGuard
 from .runlog import RunRecorder, write_json
-from .rundir import write_resolved_scenario
+from .rundir import check_free_space, write_resolved_scenario
 from .scenario import Scenario
 from .station import GroundStation
 
 GCS_SYSID, GCS_COMPID = 255, 190
+FLUSH_EVERY_S = 1.0
 
 
 def default_connections(scenario: Scenario, host: str = "0.0.0.0") -> list[str]:
@@ -53,19 +58,32 @@ class RealtimeRun:
         self.links = []
         self.station: GroundStation | None = None
         self.interrupts = 0
+        self.signals: list[str] = []  # "sigint"/"sigterm", in the order received
+        self.error: str | None = None  # traceback of an unexpected exception
+        self.guard: LogGuard | None = None
+        self._finished: asyncio.Event | None = None
         self.on_cycle: list[Callable] = []
 
     async def run(self) -> dict:
+        """Fly; returns the summary (also written as summary.json), whose "ended" says how the run
+        ended: completed, aborted, sigint, sigterm, log_error (a log could not be written: the fleet
+        was landed) or error (an unexpected exception; `self.error` holds its traceback)."""
         loop = asyncio.get_running_loop()
         s = self.scenario
         wall0 = time.perf_counter()
-        tlog = TlogWriter(self.run_dir / "flight.tlog") if self.run_dir else None
-        pcap = PcapWriter(self.run_dir / "flight.pcap") if (self.run_dir and self.pcap) else None
-        recorder = RunRecorder(self.run_dir, s)
+        if self.run_dir:
+            check_free_space(self.run_dir, s, self.pcap)  # before any link opens, so before any arming
+        guard = self.guard = LogGuard(self._log_failed)
+        tlog = guard.wrap("flight.tlog", TlogWriter(self.run_dir / "flight.tlog")) if self.run_dir else None
+        pcap = (guard.wrap("flight.pcap", PcapWriter(self.run_dir / "flight.pcap"))
+                if (self.run_dir and self.pcap) else None)
+        recorder = RunRecorder(self.run_dir, s, history=False, guard=guard)
         offsets = ({v.sysid: [*v.spawn_ne_m, 0.0] for v in s.vehicles} if self.spawn_offsets else None)
         fleet = Fleet(loop, s.geo_origin, offsets)
-        finished = asyncio.Event()
+        finished = self._finished = asyncio.Event()
         summary: dict = {}
+        previous_handler = loop.get_exception_handler()
+        loop.set_exception_handler(self._loop_exception)
         try:
             if self.run_dir:
                 write_resolved_scenario(self.run_dir, s.as_dict())
@@ -86,42 +104,102 @@ class RealtimeRun:
             station = GroundStation(s, loop, fleet, lambda track: track.runner if track else None, recorder)
             self.station = station
             station.on_cycle.extend(self.on_cycle)
+            station.on_cycle.append(self._flusher(recorder, tlog, pcap))
             station.on_cycle.append(lambda st, now: st.mission.finished and finished.set())
             for sig in (signal.SIGINT, signal.SIGTERM):
-                loop.add_signal_handler(sig, self._interrupt, finished)
+                loop.add_signal_handler(sig, self._interrupt, sig)
             station.start()
             await finished.wait()
+        except Exception:
+            self.error = traceback.format_exc()
+            raise
         finally:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 try:
                     loop.remove_signal_handler(sig)
                 except (ValueError, RuntimeError):
                     pass
+            loop.set_exception_handler(previous_handler)
             if self.station is not None:
                 self.station.stop()
-                summary = recorder.summary(self.station, wall_time_s=time.perf_counter() - wall0, clock="real-time",
-                                           links=self._link_stats())
+                try:
+                    summary = recorder.summary(self.station, wall_time_s=time.perf_counter() - wall0,
+                                               clock="real-time", links=self._link_stats())
+                except Exception:  # a broken summary must not keep the logs from closing
+                    self.error = self.error or traceback.format_exc()
+                    summary = {"scenario": s.name}
+                summary["ended"] = self._ended()
                 if self.interrupts:
                     summary["interrupted"] = self.interrupts
+                if guard.failures:
+                    summary["log_errors"] = guard.report()
+                if self.error:
+                    summary["error"] = self.error.strip().splitlines()[-1]
             for link in self.links:
                 link.close()
             recorder.close()
-            if tlog is not None:
-                tlog.close()
-            if pcap is not None:
-                pcap.close()
+            for writer in (tlog, pcap):
+                if writer is not None:
+                    writer.close()
             if self.run_dir and summary:
-                write_json(self.run_dir / "summary.json", summary)
+                guard.call("summary.json", write_json, self.run_dir / "summary.json", summary)
+                if guard.failed("summary.json"):
+                    summary.setdefault("log_errors", guard.report())
         return summary
 
-    def _interrupt(self, finished: asyncio.Event) -> None:
-        """First Ctrl-C: land the fleet. Second: stop now (logs are still closed properly)."""
+    def _ended(self) -> str:
+        if self.error:
+            return "error"
+        if self.guard is not None and self.guard.failures:
+            return "log_error"
+        if self.signals:
+            return self.signals[0]
+        return "aborted" if self.station is not None and self.station.mission.phase == "aborted" else "completed"
+
+    def _flusher(self, *writers):
+        """Hand the logs to the OS about once a second: a crash or kill -9 then loses at most that."""
+        state = {"last": -math.inf}
+
+        def flush(station, now: float) -> None:
+            if now - state["last"] >= FLUSH_EVERY_S:
+                state["last"] = now
+                for w in writers:
+                    if w is not None:
+                        w.flush()
+        return flush
+
+    def _log_failed(self, name: str, exc: OSError) -> None:
+        """A log cannot be written (disk full?): say so once, plainly, and land the fleet."""
+        where = self.run_dir / name if self.run_dir else name
+        print(f"gcs: cannot write {where}: {exc.strerror or exc} (errno {exc.errno}); landing the fleet, "
+              f"the other logs are kept", file=sys.stderr, flush=True)
+        if self.station is not None and not self.station.mission.finished:
+            now = asyncio.get_running_loop().time()
+            self.station.mission.request_land(now, f"cannot write {name}: {exc.strerror or exc}")
+        if self._finished is not None and (self.station is None or self.station.mission.finished):
+            self._finished.set()  # nothing to land (still waiting for the vehicles): end now
+
+    def _loop_exception(self, loop, context: dict) -> None:
+        """An exception in a callback (the station's cycle, a datagram handler) would otherwise be
+        logged by asyncio and the run would hang without its cycle: end the run instead."""
+        exc = context.get("exception")
+        if exc is None:
+            loop.default_exception_handler(context)
+            return
+        self.error = "".join(traceback.format_exception(exc))
+        self._finished.set()
+
+    def _interrupt(self, sig: int) -> None:
+        """First SIGINT/SIGTERM: land the fleet. Second: stop now (logs are still closed properly)."""
         self.interrupts += 1
+        name = signal.Signals(sig).name.lower()
+        self.signals.append(name)
         now = asyncio.get_running_loop().time()
         if self.interrupts == 1 and self.station is not None and not self.station.mission.finished:
-            self.station.mission.request_land(now, "interrupted (Ctrl-C): landing; Ctrl-C again to stop at once")
+            what = "Ctrl-C" if sig == signal.SIGINT else "SIGTERM"
+            self.station.mission.request_land(now, f"interrupted ({what}): landing; again to stop at once")
         else:
-            finished.set()
+            self._finished.set()
 
     def _link_stats(self) -> dict:
         up = {"sent": 0, "received": 0, "lost": 0, "duplicated": 0}

@@ -12,6 +12,10 @@ summary.json fields (names are stable; scripts read them):
     edge_additions, max_components, links {uplink, downlink: {sent, received, lost, duplicated,
     mean_latency_ms}}, setpoint_rate_hz, wall_time_s, realtime_factor, mission {phase, abort_reason,
     events}, failover {enabled, rule, rejoin, leaders_now, events, reform_times_s}, warnings,
+    ended: how the run ended: completed | aborted | sigint | sigterm | log_error | error,
+    interrupted (signals received, real time), log_errors: [{log, errno, error, dropped_writes}] (a log
+    that could not be written: it stopped, the fleet was landed), error (last line of an unexpected
+    exception's traceback),
     failsafes: [{sysid, t_s, kind, ...}]   failsafes the vehicles declared, as the ground station saw
                    them; t_s is run time (as in metrics.csv); kind "mode_change" (left OFFBOARD/GUIDED
                    uncommanded: + mode, armed) or "statustext" (+ text)
@@ -45,13 +49,15 @@ def _fmt(value, digits: int = 4):
 class RunRecorder:
     """Writes the metrics tables as the run goes, and builds summary.json at the end."""
 
-    def __init__(self, run_dir: Path | None, scenario, every_n_cycles: int = 1, history: bool = True) -> None:
+    def __init__(self, run_dir: Path | None, scenario, every_n_cycles: int = 1, history: bool = True,
+                 guard=None) -> None:
         """history: keep every formation cycle's errors in memory (t_formation, errors, rms, min_sep,
         components) for analysis after the run. Without it memory stays bounded however long the
         run (the summary needs only the last steady window and running extremes), as a long
         real-time flight or a soak needs."""
         self.scenario = scenario
         self.history = history
+        self.guard = guard  # gcs.logguard.LogGuard: a table that cannot be written stops, the run goes on
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.every = max(1, every_n_cycles)
         self._files = []
@@ -84,10 +90,16 @@ class RunRecorder:
 
     def _open(self, name: str, columns: list[str]):
         f = open(self.run_dir / name, "w", newline="")
-        self._files.append(f)
+        self._files.append((name, f))
         writer = csv.writer(f)
         writer.writerow(columns)
         return writer
+
+    def _write(self, name: str, writer, row: list) -> None:
+        if self.guard is None:
+            writer.writerow(row)
+        else:
+            self.guard.call(name, writer.writerow, row)
 
     def cycle(self, station, now: float, p, z, age) -> None:
         self._n += 1
@@ -126,7 +138,7 @@ class RunRecorder:
             stats = t.link_stats()
             neighbors = ";".join(str(sysids[j]) for j in neighbor_lists[k]) if neighbor_lists else ""
             target = station.targets_common[k] if formation else (np.nan, np.nan)
-            self._vehicle_csv.writerow([
+            self._write("metrics.csv", self._vehicle_csv, [
                 _fmt(t_run), phase, ft_out, t.system_id, "leader" if station.leaders[k] else "follower",
                 _fmt(float(p[k, 0])), _fmt(float(p[k, 1])), _fmt(float(z[k])), _fmt(float(target[0])),
                 _fmt(float(target[1])), _fmt(float(metrics.errors_m[k])) if metrics is not None else "",
@@ -134,14 +146,14 @@ class RunRecorder:
                 _fmt(math.degrees(float(t.attitude_rad[0])), 3), _fmt(math.degrees(float(t.attitude_rad[1])), 3),
                 t.mode, int(t.armed), _fmt(float(age[k]), 3), _fmt(stats.loss_ratio if stats else None)])
         if metrics is not None:
-            self._cycle_csv.writerow([
+            self._write("formation.csv", self._cycle_csv, [
                 _fmt(t_run), phase, ft_out, _fmt(float(station.r_ne_m[0])), _fmt(float(station.r_ne_m[1])),
                 _fmt(metrics.rms_error_m), _fmt(metrics.max_error_m), metrics.n_edges, metrics.n_components,
                 metrics.n_leaderless_components, _fmt(metrics.algebraic_connectivity),
                 _fmt(metrics.min_separation_m), len(metrics.edges_added), len(metrics.edges_broken),
                 metrics.n_without_target])
         else:
-            self._cycle_csv.writerow([_fmt(t_run), phase, ft_out] + [""] * (len(CYCLE_COLUMNS) - 3))
+            self._write("formation.csv", self._cycle_csv, [_fmt(t_run), phase, ft_out] + [""] * (len(CYCLE_COLUMNS) - 3))
 
     def _note_formation_cycle(self, ft: float, metrics) -> None:
         errors = metrics.errors_m.copy()
@@ -167,13 +179,19 @@ class RunRecorder:
         self._max_components = max(self._max_components or 0, int(metrics.n_components))
 
     def flush(self) -> None:
-        for f in self._files:
-            f.flush()
+        for name, f in self._files:
+            if self.guard is None:
+                f.flush()
+            else:
+                self.guard.call(name, f.flush)
 
     def close(self) -> None:
-        for f in self._files:
-            f.close()
-        self._files = []
+        files, self._files = self._files, []
+        for name, f in files:
+            if self.guard is None:
+                f.close()
+            else:
+                self.guard.close(name, f.close)
 
     # ------------------------------------------------------------------ summary
     def summary(self, station, *, wall_time_s: float, clock: str, links: dict | None = None) -> dict:

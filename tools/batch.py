@@ -16,8 +16,9 @@ from typing import Callable
 import numpy as np
 
 from gcs.fleet import Fleet
+from gcs.logguard import LogGuard
 from gcs.runlog import RunRecorder, write_json
-from gcs.rundir import make_run_dir, write_resolved_scenario
+from gcs.rundir import check_free_space, make_run_dir, write_resolved_scenario
 from gcs.scenario import Scenario
 from gcs.station import GroundStation
 from protocol import layout
@@ -65,10 +66,16 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
     still empty): what a soak samples. host_config: extra HostConfig fields (e.g. physics_rate_hz)."""
     wall0 = time.perf_counter()
     run_dir = make_run_dir(out, scenario.name, now_unix_s=DEFAULT_EPOCH_S) if (write or out) else None
+    if run_dir:
+        check_free_space(run_dir, scenario, pcap)
     sched = VirtualScheduler()
-    tlog = TlogWriter(run_dir / "flight.tlog") if run_dir else None
-    pcap_writer = PcapWriter(run_dir / "flight.pcap") if (run_dir and pcap) else None
-    recorder = RunRecorder(run_dir, scenario, history=history)
+    # A log that cannot be written (disk full) stops that log and lands the fleet; the summary says so.
+    guard = LogGuard(lambda name, exc: station.mission.request_land(sched.time(), f"cannot write {name}: "
+                                                                                  f"{exc.strerror or exc}"))
+    tlog = guard.wrap("flight.tlog", TlogWriter(run_dir / "flight.tlog")) if run_dir else None
+    pcap_writer = guard.wrap("flight.pcap", PcapWriter(run_dir / "flight.pcap")) if (run_dir and pcap) else None
+    recorder = RunRecorder(run_dir, scenario, history=history, guard=guard)
+    station = None
     try:
         net = VirtualNetwork(sched, seed=scenario.seed, pcap=pcap_writer, model_factory=_model_factory(scenario))
         spawns = np.column_stack([scenario.spawns, np.zeros(scenario.n)])
@@ -100,15 +107,22 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
         host.stop()
         summary = recorder.summary(station, wall_time_s=time.perf_counter() - wall0, clock="virtual",
                                    links=_link_stats(net, scenario))
+        summary["ended"] = ("log_error" if guard.failures else
+                            "aborted" if station.mission.phase == "aborted" else "completed")
+        recorder.close()
+        for writer in (tlog, pcap_writer):
+            if writer is not None:
+                writer.close()
+        if guard.failures:
+            summary["log_errors"] = guard.report()
         if run_dir:
-            write_json(run_dir / "summary.json", summary)
+            guard.call("summary.json", write_json, run_dir / "summary.json", summary)
         return BatchResult(summary, run_dir, station, host, net)
     finally:
         recorder.close()
-        if tlog is not None:
-            tlog.close()
-        if pcap_writer is not None:
-            pcap_writer.close()
+        for writer in (tlog, pcap_writer):
+            if writer is not None:
+                writer.close()
 
 
 def _link_stats(net: VirtualNetwork, scenario: Scenario) -> dict:

@@ -6,7 +6,9 @@
     vehicle-sim --count 20 --shared udpout:127.0.0.1:14550   # all on one link (QGroundControl)
     vehicle-sim --count 100 --first-index 100  # a second host serving vehicles 100..199
 
-Ctrl-C stops cleanly. Port layout for more than 40 vehicles: see protocol/layout.py.
+Ctrl-C or SIGTERM stops cleanly (exit 0); an unexpected error stops the host with a message (exit 4).
+It writes no logs (the ground station records the traffic). Port layout for more than 40 vehicles:
+see protocol/layout.py.
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import argparse
 import asyncio
 import signal
 import sys
+import traceback
 
 from protocol import layout
 from protocol.geo import GeoOrigin
@@ -144,12 +147,29 @@ async def run(args) -> int:
                   f"late ticks {host.late_ticks}", flush=True)
 
     reporter = None if args.quiet else loop.create_task(status())
-    await stop.wait()
-    host.stop()
-    if reporter:
-        reporter.cancel()
-    for link in links:
-        link.close()
+    failure: list[str] = []
+
+    def on_exception(loop, context) -> None:
+        # An exception in a vehicle's callback would otherwise be logged and leave that vehicle
+        # dead in the air: stop the host instead, with a clear message.
+        exc = context.get("exception")
+        if exc is None:
+            loop.default_exception_handler(context)
+            return
+        failure.append("".join(traceback.format_exception(exc)))
+        stop.set()
+    loop.set_exception_handler(on_exception)
+    try:
+        await stop.wait()
+    finally:
+        host.stop()
+        if reporter:
+            reporter.cancel()
+        for link in links:
+            link.close()
+    if failure:
+        print(f"vehicle-sim: unexpected error, stopped\n{failure[0]}", file=sys.stderr, flush=True)
+        return 4
     if not args.quiet:
         print(f"vehicle-sim: stopped after {host.sim_time_s:.1f} s simulated, {host.late_ticks} late ticks",
               flush=True)

@@ -1,0 +1,68 @@
+"""One error policy for a run's log writers: a log that cannot be written (disk full, I/O error)
+stops that log, not the flight.
+
+The first OSError of a log is recorded and reported once through `on_failure(name, exc)` (the
+run then lands the fleet and ends with a clear message); later writes to that log are dropped.
+Closing a failed log swallows the error it raises again (its buffer can never be flushed)."""
+from __future__ import annotations
+
+from collections import Counter
+from typing import Any, Callable
+
+
+class LogGuard:
+    def __init__(self, on_failure: Callable[[str, OSError], None] | None = None) -> None:
+        self.on_failure = on_failure
+        self.failures: list[tuple[str, OSError]] = []
+        self.dropped: Counter[str] = Counter()  # writes not attempted after a log failed
+
+    def failed(self, name: str) -> bool:
+        return any(n == name for n, _ in self.failures)
+
+    def call(self, name: str, fn: Callable, *args: Any) -> Any:
+        if self.failed(name):
+            self.dropped[name] += 1
+            return None
+        try:
+            return fn(*args)
+        except OSError as exc:
+            self.fail(name, exc)
+            return None
+
+    def fail(self, name: str, exc: OSError) -> None:
+        if self.failed(name):
+            return
+        self.failures.append((name, exc))
+        if self.on_failure is not None:
+            self.on_failure(name, exc)
+
+    def close(self, name: str, closer: Callable[[], None]) -> None:
+        try:
+            closer()
+        except OSError as exc:
+            self.fail(name, exc)  # a no-op if writing had already failed
+
+    def wrap(self, name: str, writer):
+        """`writer` with write/flush behind this guard (e.g. a TlogWriter handed to the links)."""
+        return _Guarded(self, name, writer)
+
+    def report(self) -> list[dict]:
+        return [{"log": name, "errno": exc.errno, "error": exc.strerror or str(exc),
+                 "dropped_writes": self.dropped[name]} for name, exc in self.failures]
+
+
+class _Guarded:
+    def __init__(self, guard: LogGuard, name: str, target) -> None:
+        self._guard, self._name, self._target = guard, name, target
+
+    def write(self, *args: Any) -> None:
+        self._guard.call(self._name, self._target.write, *args)
+
+    def flush(self, *args: Any) -> None:
+        self._guard.call(self._name, self._target.flush, *args)
+
+    def close(self) -> None:
+        self._guard.close(self._name, self._target.close)
+
+    def __getattr__(self, attr: str) -> Any:
+        return getattr(self._target, attr)
