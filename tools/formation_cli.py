@@ -5,6 +5,8 @@
     formation batch SCENARIO    the same components in one process on the virtual clock, as fast
                                 as the machine allows, progress bar; same run directory
     formation plot RUN_DIR      the paper's figures for a run
+    formation soak              20 vehicles, an hour of simulated flight under faults: memory growth,
+                                rate drift, errors, table sizes (JSON report)
 
 Common options: --out DIR (run directory, default runs/<scenario>-<UTC time>), --duration SECONDS
 (formation phase, overrides the scenario), --seed N. Exit status: 0 when the mission completed,
@@ -167,6 +169,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_plot)
     from tools.linkem import add_subparser as add_linkem_parser  # UDP link emulator (tools/linkem.py)
     add_linkem_parser(sub)
+    from tools.soak import add_arguments as add_soak_arguments  # long runs under faults (tools/soak.py)
+    add_soak_arguments(sub.add_parser("soak", help="fly many vehicles for a long simulated time under faults: "
+                                      "memory, rates, errors", description="soak test on the virtual clock "
+                                      "(tools/soak.py)"))
     return ap
 
 

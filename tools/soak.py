@@ -14,10 +14,12 @@ the recorder's buffers). The report compares the end with the first sample after
 
     memory_growth_pct   {rss, traced}: growth from the warm-up sample to the last one
     rate_drift_pct      per message type and for setpoints: last quarter's mean rate against the
-                        first quarter's (of the post-warm-up formation flight)
+                        first quarter's (of the post-warm-up formation flight); max_abs_drift_pct
+                        over the streams with enough messages to tell (drift_judged_on)
     tables              {name: [after warm-up, max, last]}; grown = those whose last > after warm-up
     errors              malformed datagrams, refused packets, failed vehicles, an aborted mission
-    top_growth          tracemalloc's top allocation sites by growth since the warm-up
+    top_growth          tracemalloc's top allocation sites by growth since the warm-up (snapshots
+                        make RSS grow by themselves: judge RSS on a run with --no-tracemalloc)
 
 Exit status 0 when within the limits (--max-growth-pct, --max-drift-pct, no errors), 1 otherwise.
 """
@@ -43,6 +45,9 @@ ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_FAULTS = ROOT / "scenarios" / "faults" / "bursts.toml"
 DEFAULT_EXTRA = "loss=0.02,delay_ms=5,jitter_ms=10"
 SPACING_M = 3.0
+# A stream's drift is judged only with this many messages in each compared quarter: below, the
+# counting noise of lossy links (a few %) would be taken for drift.
+JUDGE_MIN_MESSAGES = 1000
 _PAGE_BYTES = os.sysconf("SC_PAGE_SIZE")
 
 
@@ -52,7 +57,14 @@ def rss_bytes() -> int:
         return int(f.read().split()[1]) * _PAGE_BYTES
 
 
-def soak_scenario(n: int, duration_s: float, links: dict, seed: int = 1) -> Scenario:
+# --light: lower telemetry/setpoint rates and a 50 Hz autopilot tick, for short soaks in CI (what a
+# soak looks for, growth and drift, does not depend on them; the cost per simulated second does).
+LIGHT_RATES = {"setpoint_hz": 10.0, "position_hz": 10.0, "attitude_hz": 5.0}
+LIGHT_HOST = {"control_rate_hz": 50.0}
+
+
+def soak_scenario(n: int, duration_s: float, links: dict, seed: int = 1, rates: dict | None = None,
+                  steady_window_s: float = 60.0) -> Scenario:
     """n vehicles in a square grid formation (3 m apart) around a slow 3 m circle; the vehicle
     nearest the centre leads. Each spawns at its place in the formation at t = 0."""
     side = math.ceil(math.sqrt(n))
@@ -69,6 +81,8 @@ def soak_scenario(n: int, duration_s: float, links: dict, seed: int = 1) -> Scen
         "reference": {"type": "circle", "radius_m": 3.0, "rate_rad_s": 0.05},
         "vehicles": vehicles, "links": links,
         "mission": {"takeoff_timeout_s": 60.0},
+        "metrics": {"steady_window_s": steady_window_s},
+        **({"rates": rates} if rates else {}),
     })
 
 
@@ -156,7 +170,8 @@ def _timed_out(mission) -> int:
     return sum(1 for vm in mission.vehicles.values() for _, text in vm.events if "no ACK" in text)
 
 
-def report(samples: list[dict], n: int, warmup_s: float, top_growth: list[str]) -> dict:
+def report(samples: list[dict], n: int, warmup_s: float, top_growth: list[str],
+           judge_min_messages: int = JUDGE_MIN_MESSAGES) -> dict:
     """Growth, drift and table sizes from the samples of the formation phase after warm-up."""
     formation = [s for s in samples if s["phase"] == "formation"]
     if len(formation) < 3:
@@ -181,13 +196,16 @@ def report(samples: list[dict], n: int, warmup_s: float, top_growth: list[str]) 
         intervals.append(rates)
     quarter = max(1, len(intervals) // 4)
     first, final = intervals[:quarter], intervals[-quarter:]
-    drift, mean_rates = {}, {}
+    quarter_s = steady[quarter]["t_s"] - steady[0]["t_s"]
+    drift, mean_rates, judged = {}, {}, []
     for key in intervals[-1]:
         r0 = float(np.mean([r.get(key, 0.0) for r in first]))
         r1 = float(np.mean([r.get(key, 0.0) for r in final]))
         mean_rates[key] = round(float(np.mean([r.get(key, 0.0) for r in intervals])), 4)
         if r0 >= 0.5:  # per-vehicle Hz: streams, not the odd command or status text
             drift[key] = round((r1 - r0) / r0 * 100.0, 3)
+            if min(r0, r1) * quarter_s * n >= judge_min_messages:
+                judged.append(key)
     tables = {k: [base["tables"][k], max(s["tables"][k] for s in steady), last["tables"][k]] for k in last["tables"]}
     errors = {k: last["errors"][k] for k in last["errors"]}
     return {
@@ -197,7 +215,8 @@ def report(samples: list[dict], n: int, warmup_s: float, top_growth: list[str]) 
                          "traced": [base["traced_bytes"], last["traced_bytes"]]},
         "rate_hz_per_vehicle": mean_rates,
         "rate_drift_pct": drift,
-        "max_abs_drift_pct": max((abs(v) for v in drift.values()), default=0.0),
+        "drift_judged_on": judged,
+        "max_abs_drift_pct": max((abs(drift[k]) for k in judged), default=0.0),
         "tables": tables,
         "tables_grown": sorted(k for k, (b, _, e) in tables.items() if e > b),
         "errors": errors,
@@ -208,13 +227,17 @@ def report(samples: list[dict], n: int, warmup_s: float, top_growth: list[str]) 
 
 def run_soak(n: int = 20, duration_s: float = 3600.0, *, faults: str | Path = DEFAULT_FAULTS,
              extra: str = DEFAULT_EXTRA, sample_s: float = 60.0, warmup_s: float = 300.0, seed: int = 1,
-             trace: bool = True, top: int = 10) -> dict:
+             trace: bool = True, top: int = 10, light: bool = False,
+             judge_min_messages: int = JUDGE_MIN_MESSAGES) -> dict:
     from tools.batch import run_batch
 
-    scenario = soak_scenario(n, duration_s, fault_links(faults, extra), seed)
+    # The recorder keeps the last steady window of errors: the warm-up must fill it (it is then bounded).
+    scenario = soak_scenario(n, duration_s, fault_links(faults, extra), seed, LIGHT_RATES if light else None,
+                             steady_window_s=min(60.0, max(1.0, warmup_s / 2)))
     sampler = Sampler(sample_s, trace)
-    snapshots: list[tracemalloc.Snapshot] = []
+    snapshots: list[tracemalloc.Snapshot] = []  # [after warm-up, latest]
     warm = {"at": None}
+    snapshot_every_s = sample_s  # snapshots are slow (a walk of every traced block): one per sample
 
     def observe(result) -> None:
         before = len(sampler.samples)
@@ -223,9 +246,16 @@ def run_soak(n: int = 20, duration_s: float = 3600.0, *, faults: str | Path = DE
             return
         s = sampler.samples[-1]
         ft = result.station.formation_time_s
-        if warm["at"] is None and s["phase"] == "formation" and ft is not None and ft >= warmup_s:
+        if s["phase"] != "formation" or ft is None or ft < warmup_s:
+            return
+        if top <= 0:
+            return
+        if warm["at"] is None:
             warm["at"] = s["t_s"]
             snapshots.append(tracemalloc.take_snapshot())
+        elif s["t_s"] - warm["at"] >= (len(snapshots)) * snapshot_every_s:
+            # The latest in formation flight (not after the landing, which allocates its own events).
+            snapshots[1:] = [tracemalloc.take_snapshot()]
 
     started = False
     if trace and not tracemalloc.is_tracing():
@@ -233,19 +263,19 @@ def run_soak(n: int = 20, duration_s: float = 3600.0, *, faults: str | Path = DE
         started = True
     wall0 = time.perf_counter()
     try:
-        result = run_batch(scenario, write=False, history=False, observe=observe, chunk_s=min(1.0, sample_s))
+        result = run_batch(scenario, write=False, history=False, observe=observe, chunk_s=min(1.0, sample_s),
+                           host_config=LIGHT_HOST if light else None)
         top_growth = []
-        if trace and snapshots:
-            end = tracemalloc.take_snapshot()
+        if trace and len(snapshots) == 2:
             filters = [tracemalloc.Filter(False, tracemalloc.__file__)]
-            stats = end.filter_traces(filters).compare_to(snapshots[0].filter_traces(filters), "lineno")
+            stats = snapshots[1].filter_traces(filters).compare_to(snapshots[0].filter_traces(filters), "lineno")
             top_growth = [str(st) for st in stats[:top]]
     finally:
         if started:
             tracemalloc.stop()
     wall_s = time.perf_counter() - wall0
     summary = result.summary
-    out = report(sampler.samples, n, warmup_s, top_growth)
+    out = report(sampler.samples, n, warmup_s, top_growth, judge_min_messages)
     if summary["mission"]["phase"] != "done":
         out["errors"]["mission"] = f"{summary['mission']['phase']}: {summary['mission']['abort_reason']}"
     out.update({
@@ -284,6 +314,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup-s", type=float, default=300.0, help="formation time before the baseline (default 300)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--no-tracemalloc", action="store_true", help="RSS only (faster)")
+    p.add_argument("--light", action="store_true", help="10 Hz telemetry and setpoints, 50 Hz autopilot tick (CI)")
     p.add_argument("--max-growth-pct", type=float, default=10.0)
     p.add_argument("--max-drift-pct", type=float, default=5.0)
     p.add_argument("--json", help="write the report here (default: stdout)")
@@ -300,7 +331,7 @@ def cmd_soak(args) -> int:
         return 2
     try:
         rep = run_soak(args.vehicles, args.duration, faults=args.faults, extra=args.extra, sample_s=args.sample_s,
-                       warmup_s=args.warmup_s, seed=args.seed, trace=not args.no_tracemalloc)
+                       warmup_s=args.warmup_s, seed=args.seed, trace=not args.no_tracemalloc, light=args.light)
     except (ScenarioError, FaultConfigError) as exc:
         print(f"soak: {exc}", file=sys.stderr)
         return 2
