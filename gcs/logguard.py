@@ -42,9 +42,10 @@ class LogGuard:
         except OSError as exc:
             self.fail(name, exc)  # a no-op if writing had already failed
 
-    def wrap(self, name: str, writer):
-        """`writer` with write/flush behind this guard (e.g. a TlogWriter handed to the links)."""
-        return _Guarded(self, name, writer)
+    def wrap(self, name: str, writer, repair: Callable[[Any], Any] | None = None):
+        """`writer` with write/flush behind this guard (e.g. a TlogWriter handed to the links).
+        repair(writer.path) runs after closing a log that failed (e.g. trim a partial last record)."""
+        return _Guarded(self, name, writer, repair)
 
     def report(self) -> list[dict]:
         return [{"log": name, "errno": exc.errno, "error": exc.strerror or str(exc),
@@ -52,8 +53,8 @@ class LogGuard:
 
 
 class _Guarded:
-    def __init__(self, guard: LogGuard, name: str, target) -> None:
-        self._guard, self._name, self._target = guard, name, target
+    def __init__(self, guard: LogGuard, name: str, target, repair=None) -> None:
+        self._guard, self._name, self._target, self._repair = guard, name, target, repair
 
     def write(self, *args: Any) -> None:
         self._guard.call(self._name, self._target.write, *args)
@@ -63,6 +64,12 @@ class _Guarded:
 
     def close(self) -> None:
         self._guard.close(self._name, self._target.close)
+        if self._repair is not None and self._guard.failed(self._name):
+            repair, self._repair = self._repair, None
+            try:
+                repair(self._target.path)
+            except OSError:
+                pass  # the log stays as the disk left it
 
     def __getattr__(self, attr: str) -> Any:
         return getattr(self._target, attr)

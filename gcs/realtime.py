@@ -21,7 +21,7 @@ from typing import Callable
 from protocol import layout
 from protocol.endpoint import Endpoint, EndpointConfig
 from protocol.faults import build_link, link_rng
-from protocol.recording import PcapWriter, TlogWriter
+from protocol.recording import PcapWriter, TlogWriter, trim_tlog
 from protocol.udp import open_link
 
 from .fleet import Fleet
@@ -74,7 +74,8 @@ class RealtimeRun:
         if self.run_dir:
             check_free_space(self.run_dir, s, self.pcap)  # before any link opens, so before any arming
         guard = self.guard = LogGuard(self._log_failed)
-        tlog = guard.wrap("flight.tlog", TlogWriter(self.run_dir / "flight.tlog")) if self.run_dir else None
+        tlog = (guard.wrap("flight.tlog", TlogWriter(self.run_dir / "flight.tlog"), trim_tlog)
+                if self.run_dir else None)
         pcap = (guard.wrap("flight.pcap", PcapWriter(self.run_dir / "flight.pcap"))
                 if (self.run_dir and self.pcap) else None)
         recorder = RunRecorder(self.run_dir, s, history=False, guard=guard)

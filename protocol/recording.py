@@ -44,12 +44,13 @@ from __future__ import annotations
 import math
 import os
 import socket
+import stat
 import struct
 from pathlib import Path
 from types import TracebackType
 from typing import BinaryIO, Self
 
-__all__ = ["TlogWriter", "PcapWriter", "read_tlog"]
+__all__ = ["TlogWriter", "PcapWriter", "read_tlog", "trim_tlog", "whole_tlog_bytes"]
 
 _BUFFER_BYTES = 1 << 20
 
@@ -274,6 +275,36 @@ class PcapWriter(_CaptureFile):
         frame_length = len(_ETHERNET_IPV4_UDP_PREFIX) + ip_total_length
         record_header = _PCAP_RECORD_HEADER.pack(ts_sec, ts_usec, frame_length, frame_length)
         self._write_record(record_header + _ETHERNET_IPV4_UDP_PREFIX + ip_header + udp_header + datagram)
+
+
+def whole_tlog_bytes(buf: bytes) -> int:
+    """Length of the longest prefix of `buf` made of whole tlog records (a write cut short by a
+    full disk leaves a partial last record: truncating to this keeps the file readable)."""
+    offset = 0
+    while offset < len(buf):
+        packet_offset = offset + _TLOG_TIMESTAMP.size
+        try:
+            packet_bytes = _mavlink_packet_length(buf, packet_offset)
+        except ValueError:
+            break
+        if packet_bytes is None or packet_offset + packet_bytes > len(buf):
+            break
+        offset = packet_offset + packet_bytes
+    return offset
+
+
+def trim_tlog(path: str | os.PathLike[str]) -> int:
+    """Cut a partial last record off the tlog at `path`; returns the bytes removed. Anything but a
+    regular file (a device, a pipe) is left alone."""
+    st = os.stat(path)
+    if not stat.S_ISREG(st.st_mode):
+        return 0
+    size = st.st_size
+    with open(path, "rb") as f:
+        keep = whole_tlog_bytes(f.read(size))
+    if keep < size:
+        os.truncate(path, keep)
+    return size - keep
 
 
 def read_tlog(path: str | os.PathLike[str]) -> list[tuple[float, bytes]]:

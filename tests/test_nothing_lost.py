@@ -244,3 +244,45 @@ def test_gcs_refuses_a_nearly_full_disk_before_opening_any_link(small_tmpfs):
     assert f"gcs: run directory {out}: " in r.stderr and "MB free, but the logs" in r.stderr
     assert "Traceback" not in r.stderr
     assert not (out / "flight.tlog").exists()  # refused before anything was opened, let alone armed
+
+
+def test_a_tlog_on_a_disk_that_fills_up_keeps_only_whole_records(small_tmpfs):
+    """A real full file system (a 2 MB tmpfs): the write that fails leaves a partial record; closing
+    through the guard trims it, so the tlog still reads to its last byte."""
+    from gcs.logguard import LogGuard
+    from protocol.codec import mavlink
+    from protocol.recording import TlogWriter, trim_tlog
+    from tests.helpers import Sender
+
+    failures = []
+    guard = LogGuard(lambda name, exc: failures.append((name, exc.errno)))
+    tlog = guard.wrap("flight.tlog", TlogWriter(small_tmpfs / "flight.tlog"), trim_tlog)
+    sender = Sender(1, 1)
+    packets = 0
+    while not failures and packets < 200_000:
+        msg = mavlink.MAVLink_local_position_ned_message(packets, 1.0, 2.0, -5.0, 0.1, 0.2, 0.0)
+        tlog.write(1.8e9 + packets * 0.02, sender.pack(msg))
+        packets += 1
+    tlog.close()
+    assert failures == [("flight.tlog", errno.ENOSPC)]
+    records = read_tlog(small_tmpfs / "flight.tlog")  # would raise on a cut record
+    assert 10_000 < len(records) < packets
+    assert guard.report()[0]["error"] == "No space left on device"
+
+
+def test_trim_tlog_cuts_only_a_partial_last_record(tmp_path):
+    from protocol.codec import mavlink
+    from protocol.recording import TlogWriter, trim_tlog
+    from tests.helpers import Sender
+
+    path = tmp_path / "cut.tlog"
+    sender = Sender(1, 1)
+    with TlogWriter(path) as tlog:
+        for k in range(3):
+            tlog.write(1.8e9 + k, sender.pack(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3)))
+    whole = path.stat().st_size
+    assert trim_tlog(path) == 0 and path.stat().st_size == whole
+    os.truncate(path, whole - 5)  # the disk took only part of the last record
+    assert trim_tlog(path) == whole // 3 - 5
+    assert len(read_tlog(path)) == 2
+    assert trim_tlog("/dev/full") == 0  # devices are left alone

@@ -26,7 +26,7 @@ from protocol.clock import VirtualScheduler
 from protocol.endpoint import Endpoint, EndpointConfig
 from protocol.faults import build_link
 from protocol.netsim import DEFAULT_EPOCH_S, VirtualNetwork
-from protocol.recording import PcapWriter, TlogWriter
+from protocol.recording import PcapWriter, TlogWriter, trim_tlog
 from vehicle_sim.host import HostConfig, VehicleHost
 
 HOST = "127.0.0.1"
@@ -72,7 +72,7 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
     # A log that cannot be written (disk full) stops that log and lands the fleet; the summary says so.
     guard = LogGuard(lambda name, exc: station.mission.request_land(sched.time(), f"cannot write {name}: "
                                                                                   f"{exc.strerror or exc}"))
-    tlog = guard.wrap("flight.tlog", TlogWriter(run_dir / "flight.tlog")) if run_dir else None
+    tlog = guard.wrap("flight.tlog", TlogWriter(run_dir / "flight.tlog"), trim_tlog) if run_dir else None
     pcap_writer = guard.wrap("flight.pcap", PcapWriter(run_dir / "flight.pcap")) if (run_dir and pcap) else None
     recorder = RunRecorder(run_dir, scenario, history=history, guard=guard)
     station = None
