@@ -15,15 +15,16 @@ FIXED = {"gcs_peers": 4, "gcs_parsers": 4, "vehicle_peers": 4, "vehicle_parsers"
 
 @pytest.fixture(scope="module")
 def soak():
-    # 4 vehicles, light rates (10 Hz), 90 s of formation: the first 30 s are warm-up.
-    return run_soak(4, 90.0, sample_s=10.0, warmup_s=30.0, light=True, top=0, seed=3, judge_min_messages=300)
+    # 4 vehicles, light rates (10 Hz), 150 s of formation; the first 90 s are warm-up: a fresh process
+    # fills numpy's and scipy's own caches over its first ~750 formation cycles (then flat).
+    return run_soak(4, 150.0, sample_s=10.0, warmup_s=90.0, light=True, top=0, seed=3, judge_min_messages=300)
 
 
 def test_short_soak_has_no_errors_and_flies_the_whole_time(soak):
     assert soak["mission_phase"] == "done" and soak["errors"] == {
         "malformed": 0, "refused": 0, "failed_vehicles": 0, "setpoints_refused": 0}
     assert soak["drops"]["link_lost"] > 500  # the faults were on
-    assert soak["to_t_s"] - soak["from_t_s"] >= 45.0
+    assert soak["to_t_s"] - soak["from_t_s"] >= 50.0
 
 
 def test_short_soak_tables_stay_bounded(soak):
@@ -31,7 +32,7 @@ def test_short_soak_tables_stay_bounded(soak):
     for name, size in FIXED.items():
         assert tables[name] == [size] * 3, (name, tables[name])
     # Bounded by design: a sliding window, a heap of armed timers and in-flight datagrams.
-    assert tables["recorder_window"][1] <= 10.0 * 60 + 1  # steady window 60 s at 10 Hz
+    assert tables["recorder_window"][1] <= 10.0 * 45 + 1  # the steady window (warm-up / 2) at 10 Hz
     assert tables["recorder_history"] == [0, 0, 0]
     assert tables["scheduler_heap"][1] < 200
     assert tables["gcs_pending_commands"][1] <= 8 and tables["vehicle_pending_commands"][1] == 0
@@ -47,12 +48,11 @@ def test_short_soak_rates_do_not_drift(soak):
 
 
 def test_short_soak_python_memory_does_not_grow(soak):
-    traced0, traced1 = soak["memory_bytes"]["traced"]
-    assert traced0 > 1_000_000
-    # 60 s of flight after the warm-up: under 0.3 % (an hour at that slope would stay under 20 %; the
-    # hour-long soak itself is the tool's job).
-    assert soak["memory_growth_pct"]["traced"] < 0.3, soak["memory_bytes"]
-    assert [p for p in verdict(soak, 10.0, 5.0) if not p.startswith("rss")] == []
+    # 50 s of flight after the warm-up pass ~20,000 messages through the codec, endpoints, fleet and
+    # recorder: a leak of one byte per message would be 20 kB. (Traced bytes less the soak's own
+    # samples; relative growth depends on what was imported before, so the bound is in bytes.)
+    assert soak["memory_grown_bytes"]["traced"] < 16_000, soak["memory_bytes"]
+    assert [p for p in verdict(soak, 10.0, 5.0) if not p.startswith(("rss", "traced"))] == []
 
 
 def test_the_recorder_without_history_gives_the_same_summary():

@@ -12,7 +12,9 @@ received at the ground station, the setpoint rate, error and drop counters and t
 tables a long run could grow (endpoint peer/parser/command tables, scheduler heap, event lists,
 the recorder's buffers). The report compares the end with the first sample after the warm-up:
 
-    memory_growth_pct   {rss, traced}: growth from the warm-up sample to the last one
+    memory_growth_pct   {rss, traced}: growth from the warm-up sample to the last one (traced: Python's
+                        allocations when tracemalloc started with the soak, less the samples' own;
+                        memory_grown_bytes gives the bytes)
     rate_drift_pct      per message type and for setpoints: last quarter's mean rate against the
                         first quarter's (of the post-warm-up formation flight); max_abs_drift_pct
                         over the streams with enough messages to tell (drift_judged_on)
@@ -105,7 +107,7 @@ class Sampler:
         self.sample_s = sample_s
         self.trace = trace
         self.samples: list[dict] = []
-        self.snapshots: dict[str, tracemalloc.Snapshot] = {}
+        self.own_bytes = 0
         self._next_s = 0.0
         self._wall0 = time.perf_counter()
 
@@ -115,7 +117,12 @@ class Sampler:
         if now + 1e-9 < self._next_s:
             return
         self._next_s = now + self.sample_s
-        self.samples.append(self.sample(result))
+        before = tracemalloc.get_traced_memory()[0] if self.trace else 0
+        sample = self.sample(result)
+        sample["sampler_bytes"] = self.own_bytes  # what the samples so far hold (not the run's growth)
+        self.samples.append(sample)
+        if self.trace:
+            self.own_bytes += tracemalloc.get_traced_memory()[0] - before
 
     def sample(self, result) -> dict:
         station, host, net = result.station, result.host, result.network
@@ -185,7 +192,12 @@ def report(samples: list[dict], n: int, warmup_s: float, top_growth: list[str],
     def growth(key):
         if base[key] is None:
             return None
-        return round((last[key] - base[key]) / base[key] * 100.0, 3)
+        return round(grown_bytes[key] / base[key] * 100.0, 3)
+
+    grown_bytes = {"rss_bytes": last["rss_bytes"] - base["rss_bytes"], "traced_bytes": None}
+    if base["traced_bytes"] is not None:  # the soak's own samples are not the run's growth
+        grown_bytes["traced_bytes"] = ((last["traced_bytes"] - last["sampler_bytes"])
+                                       - (base["traced_bytes"] - base["sampler_bytes"]))
 
     # Rates per interval between consecutive samples, then first vs last quarter of the span.
     intervals = []
@@ -213,6 +225,7 @@ def report(samples: list[dict], n: int, warmup_s: float, top_growth: list[str],
         "memory_growth_pct": {"rss": growth("rss_bytes"), "traced": growth("traced_bytes")},
         "memory_bytes": {"rss": [base["rss_bytes"], last["rss_bytes"]],
                          "traced": [base["traced_bytes"], last["traced_bytes"]]},
+        "memory_grown_bytes": {"rss": grown_bytes["rss_bytes"], "traced": grown_bytes["traced_bytes"]},
         "rate_hz_per_vehicle": mean_rates,
         "rate_drift_pct": drift,
         "drift_judged_on": judged,
