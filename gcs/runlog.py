@@ -153,7 +153,8 @@ class RunRecorder:
                 _fmt(metrics.min_separation_m), len(metrics.edges_added), len(metrics.edges_broken),
                 metrics.n_without_target])
         else:
-            self._write("formation.csv", self._cycle_csv, [_fmt(t_run), phase, ft_out] + [""] * (len(CYCLE_COLUMNS) - 3))
+            blank = [""] * (len(CYCLE_COLUMNS) - 3)
+            self._write("formation.csv", self._cycle_csv, [_fmt(t_run), phase, ft_out] + blank)
 
     def _note_formation_cycle(self, ft: float, metrics) -> None:
         errors = metrics.errors_m.copy()

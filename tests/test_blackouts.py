@@ -34,7 +34,8 @@ def blackout_scenario(seed: int):
     base = load("scenarios/paper_4_circle.toml")
     start, end = blackout(seed)
     return base.with_overrides(
-        name=f"blackout_{seed}", seed=seed, altitude_m=2.5, vehicle_params=HOLD_ON_OFFBOARD_LOSS if seed % 2 else LAND_ON_OFFBOARD_LOSS,
+        name=f"blackout_{seed}", seed=seed, altitude_m=2.5,
+        vehicle_params=HOLD_ON_OFFBOARD_LOSS if seed % 2 else LAND_ON_OFFBOARD_LOSS,
         links={"default": {"outages": [[start, end]]}, "vehicle": {}},
         duration_s=end + FORMATION_AFTER_OUTAGE_S - 2.0,
         mission=replace(base.mission, land_timeout_s=30.0))

@@ -309,7 +309,8 @@ def verdict(rep: dict, max_growth_pct: float, max_drift_pct: float) -> list[str]
         if pct is not None and pct > max_growth_pct:
             problems.append(f"{kind} memory grew {pct:.1f} % (limit {max_growth_pct:g} %)")
     if rep["max_abs_drift_pct"] > max_drift_pct:
-        problems.append(f"rate drift {rep['max_abs_drift_pct']:.1f} % (limit {max_drift_pct:g} %): {rep['rate_drift_pct']}")
+        problems.append(f"rate drift {rep['max_abs_drift_pct']:.1f} % (limit {max_drift_pct:g} %): "
+                        f"{rep['rate_drift_pct']}")
     bad = {k: v for k, v in rep["errors"].items() if v}
     if bad:
         problems.append(f"errors: {bad}")
