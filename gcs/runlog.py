@@ -14,13 +14,22 @@ summary.json fields (names are stable; scripts read them):
     lateness_ms, duration_ms: {p50, p95, p99, max}} (real time: snapshot to last setpoint out),
     wall_time_s, realtime_factor, mission {phase, abort_reason,
     events}, failover {enabled, rule, rejoin, leaders_now, events, reform_times_s}, warnings,
-    duplicate_sysids {sysid: [addresses that claimed it]} (two systems with one id; empty if none)
+    duplicate_sysids {sysid: [addresses that claimed it]} (two systems with one id; empty if none),
+    ended: how the run ended: completed | aborted | sigint | sigterm | log_error | error,
+    interrupted (signals received, real time), log_errors: [{log, errno, error, dropped_writes}] (a log
+    that could not be written: it stopped, the fleet was landed), error (last line of an unexpected
+    exception's traceback),
+    failsafes: [{sysid, t_s, kind, ...}]   failsafes the vehicles declared, as the ground station saw
+                   them; t_s is run time (as in metrics.csv); kind "mode_change" (left OFFBOARD/GUIDED
+                   uncommanded: + mode, armed) or "statustext" (+ text),
+    signing {...} (see gcs/signing_report.py)
 """
 from __future__ import annotations
 
 import csv
 import json
 import math
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -44,8 +53,15 @@ def _fmt(value, digits: int = 4):
 class RunRecorder:
     """Writes the metrics tables as the run goes, and builds summary.json at the end."""
 
-    def __init__(self, run_dir: Path | None, scenario, every_n_cycles: int = 1) -> None:
+    def __init__(self, run_dir: Path | None, scenario, every_n_cycles: int = 1, history: bool = True,
+                 guard=None) -> None:
+        """history: keep every formation cycle's errors in memory (t_formation, errors, rms, min_sep,
+        components) for analysis after the run. Without it memory stays bounded however long the
+        run (the summary needs only the last steady window and running extremes), as a long
+        real-time flight or a soak needs."""
         self.scenario = scenario
+        self.history = history
+        self.guard = guard  # gcs.logguard.LogGuard: a table that cannot be written stops, the run goes on
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.every = max(1, every_n_cycles)
         self._files = []
@@ -59,6 +75,14 @@ class RunRecorder:
         self.rms: list[float] = []
         self.min_sep: list[float] = []
         self.components: list[int] = []
+        # What the summary needs, kept bounded: (t, errors) of the last steady window, and running values.
+        self._recent: deque[tuple[float, np.ndarray]] = deque()
+        self._flown_s = 0.0
+        self._cycles_in_formation = 0
+        self._any_unconverged = False
+        self._converged_at_s: float | None = None
+        self._min_sep_m = math.inf
+        self._max_components: int | None = None
         self.edge_breaks = 0
         self.edge_additions = 0
         self.max_roll_deg = np.zeros(n)
@@ -70,10 +94,22 @@ class RunRecorder:
 
     def _open(self, name: str, columns: list[str]):
         f = open(self.run_dir / name, "w", newline="")
-        self._files.append(f)
+        self._files.append((name, f))
         writer = csv.writer(f)
         writer.writerow(columns)
         return writer
+
+    def _write(self, name: str, writer, row: list) -> None:
+        if self.guard is None:
+            writer.writerow(row)
+        else:
+            self.guard.call(name, writer.writerow, row)
+
+    def _write_rows(self, name: str, writer, rows: list) -> None:
+        if self.guard is None:
+            writer.writerows(rows)
+        else:
+            self.guard.call(name, writer.writerows, rows)
 
     def cycle(self, station, now: float, p, z, age) -> None:
         self._n += 1
@@ -97,11 +133,7 @@ class RunRecorder:
             if self.setpoints_at_formation_start is None:
                 self.setpoints_at_formation_start = station.setpoints_sent
             self.setpoints_at_formation_end = station.setpoints_sent
-            self.t_formation.append(ft)
-            self.errors.append(metrics.errors_m.copy())
-            self.rms.append(metrics.rms_error_m)
-            self.min_sep.append(metrics.min_separation_m)
-            self.components.append(metrics.n_components)
+            self._note_formation_cycle(ft, metrics)
             self.edge_breaks += len(metrics.edges_broken)
             self.edge_additions += len(metrics.edges_added)
         if self._vehicle_csv is None or (self._n - 1) % self.every:
@@ -128,62 +160,84 @@ class RunRecorder:
                 _fmt_column(att_deg[:, 0], 3), _fmt_column(att_deg[:, 1], 3),
                 [tracks[k].mode for k in heard], [int(tracks[k].armed) for k in heard], _fmt_column(age[idx], 3),
                 [_fmt(st.loss_ratio) if st else "" for st in stats])
-            self._vehicle_csv.writerows([t_out, phase, ft_out, *row] for row in columns)
+            self._write_rows("metrics.csv", self._vehicle_csv, [[t_out, phase, ft_out, *row] for row in columns])
         if metrics is not None:
-            self._cycle_csv.writerow([
+            self._write("formation.csv", self._cycle_csv, [
                 t_out, phase, ft_out, _fmt(float(station.r_ne_m[0])), _fmt(float(station.r_ne_m[1])),
                 _fmt(metrics.rms_error_m), _fmt(metrics.max_error_m), metrics.n_edges, metrics.n_components,
                 metrics.n_leaderless_components, _fmt(metrics.algebraic_connectivity),
                 _fmt(metrics.min_separation_m), len(metrics.edges_added), len(metrics.edges_broken),
                 metrics.n_without_target])
         else:
-            self._cycle_csv.writerow([_fmt(t_run), phase, ft_out] + [""] * (len(CYCLE_COLUMNS) - 3))
+            blank = [""] * (len(CYCLE_COLUMNS) - 3)
+            self._write("formation.csv", self._cycle_csv, [t_out, phase, ft_out] + blank)
+
+    def _note_formation_cycle(self, ft: float, metrics) -> None:
+        errors = metrics.errors_m.copy()
+        if self.history:
+            self.t_formation.append(ft)
+            self.errors.append(errors)
+            self.rms.append(metrics.rms_error_m)
+            self.min_sep.append(metrics.min_separation_m)
+            self.components.append(metrics.n_components)
+        self._cycles_in_formation += 1
+        self._flown_s = ft
+        self._recent.append((ft, errors))
+        while self._recent[0][0] < ft - self.scenario.metrics.steady_window_s:
+            self._recent.popleft()
+        # Convergence: the first cycle below the band after the last one that was not (0 if never out).
+        if not (metrics.rms_error_m < self.scenario.metrics.converged_m):
+            self._any_unconverged = True
+            self._converged_at_s = None
+        elif self._converged_at_s is None:
+            self._converged_at_s = ft if self._any_unconverged else 0.0
+        if math.isfinite(metrics.min_separation_m):
+            self._min_sep_m = min(self._min_sep_m, metrics.min_separation_m)
+        self._max_components = max(self._max_components or 0, int(metrics.n_components))
 
     def flush(self) -> None:
-        for f in self._files:
-            f.flush()
+        for name, f in self._files:
+            if self.guard is None:
+                f.flush()
+            else:
+                self.guard.call(name, f.flush)
 
     def close(self) -> None:
-        for f in self._files:
-            f.close()
-        self._files = []
+        files, self._files = self._files, []
+        for name, f in files:
+            if self.guard is None:
+                f.close()
+            else:
+                self.guard.close(name, f.close)
 
     # ------------------------------------------------------------------ summary
     def summary(self, station, *, wall_time_s: float, clock: str, links: dict | None = None) -> dict:
         s = self.scenario
-        t = np.array(self.t_formation)
-        errors = np.array(self.errors) if self.errors else np.zeros((0, s.n))
-        rms = np.array(self.rms)
-        flown = float(t[-1]) if len(t) else 0.0
+        flown = self._flown_s if self._cycles_in_formation else 0.0
         # The steady-state window is the scenario's, unless the flight was too short for it to
         # exclude the initial transient: then the last third of the flight (stated in the summary).
+        # Either way it lies within the last steady_window_s, which is what _recent keeps.
         window = s.metrics.steady_window_s if flown >= 2 * s.metrics.steady_window_s else round(flown / 3.0, 3)
-        steady = t >= max(0.0, flown - window) if len(t) else np.zeros(0, bool)
+        steady_errors = np.array([e for t, e in self._recent if t >= max(0.0, flown - window)]).reshape(-1, s.n)
 
         def rms_of(values):
             values = values[np.isfinite(values)]
             return float(np.sqrt(np.mean(values ** 2))) if len(values) else None
 
+        last_errors = self._recent[-1][1] if self._recent else None
         vehicles = []
         for k, v in enumerate(s.vehicles):
-            col = errors[:, k] if len(errors) else np.zeros(0)
+            final = float(last_errors[k]) if last_errors is not None else math.nan
             vehicles.append({
                 "sysid": v.sysid, "role": "leader" if v.leader else "follower",
-                "rms_error_m": _round(rms_of(col[steady]) if len(col) else None),
-                "final_error_m": _round(float(col[-1]) if len(col) and math.isfinite(col[-1]) else None),
+                "rms_error_m": _round(rms_of(steady_errors[:, k]) if len(steady_errors) else None),
+                "final_error_m": _round(final if math.isfinite(final) else None),
                 "max_tilt_deg": _round(float(self.max_tilt_deg[k])),
                 "max_roll_deg": _round(float(self.max_roll_deg[k])),
                 "max_pitch_deg": _round(float(self.max_pitch_deg[k])),
                 "rejoins": station.mission.vehicles[v.sysid].rejoins,
             })
-        steady_errors = errors[steady] if len(errors) else errors
-        convergence = None
-        if len(rms):
-            above = np.nonzero(~(rms < s.metrics.converged_m))[0]
-            if len(above) == 0:
-                convergence = 0.0
-            elif above[-1] + 1 < len(rms):
-                convergence = float(t[above[-1] + 1])
+        convergence = self._converged_at_s if self._cycles_in_formation else None
         sent = (self.setpoints_at_formation_end or 0) - (self.setpoints_at_formation_start or 0)
         setpoint_rate = sent / flown / s.n if flown > 0 else None
         sim_s = station.scheduler.time() - (station.mission.started_s or 0.0)
@@ -199,10 +253,10 @@ class RunRecorder:
             "steady_window_s": window,
             "convergence_time_s": _round(convergence),
             "converged_below_m": s.metrics.converged_m,
-            "min_separation_m": _round(float(np.nanmin(self.min_sep)) if self.min_sep else None),
+            "min_separation_m": _round(self._min_sep_m if math.isfinite(self._min_sep_m) else None),
             "edge_breaks": self.edge_breaks,
             "edge_additions": self.edge_additions,
-            "max_components": int(max(self.components)) if self.components else None,
+            "max_components": self._max_components,
             "links": links or {},
             "setpoint_rate_hz": _round(setpoint_rate),
             "cycle_timing": station.cycle_stats.as_dict(),
@@ -212,6 +266,7 @@ class RunRecorder:
                         "events": station.mission.events,
                         "vehicles": {str(k): vm.events for k, vm in station.mission.vehicles.items()}},
             "failover": station.failover.report(),
+            "failsafes": list(station.mission.failsafes),
             "warnings": list(s.warnings),
             "duplicate_sysids": {str(k): list(v) for k, v in getattr(station.fleet, "duplicate_sysids", {}).items()},
         }

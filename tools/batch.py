@@ -17,8 +17,9 @@ from typing import Callable
 import numpy as np
 
 from gcs.fleet import Fleet
+from gcs.logguard import LogGuard
 from gcs.runlog import RunRecorder, write_json
-from gcs.rundir import make_run_dir, write_resolved_scenario
+from gcs.rundir import check_free_space, make_run_dir, write_resolved_scenario
 from gcs.scenario import Scenario
 from gcs.signing_report import SigningMonitor, signing_summary
 from gcs.station import GroundStation
@@ -27,7 +28,7 @@ from protocol.clock import VirtualScheduler
 from protocol.endpoint import Endpoint, EndpointConfig
 from protocol.faults import Ideal, build_link
 from protocol.netsim import DEFAULT_EPOCH_S, VirtualNetwork
-from protocol.recording import PcapWriter, TlogWriter
+from protocol.recording import PcapWriter, TlogWriter, trim_tlog
 from protocol.signing import Signing
 from vehicle_sim.host import HostConfig, VehicleHost
 
@@ -61,19 +62,29 @@ def _model_factory(scenario: Scenario):
 
 def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool = True, pcap: bool = False,
               progress: Callable[[float, float, str], None] | None = None, chunk_s: float = 1.0,
-              spawn_offsets: bool = True, vehicle_signing_key=SCENARIO_KEY) -> BatchResult:
+              spawn_offsets: bool = True, vehicle_signing_key=SCENARIO_KEY, history: bool = True,
+              observe: Callable[["BatchResult"], None] | None = None, host_config: dict | None = None) -> BatchResult:
     """Fly `scenario` on the virtual clock; returns the summary (and the run directory if written).
 
     spawn_offsets=False makes the ground station place each vehicle's local frame from its GPS
     origin/home, as it must for real vehicles, instead of from the scenario's spawn points.
     vehicle_signing_key: the simulated vehicles' key (bytes, or None for unsigned vehicles) when it
-    must differ from the ground station's (a mismatched fleet); by default the scenario's."""
+    must differ from the ground station's (a mismatched fleet); by default the scenario's.
+    history=False keeps the recorder's memory bounded (no per-cycle series on the result).
+    observe(result) is called after every chunk_s of virtual time with the run so far (summary
+    still empty): what a soak samples. host_config: extra HostConfig fields (e.g. physics_rate_hz)."""
     wall0 = time.perf_counter()
     run_dir = make_run_dir(out, scenario.name, now_unix_s=DEFAULT_EPOCH_S) if (write or out) else None
+    if run_dir:
+        check_free_space(run_dir, scenario, pcap)
     sched = VirtualScheduler()
-    tlog = TlogWriter(run_dir / "flight.tlog") if run_dir else None
-    pcap_writer = PcapWriter(run_dir / "flight.pcap") if (run_dir and pcap) else None
-    recorder = RunRecorder(run_dir, scenario)
+    # A log that cannot be written (disk full) stops that log and lands the fleet; the summary says so.
+    guard = LogGuard(lambda name, exc: station.mission.request_land(sched.time(), f"cannot write {name}: "
+                                                                                  f"{exc.strerror or exc}"))
+    tlog = guard.wrap("flight.tlog", TlogWriter(run_dir / "flight.tlog"), trim_tlog) if run_dir else None
+    pcap_writer = guard.wrap("flight.pcap", PcapWriter(run_dir / "flight.pcap")) if (run_dir and pcap) else None
+    recorder = RunRecorder(run_dir, scenario, history=history, guard=guard)
+    station = None
     try:
         net = VirtualNetwork(sched, seed=scenario.seed, pcap=pcap_writer, model_factory=_model_factory(scenario))
         spawns = np.column_stack([scenario.spawns, np.zeros(scenario.n)])
@@ -82,7 +93,7 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
         host = VehicleHost(HostConfig(count=scenario.n, autopilot=scenario.mission.autopilot, spawn_ned=spawns,
                                       geo_origin=scenario.geo_origin, params=dict(scenario.vehicle_params),
                                       signing_key=key if vehicle_signing_key is SCENARIO_KEY else vehicle_signing_key,
-                                      allow_unsigned=allow), sched, DEFAULT_EPOCH_S)
+                                      allow_unsigned=allow, **(host_config or {})), sched, DEFAULT_EPOCH_S)
         host.attach_virtual(net, HOST, HOST)
         offsets = {v.sysid: spawns[k] for k, v in enumerate(scenario.vehicles)} if spawn_offsets else None
         fleet = Fleet(sched, scenario.geo_origin, offsets)
@@ -101,24 +112,34 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
         station.start()
         limit_s = (scenario.mission.wait_timeout_s + scenario.mission.takeoff_timeout_s + scenario.duration_s
                    + scenario.mission.land_timeout_s + 5.0)
+        so_far = BatchResult({}, run_dir, station, host, net)
         while not station.mission.finished and sched.time() < limit_s:
             sched.run_for(chunk_s)
             if progress is not None:
                 progress(sched.time(), limit_s, station.mission.phase)
+            if observe is not None:
+                observe(so_far)
         station.stop()
         host.stop()
         summary = recorder.summary(station, wall_time_s=time.perf_counter() - wall0, clock="virtual",
                                    links=_link_stats(net, scenario))
         summary["signing"] = signing_summary(signing, host.signing)
+        summary["ended"] = ("log_error" if guard.failures else
+                            "aborted" if station.mission.phase == "aborted" else "completed")
+        recorder.close()
+        for writer in (tlog, pcap_writer):
+            if writer is not None:
+                writer.close()
+        if guard.failures:
+            summary["log_errors"] = guard.report()
         if run_dir:
-            write_json(run_dir / "summary.json", summary)
+            guard.call("summary.json", write_json, run_dir / "summary.json", summary)
         return BatchResult(summary, run_dir, station, host, net, setup_s)
     finally:
         recorder.close()
-        if tlog is not None:
-            tlog.close()
-        if pcap_writer is not None:
-            pcap_writer.close()
+        for writer in (tlog, pcap_writer):
+            if writer is not None:
+                writer.close()
 
 
 def _link_stats(net: VirtualNetwork, scenario: Scenario) -> dict:

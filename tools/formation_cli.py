@@ -8,6 +8,8 @@
     formation bench             every benchmark against its baseline (--help for options)
     formation keygen PATH       a new MAVLink 2 signing key file (32 random bytes, mode 600)
     formation fuzz              hostile MAVLink against a flying vehicle or the ground station
+    formation soak              20 vehicles, an hour of simulated flight under faults: memory growth,
+                                rate drift, errors, table sizes (JSON report)
 
 Common options: --out DIR (run directory, default runs/<scenario>-<UTC time>), --duration SECONDS
 (formation phase, overrides the scenario), --seed N, --signing-key FILE (sign everything, vehicles
@@ -210,6 +212,10 @@ def build_parser() -> argparse.ArgumentParser:
                        description="seeded mutation fuzzer (tools/fuzz.py): exceptions, hangs, receive times, "
                                    "invariants")
     add_fuzz_arguments(p)
+    from tools.soak import add_arguments as add_soak_arguments  # long runs under faults (tools/soak.py)
+    add_soak_arguments(sub.add_parser("soak", help="fly many vehicles for a long simulated time under faults: "
+                                      "memory, rates, errors", description="soak test on the virtual clock "
+                                      "(tools/soak.py)"))
     return ap
 
 
