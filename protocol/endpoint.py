@@ -23,7 +23,7 @@ from typing import Any, Callable, Hashable, Iterable
 from . import fastcodec
 from .codec import FrameParser, mavlink, new_mav
 from .commands import CommandTracker, PendingCommand
-from .peers import AddressStats, PeerStats
+from .peers import MAX_SOURCES, AddressStats, PeerStats, forget_oldest_source
 from .streams import MessageProvider, StreamTable
 
 Address = Hashable
@@ -82,6 +82,7 @@ class Endpoint:
         self.streams = StreamTable()
         self.on_valid_packet: Callable[[bytes], None] | None = None  # tap for recorders (.tlog)
         self._parsers: dict[Address, FrameParser] = {}
+        self._forgotten: Counter[str] = Counter()  # drops of source addresses no longer kept
         self._routes: dict[int, Address] = {}
         self._route_heard_s: dict[int, float] = {}
         self._remotes: tuple[Address, ...] = tuple(config.remotes)
@@ -105,6 +106,8 @@ class Endpoint:
     def _receive(self, data: bytes, source: Address, now: float, datagram: bool) -> list[mavlink.MAVLink_message]:
         parser = self._parsers.get(source)
         if parser is None:
+            if len(self._parsers) >= MAX_SOURCES:
+                forget_oldest_source(self._parsers, self.addresses, set(self._routes.values()), self._forgotten)
             parser = self._parsers[source] = FrameParser(datagram, self.config.accept_mavlink1, self._verifier)
             self.addresses[source] = AddressStats(drops=parser.drops)
         stats = self.addresses[source]
@@ -168,7 +171,7 @@ class Endpoint:
     @property
     def malformed(self) -> Counter:
         """Drop reasons summed over all source addresses."""
-        total: Counter = Counter()
+        total: Counter = Counter(self._forgotten)
         for stats in self.addresses.values():
             total.update(stats.drops)
         return total

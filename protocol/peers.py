@@ -61,3 +61,24 @@ class AddressStats:
     @property
     def malformed(self) -> int:
         return sum(self.drops.values())
+
+
+MAX_SOURCES = 1024
+"""Source addresses an endpoint keeps a parser and statistics for. A flood from spoofed ports must
+not grow memory without bound: past this, the oldest source that is not a live route is forgotten
+(its drop counts are kept in the total)."""
+
+
+def forget_oldest_source(parsers: dict, addresses: dict, keep, forgotten: Counter) -> None:
+    """Drop the longest-known source address not in `keep` from `parsers` and `addresses`,
+    adding its drop counts to `forgotten`."""
+    for address in parsers:
+        if address not in keep:
+            break
+    else:
+        return
+    del parsers[address]
+    stats = addresses.pop(address, None)
+    if stats is not None:
+        forgotten.update(stats.drops)
+        forgotten["forgotten_sources"] += 1

@@ -6,6 +6,7 @@ in-memory network.
 """
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 from typing import Any, Callable, Hashable, Protocol
 
@@ -13,6 +14,7 @@ import numpy as np
 
 from .clock import Scheduler
 from .endpoint import Endpoint
+from .peers import MAX_SOURCES, forget_oldest_source
 
 Address = Hashable
 Sink = Callable[[bytes, Address, Address], "bool | None"]  # (datagram, src, dst); False: could not send
@@ -233,6 +235,7 @@ class SharedLinkRunner:
         self.verifier = None  # the endpoints' signature verifier: each frame is verified once, here
         self.parsers: dict[Address, Any] = {}
         self.addresses: dict[Address, Any] = {}
+        self.forgotten: Counter = Counter()  # drops of source addresses no longer kept
 
     def add(self, endpoint: Endpoint, on_messages: MessagesHandler | None = None,
             tlog: PacketLog | None = None, timers: bool = True) -> EndpointRunner:
@@ -253,6 +256,9 @@ class SharedLinkRunner:
     def deliver(self, datagram: bytes, source: Address) -> None:
         parser = self.parsers.get(source)
         if parser is None:
+            if len(self.parsers) >= MAX_SOURCES:
+                live = {a for r in self.runners.values() for a in r.endpoint.destinations()}
+                forget_oldest_source(self.parsers, self.addresses, live, self.forgotten)
             parser = self.parsers[source] = self._parser_cls(True, verifier=self.verifier)
             self.addresses[source] = self._stats_cls(drops=parser.drops)
         stats = self.addresses[source]

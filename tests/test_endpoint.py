@@ -305,3 +305,18 @@ def test_a_command_ack_counts_only_from_where_the_system_lives():
     assert pending.result is None and ep.drops["ack_wrong_source"] == 1
     ep.receive_datagram(vehicle.pack(ack), VEHICLE, 0.3)
     assert pending.result is not None and pending.result.outcome == "accepted"
+
+
+def test_a_flood_from_spoofed_ports_does_not_grow_the_source_table():
+    from protocol.peers import MAX_SOURCES
+    ep = gcs()
+    vehicle = Sender(1, 1)
+    ep.receive_datagram(vehicle.heartbeat(), VEHICLE, 0.0)
+    for port in range(MAX_SOURCES + 500):
+        ep.receive_datagram(b"\xfd\x09garbage", ("10.9.9.9", port), 0.001)
+    assert len(ep.addresses) <= MAX_SOURCES
+    assert VEHICLE in ep.addresses  # the live route is never the one forgotten
+    assert ep.malformed["forgotten_sources"] >= 500
+    assert ep.malformed["truncated"] + ep.malformed["bad_prefix"] >= MAX_SOURCES + 500  # counts survive
+    ep.receive_datagram(vehicle.heartbeat(), VEHICLE, 0.01)
+    assert ep.peers[(1, 1)].received == 2
