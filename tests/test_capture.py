@@ -131,14 +131,16 @@ class Flight:
     capture_dropped: int
     probes_sent: int
     gcs_out: str
+    end_probe_port: int = 0   # closing probes: the capture has caught up with everything before them
 
     @property
     def ports(self) -> list[int]:
-        return [*self.gcs_ports, *self.vehicle_ports, self.probe_port]
+        return [*self.gcs_ports, *self.vehicle_ports, self.probe_port, self.end_probe_port]
 
     def live(self) -> list[Packet]:
-        """The flight's packets on the wire (the probe left out)."""
-        return [Packet.of(r) for r in self.live_rows if int(r["udp.dstport"]) != self.probe_port]
+        """The flight's packets on the wire (the probes left out)."""
+        return [Packet.of(r) for r in self.live_rows
+                if int(r["udp.dstport"]) not in (self.probe_port, self.end_probe_port)]
 
     def uplink(self, sysid: int, packets: list[Packet] | None = None) -> list[Packet]:
         i = sysid - 1
@@ -174,13 +176,14 @@ def flight(tmp_path_factory) -> Flight:
     assert scenario.n == N
     # Away from where other tests look for ports (36000 up) and from ephemeral source ports: only this
     # flight's traffic matches the capture filter.
-    base = free_consecutive_ports(2 * N + 1, first=PORTS_FROM)
+    base = free_consecutive_ports(2 * N + 2, first=PORTS_FROM)
     gcs_ports = [base + k for k in range(N)]
     vehicle_ports = [base + N + k for k in range(N)]
-    probe_port = base + 2 * N
+    probe_port, end_probe_port = base + 2 * N, base + 2 * N + 1
     live_path, run_dir = tmp / "live.pcapng", tmp / "run"
-    capture = LiveCapture(live_path, [*gcs_ports, *vehicle_ports, probe_port])
+    capture = LiveCapture(live_path, [*gcs_ports, *vehicle_ports, probe_port, end_probe_port])
     probe, sender = probe_socket(probe_port), Sender(*PROBE_ID)
+    end_probe = probe_socket(end_probe_port)
     capture.start(probe=lambda: probe.sendto(sender.heartbeat(), ("127.0.0.1", probe_port)))
     try:
         vehicles = start_vehicles(scenario, gcs_ports[0], vehicle_ports[0])
@@ -191,18 +194,21 @@ def flight(tmp_path_factory) -> Flight:
         finally:
             vehicles.terminate()
             _, vehicle_err = vehicles.communicate(timeout=10)
-        stats = capture.stop()
+        # The ground station's pcap holds what it received up to its exit: the live capture must
+        # have taken in all of that before it stops.
+        stats = capture.stop(probe=lambda: end_probe.sendto(sender.heartbeat(), ("127.0.0.1", end_probe_port)))
     finally:
         capture.close()
         probe.close()
+        end_probe.close()
     assert gcs.returncode == 0, gcs.stdout + gcs.stderr + vehicle_err
     assert "phase done: all landed" in gcs.stdout, gcs.stdout
-    ports = [*gcs_ports, *vehicle_ports, probe_port]
+    ports = [*gcs_ports, *vehicle_ports, probe_port, end_probe_port]
     live_rows = mavlink_fields(live_path, lua, ports, FIELDS)
     gcs_rows = mavlink_fields(run_dir / "flight.pcap", lua, ports, FIELDS)
     assert len(live_rows) == stats.captured
     return Flight(scenario, gcs_ports, vehicle_ports, probe_port, lua, live_path, run_dir / "flight.pcap",
-                  live_rows, gcs_rows, stats.dropped, capture.probes_sent, gcs.stdout)
+                  live_rows, gcs_rows, stats.dropped, capture.probes_sent, gcs.stdout, end_probe_port)
 
 
 # --- helpers ------------------------------------------------------------------------------------

@@ -152,10 +152,43 @@ class LiveCapture:
             raise
         return self
 
-    def stop(self) -> CaptureStats:
+    def _packets_reported(self) -> int:
+        found = re.findall(rb"Packets: (\d+)", self._stderr)
+        return int(found[-1]) if found else 0
+
+    def drain(self, probe: Callable[[], None], timeout_s: float = 15.0) -> None:
+        """Wait until dumpcap has taken in everything sent so far: send one probe at a time and
+        wait for dumpcap's packet count (reported about once a second) to move; once a probe moves
+        it by exactly one, nothing else was queued (loopback delivers in order), so every packet
+        sent before that probe is in the capture."""
+        deadline = time.monotonic() + timeout_s
+        before = self._packets_reported()
+        while True:
+            probe()
+            self.probes_sent += 1
+            fd = self.proc.stderr.fileno()
+            while self._packets_reported() == before:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"dumpcap did not count the closing probe within {timeout_s} s")
+                if select.select([fd], [], [], left)[0]:
+                    chunk = os.read(fd, 4096)
+                    if not chunk:
+                        raise EOFError(self._stderr.decode(errors="replace"))
+                    self._stderr += chunk
+            after = self._packets_reported()
+            if after == before + 1:
+                return
+            before = after
+
+    def stop(self, probe: Callable[[], None] | None = None) -> CaptureStats:
+        """End the capture; with `probe` (sending to a filtered port nothing else uses), first make
+        sure dumpcap has caught up with everything already sent (see `drain`)."""
         if self.stats is not None:
             return self.stats
         assert self.proc is not None, "capture not started"
+        if probe is not None:
+            self.drain(probe)
         self.proc.send_signal(signal.SIGINT)
         _, err = self.proc.communicate(timeout=15)
         text = (self._stderr + err).decode(errors="replace")
