@@ -145,14 +145,19 @@ def test_manual_modes_need_rc(rig):
     assert any("needs RC" in t for t in rig.statustexts())
 
 
-def test_offboard_loss_failsafe_timing_and_action():
-    rig = SimRig(params={"COM_OBL_RC_ACT": 4, "COM_FAIL_ACT_T": 3.0})  # land after 3 s of hold
+def flying_offboard_then_silent(rig):
+    """Take off, fly offboard for a second of setpoints, then stop streaming: (autopilot, last setpoint time)."""
     rig.run(2.0)
     takeoff(rig)
     enter_offboard(rig, z=-5.0)
     rig.stream(1.0, x=1.0, z=-5.0)
     ap = rig.autopilot()
-    last_setpoint_s = ap.last_setpoint_s
+    return ap, ap.last_setpoint_s
+
+
+def test_offboard_loss_failsafe_timing_and_action():
+    rig = SimRig(params={"COM_OBL_RC_ACT": 4, "COM_FAIL_ACT_T": 3.0})  # land after 3 s of hold
+    ap, last_setpoint_s = flying_offboard_then_silent(rig)
     while ap.failsafe is None and rig.now() < last_setpoint_s + 5:
         rig.run(0.01)
     loss_t = ap.params["COM_OF_LOSS_T"]
@@ -197,12 +202,7 @@ def test_offboard_loss_holds_within_loss_time_then_lands(loss_t, act_t):
     """Issue 9: hold within COM_OF_LOSS_T + 0.2 s of the last setpoint, then the configured action
     (COM_OBL_RC_ACT = 4, land) after COM_FAIL_ACT_T; non-default timeouts, so a fixed one would fail."""
     rig = SimRig(params={"COM_OF_LOSS_T": loss_t, "COM_OBL_RC_ACT": 4, "COM_FAIL_ACT_T": act_t})
-    rig.run(2.0)
-    takeoff(rig)
-    enter_offboard(rig, z=-5.0)
-    rig.stream(1.0, x=1.0, z=-5.0)
-    ap = rig.autopilot()
-    last_setpoint_s = ap.last_setpoint_s
+    ap, last_setpoint_s = flying_offboard_then_silent(rig)
     hold, land = (modes.PX4_AUTO, modes.PX4_AUTO_LOITER), (modes.PX4_AUTO, modes.PX4_AUTO_LAND)
     _run_until(rig, lambda: ap.profile.mode != (modes.PX4_OFFBOARD, 0), loss_t + 1.0)
     held_at = rig.now()
