@@ -35,7 +35,8 @@ _TARGETED: dict[int, tuple[bool, bool]] = {
 }
 _ID_COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 ROUTE_HOLD_S = 3.0
-"""A sysid's route moves to a new address only after the old one was silent this long."""
+"""A sysid's route moves to a new datagram source only after the old one was silent this long (a new
+byte-stream connection, TCP, takes the route at once)."""
 _ID_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 
 
@@ -113,9 +114,10 @@ class Endpoint:
         stats = self.addresses[source]
         stats.datagrams += 1
         stats.bytes += len(data)
-        return self.receive_messages(parser.feed(data, now), source, now)
+        return self.receive_messages(parser.feed(data, now), source, now, stream=not datagram)
 
-    def receive_messages(self, msgs: list, source: Address, now: float) -> list[mavlink.MAVLink_message]:
+    def receive_messages(self, msgs: list, source: Address, now: float,
+                         stream: bool = False) -> list[mavlink.MAVLink_message]:
         """Accept messages another parser already validated (a link shared by many endpoints
         parses each datagram once and hands each endpoint its messages)."""
         out = []
@@ -130,7 +132,7 @@ class Endpoint:
                 continue
             if self.on_valid_packet is not None:
                 self.on_valid_packet(m._msgbuf)
-            self._observe_peer(src_sys, src_comp, header.seq, header.msgId, source, now)
+            self._observe_peer(src_sys, src_comp, header.seq, header.msgId, source, now, stream)
             has_ts, has_tc = _TARGETED.get(header.msgId, (False, False))
             if has_ts:
                 ts = m.target_system
@@ -148,7 +150,8 @@ class Endpoint:
             out.append(m)
         return out
 
-    def _observe_peer(self, sysid: int, compid: int, seq: int, msg_id: int, source: Address, now: float) -> None:
+    def _observe_peer(self, sysid: int, compid: int, seq: int, msg_id: int, source: Address, now: float,
+                      stream: bool = False) -> None:
         peer = self.peers.get((sysid, compid))
         if peer is None:
             peer = self.peers[(sysid, compid)] = PeerStats(sysid, compid, source, now, now, seq)
@@ -159,8 +162,10 @@ class Endpoint:
         route = self._routes.get(sysid)
         if route == source:
             self._route_heard_s[sysid] = now
-        elif route is None or now - self._route_heard_s[sysid] > ROUTE_HOLD_S:
-            self._routes[sysid] = source  # first heard, or the old address went quiet (a restart)
+        elif route is None or stream or now - self._route_heard_s[sysid] > ROUTE_HOLD_S:
+            # First heard, the old address went quiet (a restart), or a new byte-stream connection
+            # (TCP: a handshake, not a spoofable datagram; the newest connection is the live one).
+            self._routes[sysid] = source
             self._route_heard_s[sysid] = now
             self._rebuild_broadcast()
         else:
