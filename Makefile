@@ -34,8 +34,9 @@ batch: $(VENV)/.installed
 test: $(VENV)/.installed system-deps
 	$(PY) -m pytest -q
 
+# Every benchmark against its baseline, ~8 minutes (tools/bench_suite.py; `formation bench --help`).
 bench: $(VENV)/.installed
-	$(PY) -m tools.bench_protocol
+	$(VENV)/bin/formation bench
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -71,10 +71,12 @@ def test_rates_come_from_the_formation_setpoints_window(tmp_path):
     rates = bench_fleet._tlog_rates(path, 2)
     assert rates["window_s"] == pytest.approx(2.0)
     lpos = rates["LOCAL_POSITION_NED"]
-    assert lpos["min_hz"] == pytest.approx(25.5, abs=1.0)  # vehicle 2, half rate
-    assert lpos["mean_hz"] == pytest.approx(38.0, abs=1.5)
-    assert rates["ATTITUDE"]["min_hz"] == pytest.approx(10.5, abs=0.6)
-    assert rates["SET_POSITION_TARGET_LOCAL_NED"]["min_hz"] == pytest.approx(20.5, abs=0.6)
+    # rates from first to last arrival in the window: exact for evenly spaced streams
+    assert lpos["min_hz"] == pytest.approx(25.0)  # vehicle 2, half rate
+    assert lpos["mean_hz"] == pytest.approx(37.5)
+    assert rates["ATTITUDE"]["min_hz"] == pytest.approx(10.0)
+    assert rates["HEARTBEAT"]["min_hz"] == pytest.approx(1.0)
+    assert rates["SET_POSITION_TARGET_LOCAL_NED"]["min_hz"] == pytest.approx(20.0)
 
 
 def _result(**over):

@@ -93,25 +93,35 @@ def _tlog_rates(path: Path, n: int) -> dict:
     if len(sp_times) < 2:
         return {"window_s": 0.0}
     t0, t1 = sp_times[0], sp_times[-1]
+    # Per stream: (count - 1) / (last - first) inside the window, so a 1 Hz stream is not ±7 %
+    # off just because a 15 s window holds 14 or 15 of its messages.
+    first: dict = {}
+    last: dict = {}
     counts: Counter = Counter()
-    setpoints: Counter = Counter()
     for t, pkt in records:
         if not (t0 <= t <= t1) or pkt[0] != 0xFD:
             continue
         msg_id, sysid = int.from_bytes(pkt[7:10], "little"), pkt[5]
         if sysid == 255:
-            if msg_id == _SETPOINT_ID:
-                setpoints[pkt[10 + 50] if pkt[1] > 50 else 0] += 1  # target_system
+            if msg_id != _SETPOINT_ID:
+                continue
+            key = (pkt[10 + 50] if pkt[1] > 50 else 0, "SET_POSITION_TARGET_LOCAL_NED")  # target_system
         elif msg_id in _IDS:
-            counts[(sysid, _IDS[msg_id])] += 1
-    window = t1 - t0
-    out = {"window_s": round(window, 2)}
-    for name, hz in REQUESTED_HZ.items():
-        per = [counts[(s, name)] / window for s in range(1, n + 1)]
+            key = (sysid, _IDS[msg_id])
+        else:
+            continue
+        counts[key] += 1
+        first.setdefault(key, t)
+        last[key] = t
+
+    def rate(key) -> float:
+        span = last.get(key, 0.0) - first.get(key, 0.0)
+        return (counts[key] - 1) / span if counts[key] > 1 and span > 0 else 0.0
+
+    out = {"window_s": round(t1 - t0, 2)}
+    for name, hz in [*REQUESTED_HZ.items(), ("SET_POSITION_TARGET_LOCAL_NED", SETPOINT_HZ)]:
+        per = [rate((s, name)) for s in range(1, n + 1)]
         out[name] = {"requested_hz": hz, "min_hz": round(min(per), 2), "mean_hz": round(sum(per) / n, 2)}
-    per_sp = [setpoints[s] / window for s in range(1, n + 1)]
-    out["SET_POSITION_TARGET_LOCAL_NED"] = {"requested_hz": SETPOINT_HZ, "min_hz": round(min(per_sp), 2),
-                                            "mean_hz": round(sum(per_sp) / n, 2)}
     return out
 
 
