@@ -11,7 +11,7 @@
   5. fleet physics    (tools/bench_physics.py)    compiled fleet kernel (baselines: numpy, per-vehicle loop)
 
 Each part prints its own table; a summary with the targets follows, and --json writes everything.
-Default: about 8 minutes on a 2-core machine; --quick: about 3 (smaller fleets, shorter flights).
+Default: about 4 minutes on a 2-core machine (200 s measured); --quick: about 2 (smaller fleets, shorter flights).
 The machine is shared and noisy: the ratios are the figures to compare between machines.
 """
 from __future__ import annotations
