@@ -101,10 +101,12 @@ def test_pass_rules():
 
 
 def test_suite_summary_names_the_largest_fleet_held():
-    results = {"fleet": [_result(n=50, ok=True), _result(n=100, ok=False)],
+    floor = {"late_fraction": 0.0127}
+    results = {"fleet": {"empty_timer_baseline": floor, "sizes": [_result(n=50, ok=True), _result(n=100, ok=False)]},
                "batch": [{"n": 4, "ours": {"rtf": 60.0}, "pymavlink_codec": {"rtf": 40.0}, "target_rtf": 100.0}]}
     rows = dict((name, value) for name, value, _ in bench_suite.summarise(results))
     assert rows["real-time fleet: largest N held"] == "50"
+    assert rows["empty 100 Hz timer: slots missed (baseline)"] == "1.27%"
     assert rows["batch RTF, N=4 (x pymavlink codec)"] == "60.0x (1.50)"
 
 

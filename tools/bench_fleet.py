@@ -18,7 +18,9 @@ What is measured, and where from:
     started after the next one was due; a physics step belongs to its tick, so a late tick is a
     late physics step;
   * the GCS cycle: from the telemetry snapshot to the last setpoint handed to the sockets, p95;
-  * CPU: each process's user+system time over the formation phase (/proc), as a share of one core.
+  * CPU: each process's user+system time over the formation phase (/proc), as a share of one core;
+  * baseline: an empty 100 Hz asyncio timer in this process, first: the share of slots the machine
+    itself misses (no fleet can do better on it).
 
 A size passes when every rate is within 5 % of the requested one for every vehicle, under 1 % of
 ticks and cycles are late, and the GCS cycle p95 is at most 10 ms. The baseline in the same run is
@@ -123,6 +125,33 @@ def _tlog_rates(path: Path, n: int) -> dict:
         per = [rate((s, name)) for s in range(1, n + 1)]
         out[name] = {"requested_hz": hz, "min_hz": round(min(per), 2), "mean_hz": round(sum(per) / n, 2)}
     return out
+
+
+def timer_floor(duration_s: float = 10.0, period_s: float = 0.01) -> dict:
+    """The machine's own floor: an empty asyncio timer at the host's tick rate, scheduled the way
+    the host schedules its ticks (call_at on a fixed grid), does nothing but record how late it
+    wakes. No fleet can miss fewer slots than this on the same machine."""
+    import asyncio
+
+    from protocol.ticktiming import TickStats
+
+    async def measure() -> dict:
+        loop = asyncio.get_running_loop()
+        stats, done = TickStats(period_s), asyncio.Event()
+        start, count = loop.time(), int(duration_s / period_s)
+
+        def tick(k: int) -> None:
+            now = loop.time()
+            stats.record(start + k * period_s, now, now)
+            if k < count:
+                loop.call_at(start + (k + 1) * period_s, tick, k + 1)
+            else:
+                done.set()
+        loop.call_at(start + period_s, tick, 1)
+        await done.wait()
+        return stats.as_dict()
+
+    return asyncio.run(measure())
 
 
 def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | None = None,
@@ -246,6 +275,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     results = []
+    floor = timer_floor()
+    print(f"baseline: an empty 100 Hz timer on this machine misses {100 * floor['late_fraction']:.2f} % of its "
+          f"slots (lateness p99 {floor['lateness_ms']['p99']} ms, max {floor['lateness_ms']['max']} ms)", flush=True)
     print(HEADER, flush=True)
     for n in args.sizes:
         r = run_size(n, args.shards, args.formation_s, args.keep, args.event_loop)
@@ -254,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     passing = [r["n"] for r in results if r["ok"]]
     print(f"largest fleet held in real time: {max(passing) if passing else 'none'}")
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
+        args.json.write_text(json.dumps({"empty_timer_baseline": floor, "sizes": results}, indent=2) + "\n")
     return 0
 
 

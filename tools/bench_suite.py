@@ -38,7 +38,11 @@ def _part(title: str, fn, argv: list[str], tmp: Path, name: str):
 def summarise(results: dict) -> list[tuple[str, str, str]]:
     """(figure, value, target) rows for the closing table."""
     rows = []
-    fleet = results.get("fleet", [])
+    fleet_part = results.get("fleet", {})
+    fleet = fleet_part.get("sizes", []) if isinstance(fleet_part, dict) else fleet_part
+    floor = fleet_part.get("empty_timer_baseline") if isinstance(fleet_part, dict) else None
+    if floor:
+        rows.append(("empty 100 Hz timer: slots missed (baseline)", f"{100 * floor['late_fraction']:.2f}%", "-"))
     passing = [r["n"] for r in fleet if r.get("ok")]
     rows.append(("real-time fleet: largest N held", str(max(passing)) if passing else "none", "250"))
     for r in fleet:
