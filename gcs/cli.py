@@ -39,6 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", help="run directory (default runs/<scenario>-<UTC time>)")
     ap.add_argument("--duration", type=float, help="formation phase length, s (overrides the scenario)")
     ap.add_argument("--pcap", action="store_true", help="also write flight.pcap")
+    ap.add_argument("--sysid", type=int, help="our MAVLink system id (default: the scenario's [gcs] system_id, "
+                                              "255); e.g. 254 when QGroundControl (255) shares the fleet")
     eventloop.add_argument(ap)
     ap.add_argument("--dashboard", action=argparse.BooleanOptionalAction, default=None,
                     help="live terminal dashboard (default: when stdout is a terminal)")
@@ -60,6 +62,8 @@ def main(argv: list[str] | None = None) -> int:
             scenario = scenario.with_overrides(duration_s=args.duration)
         if args.signing_key:
             scenario = scenario.with_signing_key(args.signing_key)
+        if args.sysid is not None:
+            scenario = scenario.with_gcs_system_id(args.sysid)
         run_dir = make_run_dir(args.out, scenario.name)
     except (ScenarioError, RunDirError) as exc:
         print(f"gcs: {exc}", file=sys.stderr)

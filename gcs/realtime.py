@@ -34,7 +34,7 @@ from .scenario import Scenario
 from .signing_report import SigningMonitor, signing_summary
 from .station import GroundStation
 
-GCS_SYSID, GCS_COMPID = 255, 190
+GCS_SYSID, GCS_COMPID = 255, 190  # the defaults (scenario [gcs] system_id / component_id)
 FLUSH_EVERY_S = 1.0
 
 
@@ -102,7 +102,7 @@ class RealtimeRun:
                 cfg = s.link_config(sysid) if not shared else s.links.get("default", {})
                 uplink, downlink = build_link(cfg, f"links (vehicle {sysid})")
                 has_faults = bool(cfg)
-                endpoint = Endpoint(EndpointConfig(GCS_SYSID, GCS_COMPID,
+                endpoint = Endpoint(EndpointConfig(s.gcs.system_id, s.gcs.component_id,
                                                    signing=self.signing.link() if self.signing else None))
                 link = await open_link(conn, endpoint, None, tlog=tlog, pcap=pcap, run_start_s=run_start,
                                        faults_out=uplink if has_faults else None,

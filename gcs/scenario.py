@@ -24,6 +24,8 @@
     [metrics]             # steady_window_s (60), converged_m (0.5)
     [signing]             # MAVLink 2 signing: key_file = "fleet.key" (relative to this file),
                           # allow_unsigned = ["RADIO_STATUS"] (messages accepted unsigned)
+    [gcs]                 # system_id (255) and component_id (190) of the ground station: set another
+                          # system_id when QGroundControl or MAVProxy (also 255) share the fleet
 
 Every error names the field and the problem; unknown keys are errors.
 """
@@ -183,6 +185,15 @@ class SigningSpec:
 
 
 @dataclass(frozen=True)
+class GcsSpec:
+    system_id: int = 255
+    """The ground station's MAVLink system id. QGroundControl and MAVProxy default to 255 too: two
+    stations with one id look like one to a vehicle (its ACKs go to whichever spoke last)."""
+    component_id: int = 190
+    """MAV_COMP_ID_MISSIONPLANNER."""
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     description: str
@@ -201,6 +212,7 @@ class Scenario:
     geo_origin: GeoOrigin
     failover: FailoverSpec = FailoverSpec()
     signing: SigningSpec = SigningSpec()
+    gcs: GcsSpec = GcsSpec()
     base_dir: str | None = None
     warnings: tuple[str, ...] = field(default=())
 
@@ -254,7 +266,16 @@ class Scenario:
             "geo_origin": [self.geo_origin.lat_deg, self.geo_origin.lon_deg, self.geo_origin.alt_amsl_m],
             "failover": {**vars(self.failover), "order": list(self.failover.order)},
             "signing": {"key_file": self.signing.key_file, "allow_unsigned": list(self.signing.allow_unsigned)},
+            "gcs": vars(self.gcs),
         }
+
+    def with_gcs_system_id(self, system_id: int) -> "Scenario":
+        """The same scenario with the ground station on another system id (validated as in files)."""
+        if not 1 <= system_id <= 255:
+            raise ScenarioError(f"gcs.system_id: must be 1..255, got {system_id}")
+        if system_id in self.sysids:
+            raise ScenarioError(f"gcs.system_id: {system_id} is also a vehicle's sysid")
+        return self.with_overrides(gcs=GcsSpec(system_id, self.gcs.component_id))
 
     def with_signing_key(self, key_file: str | Path) -> "Scenario":
         """The same scenario signed with `key_file` (checked now), keeping its allow-list."""
@@ -320,6 +341,15 @@ def from_dict(data: Mapping[str, Any], default_name: str = "scenario", base_dir:
     links = _links(top.get("links", {}), {v.sysid for v in vehicles})
     failover = _failover(top.table("failover"), {v.sysid for v in vehicles})
     signing = _signing(top.table("signing"), base_dir)
+    gcs_t = top.table("gcs")
+    gcs = GcsSpec(system_id=gcs_t.integer("system_id", 255, min_value=1),
+                  component_id=gcs_t.integer("component_id", 190, min_value=1))
+    gcs_t.done()
+    if gcs.system_id > 255 or gcs.component_id > 255:
+        raise ScenarioError(f"gcs: system_id and component_id must be 1..255, got {gcs.system_id}, "
+                            f"{gcs.component_id}")
+    if gcs.system_id in {v.sysid for v in vehicles}:
+        raise ScenarioError(f"gcs.system_id: {gcs.system_id} is also a vehicle's sysid")
     params = top.get("vehicle_params", {})
     if not isinstance(params, Mapping) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
                                                   for v in params.values()):
@@ -336,7 +366,7 @@ def from_dict(data: Mapping[str, Any], default_name: str = "scenario", base_dir:
                         law=law, reference_config=dict(ref_config), vehicles=vehicles,
                         bias_changes=bias_changes, rates=rates, mission=mission, metrics=metrics, links=links,
                         vehicle_params=dict(params), geo_origin=geo, failover=failover, signing=signing,
-                        base_dir=base_dir)
+                        gcs=gcs, base_dir=base_dir)
     return scenario.with_overrides(warnings=tuple(_warnings(scenario)))
 
 

@@ -89,3 +89,26 @@ def test_per_vehicle_links_merge_over_the_default():
                                "vehicle": {"2": {"loss": 0.3, "uplink": {"duplicate": 0.01}}}}))
     assert s.link_config(1) == {"delay_ms": 50, "uplink": {"loss": 0.1}}
     assert s.link_config(2) == {"delay_ms": 50, "loss": 0.3, "uplink": {"loss": 0.1, "duplicate": 0.01}}
+
+
+def test_the_ground_station_system_id_is_configurable_and_checked():
+    assert load("scenarios/paper_4_circle.toml").gcs.system_id == 255
+    s = from_dict(with_(gcs={"system_id": 254}))
+    assert (s.gcs.system_id, s.gcs.component_id) == (254, 190) and s.as_dict()["gcs"]["system_id"] == 254
+    with pytest.raises(ScenarioError, match="gcs.system_id: 2 is also a vehicle's sysid"):
+        from_dict(with_(gcs={"system_id": 2}))
+    with pytest.raises(ScenarioError, match="gcs: system_id and component_id must be 1..255"):
+        from_dict(with_(gcs={"system_id": 300}))
+    with pytest.raises(ScenarioError, match="gcs"):
+        from_dict(with_(gcs={"sysid": 254}))  # unknown key
+    with pytest.raises(ScenarioError, match="also a vehicle"):
+        s.with_gcs_system_id(1)
+
+
+def test_a_ground_station_on_another_system_id_flies_the_fleet():
+    from tools.batch import run_batch
+    s = load("scenarios/paper_4_circle.toml").with_overrides(duration_s=3.0).with_gcs_system_id(254)
+    result = run_batch(s, write=False)
+    assert result.summary["mission"]["phase"] == "done"
+    for ep in result.host.endpoints:  # every vehicle heard the ground station as system 254 only
+        assert (254, 190) in ep.peers and not any(sysid == 255 for sysid, _ in ep.peers)

@@ -33,7 +33,7 @@ from protocol.signing import Signing
 from vehicle_sim.host import HostConfig, VehicleHost
 
 HOST = "127.0.0.1"
-GCS_SYSID, GCS_COMPID = 255, 190
+GCS_SYSID, GCS_COMPID = 255, 190  # the defaults (scenario [gcs] system_id / component_id)
 SCENARIO_KEY = object()  # run_batch's vehicle_signing_key default: the scenario's key
 
 
@@ -99,7 +99,8 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
         fleet = Fleet(sched, scenario.geo_origin, offsets)
         signing = Signing(key, sched, DEFAULT_EPOCH_S, allow) if key is not None else None
         for i in range(scenario.n):  # link id i for vehicle i's connection
-            ep = Endpoint(EndpointConfig(GCS_SYSID, GCS_COMPID, signing=signing.link() if signing else None))
+            ep = Endpoint(EndpointConfig(scenario.gcs.system_id, scenario.gcs.component_id,
+                                         signing=signing.link() if signing else None))
             runner = net.attach(ep, (HOST, layout.gcs_port(i)), tlog=tlog)
             runner.on_messages = fleet.runner_handler(runner)
         station = GroundStation(scenario, sched, fleet, lambda track: track.runner if track else None, recorder)
