@@ -39,8 +39,7 @@ def summarise(results: dict) -> list[tuple[str, str, str]]:
     """(figure, value, target) rows for the closing table."""
     rows = []
     fleet_part = results.get("fleet", {})
-    fleet = fleet_part.get("sizes", []) if isinstance(fleet_part, dict) else fleet_part
-    floor = fleet_part.get("empty_timer_baseline") if isinstance(fleet_part, dict) else None
+    fleet, floor = fleet_part.get("sizes", []), fleet_part.get("empty_timer_baseline")
     if floor:
         rows.append(("empty 100 Hz timer: slots missed (baseline)", f"{100 * floor['late_fraction']:.2f}%", "-"))
     passing = [r["n"] for r in fleet if r.get("ok")]
