@@ -15,12 +15,13 @@ class LogGuard:
         self.on_failure = on_failure
         self.failures: list[tuple[str, OSError]] = []
         self.dropped: Counter[str] = Counter()  # writes not attempted after a log failed
+        self._failed: set[str] = set()  # names in failures: asked on every write
 
     def failed(self, name: str) -> bool:
-        return any(n == name for n, _ in self.failures)
+        return name in self._failed
 
     def call(self, name: str, fn: Callable, *args: Any) -> Any:
-        if self.failed(name):
+        if name in self._failed:
             self.dropped[name] += 1
             return None
         try:
@@ -33,6 +34,7 @@ class LogGuard:
         if self.failed(name):
             return
         self.failures.append((name, exc))
+        self._failed.add(name)
         if self.on_failure is not None:
             self.on_failure(name, exc)
 
@@ -58,6 +60,9 @@ class _Guarded:
 
     def write(self, *args: Any) -> None:
         self._guard.call(self._name, self._target.write, *args)
+
+    def write_frame(self, *args: Any) -> None:
+        self._guard.call(self._name, self._target.write_frame, *args)
 
     def flush(self, *args: Any) -> None:
         self._guard.call(self._name, self._target.flush, *args)

@@ -121,6 +121,16 @@ class FrameParser:
         try:
             if self.datagram_framing:
                 self._resyncing = False
+                # The usual datagram: exactly one whole MAVLink 2 frame of a type fastcodec knows.
+                # Anything else, or a frame that fails its CRC, takes the general scan (which counts it).
+                n = len(data)
+                if n >= 12 and data[0] == MAGIC_V2 and data[2] <= 1 and n == data[1] + 12 + 13 * data[2]:
+                    layout = fastcodec.LAYOUTS.get(data[7] | data[8] << 8 | data[9] << 16)
+                    if layout is not None:
+                        m = fastcodec.decode(data, layout)
+                        if m is not None:
+                            self._accept(m, out)
+                            return out
                 self._scan_datagram(data, out)
             else:
                 self._parse(data, out)

@@ -81,7 +81,7 @@ class Endpoint:
         self.bytes_sent = 0
         self.commands = CommandTracker(config.command_timeout_s, config.command_retries)
         self.streams = StreamTable()
-        self.on_valid_packet: Callable[[bytes], None] | None = None  # tap for recorders (.tlog)
+        self.on_valid_packet: Callable[[bytes, float], None] | None = None  # tap for recorders (.tlog): (frame, now)
         self._parsers: dict[Address, FrameParser] = {}
         self._forgotten: Counter[str] = Counter()  # drops of source addresses no longer kept
         self._routes: dict[int, Address] = {}
@@ -131,7 +131,7 @@ class Endpoint:
                 self.drops["own_echo"] += 1  # our own packet looped back (shared links)
                 continue
             if self.on_valid_packet is not None:
-                self.on_valid_packet(m._msgbuf)
+                self.on_valid_packet(m._msgbuf, now)
             self._observe_peer(src_sys, src_comp, header.seq, header.msgId, source, now, stream)
             has_ts, has_tc = _TARGETED.get(header.msgId, (False, False))
             if has_ts:

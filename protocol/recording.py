@@ -222,10 +222,15 @@ class TlogWriter(_CaptureFile):
                 f"not one complete MAVLink packet: {len(packet)} bytes starting "
                 f"{packet[:4].hex() or '(empty)'}, {header_says}"
             )
+        self.write_frame(t_unix_s, packet)
+
+    def write_frame(self, t_unix_s: float, frame: bytes) -> None:
+        """Record a frame this process framed itself (our parser's output or our packer's), whose
+        length is right by construction: `write` without re-reading its header (per packet, hot)."""
         t_us = _unix_s_to_us(t_unix_s)
         if t_us >= 1 << 64:
             raise ValueError(f"timestamp {t_unix_s!r} s does not fit the tlog's 64-bit microseconds")
-        self._write_record(_TLOG_TIMESTAMP.pack(t_us) + packet)
+        self._write_record(_TLOG_TIMESTAMP.pack(t_us) + frame)
 
 
 class PcapWriter(_CaptureFile):

@@ -25,7 +25,7 @@ class PacketRecorder(Protocol):
 
 
 class PacketLog(Protocol):
-    def write(self, t_unix_s: float, packet: bytes) -> None: ...
+    def write_frame(self, t_unix_s: float, frame: bytes) -> None: ...
 
 
 @dataclass
@@ -126,8 +126,11 @@ class EndpointRunner:
         self._closed = False
         self._self_timed = timers
         if tlog is not None:
-            endpoint.on_valid_packet = lambda packet: tlog.write(self.scheduler.time() + self.epoch_offset_s, packet)
+            endpoint.on_valid_packet = self._log_received
         self._rearm()
+
+    def _log_received(self, frame: bytes, now: float) -> None:
+        self.tlog.write_frame(now + self.epoch_offset_s, frame)
 
     def deliver(self, datagram: bytes, source: Address, stream: bool = False) -> None:
         """A datagram (or stream chunk) arrived from `source`."""
@@ -176,7 +179,7 @@ class EndpointRunner:
             last = None
             for data, dst in out:
                 if tlog is not None and data is not last:  # one log entry per packet, not per copy
-                    tlog.write(t_unix, data)
+                    tlog.write_frame(t_unix, data)
                     last = data
                 transmit(data, dst)
         self._rearm()
