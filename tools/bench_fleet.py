@@ -155,12 +155,16 @@ def timer_floor(duration_s: float = 10.0, period_s: float = 0.01) -> dict:
 
 
 def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | None = None,
-             event_loop: str = "asyncio") -> dict:
-    """One fleet size, end to end; returns the measured figures and whether they pass."""
+             event_loop: str = "asyncio", links: str = "per-vehicle") -> dict:
+    """One fleet size, end to end; returns the measured figures and whether they pass.
+
+    links: "per-vehicle" (the PX4 SITL layout: a socket and a ground-station port per vehicle) or
+    "shared" (QGroundControl style: every vehicle of a host on one socket, one ground-station port)."""
     if keep is not None:
         keep.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f"bench-fleet-{n}-", dir=keep))
-    connect = [f"udpin:127.0.0.1:{GCS_PORT_BASE + i}" for i in range(n)]
+    shared = links == "shared"
+    connect = None if shared else [f"udpin:127.0.0.1:{GCS_PORT_BASE + i}" for i in range(n)]
     table = grid_scenario(n, duration_s=formation_s, connect=connect)
     scenario_path = tmp / "scenario.toml"
     scenario_path.write_text(to_toml(table))
@@ -169,16 +173,18 @@ def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | No
     for k in range(shards):
         first, count = bounds[k], bounds[k + 1] - bounds[k]
         spawn = ";".join(f"{v['spawn_ne_m'][0]:g},{v['spawn_ne_m'][1]:g}" for v in table["vehicles"][first:first + count])
+        ports = (["--shared", f"udpout:127.0.0.1:{GCS_PORT_BASE}"] if shared else
+                 ["--vehicle-port", str(VEHICLE_PORT_BASE + first), "--gcs-port", str(GCS_PORT_BASE + first)])
         sims.append(subprocess.Popen(
-            [sys.executable, "-m", "vehicle_sim", "--count", str(count), "--first-index", str(first),
-             "--vehicle-port", str(VEHICLE_PORT_BASE + first), "--gcs-port", str(GCS_PORT_BASE + first),
+            [sys.executable, "-m", "vehicle_sim", "--count", str(count), "--first-index", str(first), *ports,
              f"--spawn={spawn}", "--rate", "LOCAL_POSITION_NED=50", "--rate", "ATTITUDE=10", "--quiet",
              "--duration", str(formation_s + 150), "--stats-json", str(tmp / f"host{k}.json"),
              "--event-loop", event_loop],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
     run_dir = tmp / "run"
+    gcs_links = ["--connect", f"udpin:127.0.0.1:{GCS_PORT_BASE}"] if shared else []
     gcs = subprocess.Popen([sys.executable, "-m", "gcs", str(scenario_path), "--out", str(run_dir), "--no-dashboard",
-                            "--event-loop", event_loop],
+                            "--event-loop", event_loop, *gcs_links],
                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     watcher = _PhaseWatcher(gcs, [gcs.pid] + [p.pid for p in sims])
     watcher.start()
@@ -202,7 +208,7 @@ def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | No
         path = tmp / f"host{k}.json"
         host_stats.append(json.loads(path.read_text()) if path.exists() else {})
     watcher.join(timeout=5)
-    result: dict = {"n": n, "shards": shards, "event_loop": event_loop, "dir": str(tmp)}
+    result: dict = {"n": n, "shards": shards, "links": links, "event_loop": event_loop, "dir": str(tmp)}
     if sim_errors:
         result["vehicle_sim_errors"] = sim_errors
     summary_path = run_dir / "summary.json"
@@ -271,6 +277,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shards", type=int, default=1, help="vehicle-sim processes per fleet")
     ap.add_argument("--formation-s", type=float, default=15.0)
     ap.add_argument("--event-loop", choices=("asyncio", "uvloop"), default="asyncio")
+    ap.add_argument("--links", choices=("per-vehicle", "shared"), default="per-vehicle",
+                    help="per-vehicle: PX4 SITL layout, a port per vehicle; shared: one link per host (QGC style)")
     ap.add_argument("--keep", type=Path, help="keep the run directories under this directory")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
@@ -278,9 +286,10 @@ def main(argv: list[str] | None = None) -> int:
     floor = timer_floor()
     print(f"baseline: an empty 100 Hz timer on this machine misses {100 * floor['late_fraction']:.2f} % of its "
           f"slots (lateness p99 {floor['lateness_ms']['p99']} ms, max {floor['lateness_ms']['max']} ms)", flush=True)
+    print(f"links: {args.links}, event loop: {args.event_loop}", flush=True)
     print(HEADER, flush=True)
     for n in args.sizes:
-        r = run_size(n, args.shards, args.formation_s, args.keep, args.event_loop)
+        r = run_size(n, args.shards, args.formation_s, args.keep, args.event_loop, args.links)
         results.append(r)
         print(format_row(r), flush=True)
     passing = [r["n"] for r in results if r["ok"]]
