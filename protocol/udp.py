@@ -28,6 +28,10 @@ TCP_RECONNECT_S = 1.0
 
 DRAIN_MAX_DATAGRAMS = 64
 """Datagrams read per wake-up of a UDP socket before the loop runs other work."""
+RECEIVE_BUFFER_BYTES = 4 << 20
+"""Asked for every UDP socket (Linux caps it at net.core.rmem_max, often 208 KiB; see
+docs/connecting.md). One ground-station socket may carry hundreds of vehicles: at the default,
+a 250-vehicle burst of small datagrams (~1 KiB of kernel memory each) already overflows it."""
 
 
 class _DatagramSocket:
@@ -43,6 +47,7 @@ class _DatagramSocket:
         sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
             sock.setblocking(False)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
             sock.bind(address)
         except OSError:
             sock.close()
