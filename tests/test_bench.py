@@ -12,8 +12,10 @@ from gcs.scenario import from_dict
 from protocol.codec import mavlink, new_mav
 from protocol.recording import TlogWriter
 from protocol.ticktiming import TickStats
-from tools import bench_fleet, bench_suite
+from tools import bench_fleet, bench_suite, bench_udp
 from tools.fleet_scenario import grid_scenario, to_toml
+
+from .helpers import free_consecutive_ports
 
 
 def test_grid_scenario_survives_toml_and_loads_as_a_scenario():
@@ -122,3 +124,13 @@ def test_tick_stats_count_missed_slots_and_percentiles():
     assert d["duration_ms"]["p99"] == pytest.approx(4.1, abs=0.11) and d["duration_ms"]["max"] == pytest.approx(4.0)
     assert d["lateness_ms"]["max"] == pytest.approx(15.0)
     assert math.isnan(TickStats(0.01).lateness.percentile_s(95))
+
+
+@pytest.mark.realtime
+@pytest.mark.parametrize("mode", ["raw", "shared", "per-vehicle"])
+def test_udp_receive_bench_counts_every_datagram_it_was_sent(mode):
+    n = 8
+    r = bench_udp.measure(n, rate_hz=50.0, seconds=0.4, mode=mode, port_base=free_consecutive_ports(n))
+    assert r["sent"] >= n * 10 and r["sent"] % n == 0  # whole bursts, one frame per sender each
+    assert r["received"] == r["sent"]  # 8 senders on loopback fit any receive buffer
+    assert 0 < r["cpu_us_per_datagram"] < 1e5

@@ -8,6 +8,8 @@
                                                    (baseline: the same flights with pymavlink's codec)
   3. formation cycle  (tools/bench_formation.py)  the law per cycle against N (baseline: O(N^2) search)
   4. endpoint         (tools/bench_protocol.py)   our MAVLink endpoint (baseline: raw pymavlink)
+     UDP receive      (tools/bench_udp.py)        ground-station CPU per datagram over real UDP, shared
+                                                   and per-vehicle sockets (baseline: a raw pymavlink loop)
   5. fleet physics    (tools/bench_physics.py)    compiled fleet kernel (baselines: numpy, per-vehicle loop)
 
 Each part prints its own table; a summary with the targets follows, and --json writes everything.
@@ -23,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from tools import bench_batch, bench_fleet, bench_formation, bench_physics, bench_protocol
+from tools import bench_batch, bench_fleet, bench_formation, bench_physics, bench_protocol, bench_udp
 
 
 def _part(title: str, fn, argv: list[str], tmp: Path, name: str):
@@ -63,6 +65,12 @@ def summarise(results: dict) -> list[tuple[str, str, str]]:
     proto = results.get("protocol")
     if proto:
         rows.append(("endpoint round trip / raw pymavlink", f"{proto['round_trip']['ratio']:.2f}", ">= 0.65"))
+    udp = results.get("udp", {}).get("rows", [])
+    if udp:
+        raw = udp[0]["cpu_us_per_datagram"]
+        rows.append((f"UDP receive, {results['udp']['senders']} senders: us/datagram (x raw pymavlink)",
+                     ", ".join(f"{r['mode']} {r['cpu_us_per_datagram']:.1f} ({r['cpu_us_per_datagram'] / raw:.2f})"
+                               for r in udp[1:]), "-"))
     for r in results.get("physics", {}).get("results", []):
         rows.append((f"fleet physics N={r['n']}: vehicle-steps/s (x numpy, x loop)",
                      f"{r['numba_vehicle_steps_per_s']:,.0f} ({r['numba_over_numpy']:.1f}, {r['numba_over_loop']:.1f})",
@@ -101,6 +109,8 @@ def main(argv: list[str] | None = None) -> int:
             results["protocol"] = _part("endpoint against raw pymavlink", bench_protocol.main,
                                         ["--messages", "10000" if args.quick else "20000", "--repeats", "3"],
                                         tmp, "protocol")
+            results["udp"] = _part("ground-station receive over real UDP", bench_udp.main,
+                                   ["--seconds", "3" if args.quick else "5"], tmp, "udp")
         if "physics" not in args.skip:
             results["physics"] = _part("fleet physics against numpy and a per-vehicle loop", bench_physics.main,
                                        ["--sizes", "1", "4", "100", "250", "--repeats", "3"], tmp, "physics")
