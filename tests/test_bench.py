@@ -15,7 +15,7 @@ from protocol.ticktiming import TickStats
 from tools import bench_fleet, bench_suite, bench_udp
 from tools.fleet_scenario import grid_scenario, to_toml
 
-from .helpers import free_consecutive_ports
+from tests.helpers import free_consecutive_ports
 
 
 def test_grid_scenario_survives_toml_and_loads_as_a_scenario():
