@@ -424,11 +424,16 @@ def derivative_1(x, cmd, prm, out):
 def rk4_1(x_old, rotor_cmd, prm, dt, x_new, work):
     """dynamics.rk4_step for one vehicle: x_old (16,), rotor commands (4,) -> x_new (16,).
     `work` is scratch of shape (6, 16)."""
+    _rk4(x_old, rotor_cmd, prm, dt, x_new, work[0], work[1], work[2], work[3], work[4], work[5])
+
+
+@_jit(inline="always")
+def _rk4(x_old, rotor_cmd, prm, dt, x_new, x0, xs, k1, k2, k3, cmd):
+    """rk4_1 on scratch rows given one by one (16,) each: the driver makes them once per call,
+    not once per step (each view is a reference count taken and dropped)."""
     f_max = prm[P_FMAX]
-    cmd = work[5, 0:4]
     for j in range(4):
         cmd[j] = _clip(rotor_cmd[j], 0.0, f_max)
-    x0, xs, k1, k2, k3 = work[0], work[1], work[2], work[3], work[4]
     for j in range(16):
         x0[j] = x_old[j]
     if prm[P_TAU_M] <= 0:
@@ -561,12 +566,13 @@ def fleet_step(n_steps, step_count, pos_div, att_div, dt, rate_hz, pos_dt, att_d
                         q_sp, rate_sp, torque_sp, saturated)
     if bad:
         return bad
-    work = np.empty((6, 16))
     x_old = np.empty(16)
     x_new = np.empty(16)
+    x0, xs, k1, k2, k3, cmd = np.empty(16), np.empty(16), np.empty(16), np.empty(16), np.empty(16), np.empty(4)
     for i in range(x.shape[0]):
         g = gains[i]
         xi = x[i]
+        cmd_i = rotor_cmd[i]
         is_armed = armed[i]
         for s in range(n_steps):
             k = step_count + s
@@ -607,7 +613,7 @@ def fleet_step(n_steps, step_count, pos_div, att_div, dt, rate_hz, pos_dt, att_d
                     omega_prev[i, j] = omega[j]
                     saturated[i, j] = sat[j]
                 for j in range(4):
-                    rotor_cmd[i, j] = rotors[j] if is_armed else 0.0
+                    cmd_i[j] = rotors[j] if is_armed else 0.0
                 if not is_armed:
                     for j in range(3):
                         vel_int[i, j] = 0.0
@@ -616,7 +622,7 @@ def fleet_step(n_steps, step_count, pos_div, att_div, dt, rate_hz, pos_dt, att_d
                         saturated[i, j] = False
             for j in range(16):
                 x_old[j] = xi[j]
-            rk4_1(x_old, rotor_cmd[i], prm, dt, x_new, work)
+            _rk4(x_old, cmd_i, prm, dt, x_new, x0, xs, k1, k2, k3, cmd)
             on_ground[i] = ground_contact_1(x_new, x_old, on_ground[i], prm)
             for j in range(3):
                 accel[i, j] = (x_new[3 + j] - x_old[3 + j]) * rate_hz
