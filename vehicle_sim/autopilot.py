@@ -385,19 +385,24 @@ class Autopilot:
                    | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE)
         return mavlink.MAVLink_sys_status_message(sensors, sensors, sensors, 100, 16200, -1, -1, 0, 0, 0, 0, 0, 0)
 
-    # The streamed providers read the fleet's state row once, as Python floats (no numpy scalars).
+    # The streamed providers read the fleet's state row once, as Python floats (no numpy scalars):
+    # from the host's per-tick conversion when there is one, else from the live array.
+    def _state_row(self) -> list[float]:
+        rows = self.fleet.tick_rows
+        return rows[self.i] if rows is not None else self.fleet.state[self.i].tolist()
+
     def attitude(self, now: float):
-        s = self.fleet.state[self.i].tolist()
+        s = self._state_row()
         return _ATTITUDE(int((now - self.boot_s) * 1000) & 0xFFFFFFFF, s[6], s[7], s[8], s[9], s[10], s[11])
 
     def local_position_ned(self, now: float):
-        s = self.fleet.state[self.i].tolist()
+        s = self._state_row()
         n0, e0, d0 = self._spawn_ned
         return _LOCAL_POSITION_NED(int((now - self.boot_s) * 1000) & 0xFFFFFFFF, s[0] - n0, s[1] - e0, s[2] - d0,
                                    s[3], s[4], s[5])
 
     def global_position_int(self, now: float):
-        s = self.fleet.state[self.i].tolist()
+        s = self._state_row()
         n0, e0, d0 = self._spawn_ned
         x, y, z = s[0] - n0, s[1] - e0, s[2] - d0
         lat, lon, alt = self.origin.to_geodetic(x, y, z)

@@ -118,6 +118,10 @@ class Fleet:
         self.ctrl = ControllerState.zeros(n, params)
         self.ctrl.omega_prev_body_rad_s[:] = self._x[:, OMG]
         self.step_count = 0
+        self.tick_rows: list[list[float]] | None = None
+        """The state as Python floats (`state.tolist()`), set by a host for the duration of one tick's
+        telemetry (one conversion for every provider) and None otherwise: readers fall back to the
+        live arrays, so a write to the state between ticks is always seen."""
         self._kernel_params = None  # (params it was packed from, packed vector), see _step_numba
         if engine == "numba":
             self._load_kernels()

@@ -126,6 +126,7 @@ class VehicleHost:
             self.endpoints.append(ep)
             self.autopilots.append(ap)
         self.runners: list = []
+        self._updates = [ap.update for ap in self.autopilots]  # bound once, called every tick
         self._steps_per_tick = int(round(config.physics_rate_hz / config.control_rate_hz))
         self._tick_s = 1.0 / config.control_rate_hz
         self._start_s = now
@@ -180,15 +181,21 @@ class VehicleHost:
         self._ticks += 1
         now = self.scheduler.time()
         due_s = self._start_s + self._ticks * self._tick_s
+        fleet = self.fleet
         # Physics catches up to the tick's due time (real time may wake us late).
         target_steps = self._ticks * self._steps_per_tick
         if target_steps > self.physics_steps:
-            self.fleet.step(target_steps - self.physics_steps)
+            fleet.step(target_steps - self.physics_steps)
             self.physics_steps = target_steps
-        for ap in self.autopilots:
-            ap.update(now)
-        for runner in self.runners:
-            runner.poll(now)
+        for update in self._updates:
+            update(now)
+        # The telemetry providers read the state as floats converted once for the whole fleet.
+        fleet.tick_rows = fleet.state.tolist()
+        try:
+            for runner in self.runners:
+                runner.poll(now)
+        finally:
+            fleet.tick_rows = None
         self.tick_stats.record(due_s, now, self.scheduler.time())
         self._schedule()
 
