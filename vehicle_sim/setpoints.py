@@ -99,5 +99,13 @@ def parse_local_ned(msg, supported_frames=(mavlink.MAV_FRAME_LOCAL_NED,)) -> Set
         return "setpoint yaw is not finite"
     if not mask & _YAW_RATE_BIT and not math.isfinite(yaw_rate):
         return "setpoint yaw_rate is not finite"
-    return Setpoint(np.array(values[0:3]), np.array(values[3:6]), np.array(values[6:9]), yaw, yaw_rate, mask,
-                    int(msg.coordinate_frame))
+    # What Setpoint(...) builds, without the frozen dataclass's per-field object.__setattr__ calls
+    # (this runs for every setpoint of every vehicle): the three vectors are views of one array.
+    vectors = np.array(values)
+    sp = _new(Setpoint)
+    sp.__dict__.update(pos_ned=vectors[0:3], vel_ned=vectors[3:6], acc_ned=vectors[6:9], yaw_rad=yaw,
+                       yaw_rate_rad_s=yaw_rate, type_mask=mask, frame=int(msg.coordinate_frame))
+    return sp
+
+
+_new = object.__new__
