@@ -33,6 +33,7 @@ _TARGETED: dict[int, tuple[bool, bool]] = {
     msg_id: ("target_system" in cls.fieldnames, "target_component" in cls.fieldnames)
     for msg_id, cls in mavlink.mavlink_map.items()
 }
+_UNTARGETED = (False, False)
 _ID_COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 ROUTE_HOLD_S = 3.0
 """A sysid's route moves to a new datagram source only after the old one was silent this long (a new
@@ -121,19 +122,28 @@ class Endpoint:
         """Accept messages another parser already validated (a link shared by many endpoints
         parses each datagram once and hands each endpoint its messages)."""
         out = []
+        log, peers, routes = self.on_valid_packet, self.peers, self._routes
         for m in msgs:
             header = m._header
-            src_sys, src_comp = header.srcSystem, header.srcComponent
+            src_sys, src_comp, msg_id = header.srcSystem, header.srcComponent, header.msgId
             if src_sys == 0:
                 self.drops["bad_sysid"] += 1
                 continue
             if src_sys == self.system_id and src_comp == self.component_id:
                 self.drops["own_echo"] += 1  # our own packet looped back (shared links)
                 continue
-            if self.on_valid_packet is not None:
-                self.on_valid_packet(m._msgbuf, now)
-            self._observe_peer(src_sys, src_comp, header.seq, header.msgId, source, now, stream)
-            has_ts, has_tc = _TARGETED.get(header.msgId, (False, False))
+            if log is not None:
+                log(m._msgbuf, now)
+            peer = peers.get((src_sys, src_comp))
+            if peer is not None and routes.get(src_sys) == source:
+                # The usual packet: a known peer on its live route (what _observe_peer does, inline).
+                peer.observe(header.seq, now)
+                peer.address = source
+                peer.by_type[msg_id] += 1
+                self._route_heard_s[src_sys] = now
+            else:
+                self._observe_peer(src_sys, src_comp, header.seq, msg_id, source, now, stream)
+            has_ts, has_tc = _TARGETED.get(msg_id, _UNTARGETED)
             if has_ts:
                 ts = m.target_system
                 if ts != 0 and ts != self.system_id:
@@ -142,7 +152,7 @@ class Endpoint:
                 if has_tc and ts != 0 and m.target_component not in (0, self.component_id):
                     self.drops["not_for_us"] += 1
                     continue
-            if header.msgId == _ID_COMMAND_ACK:
+            if msg_id == _ID_COMMAND_ACK:
                 if self._routes.get(src_sys) == source:
                     self.commands.on_ack(m, src_sys, src_comp, now)
                 else:
