@@ -211,7 +211,10 @@ class Endpoint:
             outbox.append((data, address))
 
     def datagrams_to_send(self) -> list[tuple[bytes, Address]]:
-        out, self._outbox = self._outbox, []
+        out = self._outbox
+        if not out:
+            return []  # asked after every tick and datagram: most of the time there is nothing
+        self._outbox = []
         return out
 
     def add_remote(self, address: Address) -> None:

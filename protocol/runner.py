@@ -186,10 +186,12 @@ class EndpointRunner:
 
     def poll(self, now: float) -> None:
         """Run the endpoint's due timers and flush (for owners that drive the timers)."""
-        deadline = self.endpoint.next_deadline()
+        ep = self.endpoint
+        deadline = ep.next_deadline()
         if deadline is not None and deadline <= now and not self._closed:
-            self.endpoint.handle_timers(now)
-        self.flush()
+            ep.handle_timers(now)
+        if ep._outbox or self._self_timed:
+            self.flush()
 
     def _rearm(self) -> None:
         if not self._self_timed:
