@@ -1,6 +1,7 @@
 """Benchmark: one cycle of the formation law with the spatial index against the O(N^2) computation.
 
     python -m tools.bench_formation [--sizes 10 100 250 1000] [--repeats 5] [--json out.json]
+    python -m tools.bench_formation --station [--sizes 4 30 100 250]
 
 Fleet: biases on a square grid with 3 m spacing, positions = r(t) + bias + 0.4 m (1 sigma) seeded
 jitter, random velocities, one leader per ~100 vehicles; the default law (hysteresis, neighbours'
@@ -15,6 +16,14 @@ Timed per cycle, both variants in the same run:
 
   index: scipy cKDTree neighbour search;  naive: the (N, N) distance matrix.
 
+--station times the ground station's whole formation step instead, GroundStation._formation as a
+flight runs it every setpoint cycle: r(t) and the biases at t, leader failover, the participating
+mask, formation_step with metrics, and the target latching. The station is fed a flight-like
+sequence of snapshots (the fleet drifting a few cm around its places, data 0-60 ms old, the neighbour
+graph steady as in the shipped scenarios' flights); N = 4 is scenarios/paper_4_circle.toml, other
+sizes are tools/fleet_scenario.py grids. Reported in microseconds per cycle, next to the law alone
+(formation_step on the same snapshots, the baseline column of the first table).
+
 Each figure is the best of --repeats batches (the least disturbed by other load; the machine is
 shared, compare ratios rather than absolute times across machines). Before timing, both neighbour
 searches must give identical adjacency.
@@ -26,11 +35,19 @@ import json
 import math
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
+from gcs.fleet import PX4, Fleet, VehicleTrack
 from gcs.formation import LawParams, formation_step, generate, neighbor_sets
+from gcs.mission import READY
 from gcs.references import Circle
+from gcs.scenario import from_dict, load
+from gcs.station import GroundStation
+from protocol import modes
+from protocol.codec import mavlink
+from tools.fleet_scenario import grid_scenario
 
 SPACING_M = 3.0
 JITTER_M = 0.4
@@ -94,14 +111,110 @@ def bench_size(n: int, repeats: int, budget_s: float = 0.2) -> dict:
     return row
 
 
+# --------------------------------------------------------------------------- the station's step
+
+
+SNAPSHOTS = 200  # distinct cycles fed to the station, in a loop
+PAPER_SCENARIO = "scenarios/paper_4_circle.toml"
+
+
+class _SetClock:
+    """The station only reads the time; the benchmark sets it."""
+
+    def __init__(self) -> None:
+        self.now_s = 0.0
+
+    def time(self) -> float:
+        return self.now_s
+
+
+def make_station(n: int, seed: int = 0):
+    """A GroundStation in its formation phase with n armed OFFBOARD tracks, and SNAPSHOTS
+    (t, p, v, age) cycles to feed it."""
+    scenario = (load(Path(__file__).resolve().parent.parent / PAPER_SCENARIO) if n == 4
+                else from_dict(grid_scenario(n)))
+    clock = _SetClock()
+    fleet = Fleet(clock)
+    station = GroundStation(scenario, clock, fleet, lambda track: None)
+    for sysid in scenario.sysids:
+        fleet.vehicles[sysid] = VehicleTrack(sysid, profile=PX4, base_mode=mavlink.MAV_MODE_FLAG_SAFETY_ARMED,
+                                             custom_mode=modes.px4_custom_mode(modes.PX4_OFFBOARD))
+        station.mission.vehicles[sysid].state = READY
+    station.mission.phase = "formation"
+    station.mission.formation_start_s = 0.0
+    rng = np.random.default_rng(seed)
+    biases, reference = scenario.biases, scenario.reference()
+    drift = np.zeros((n, 2))
+    cycles = []
+    for k in range(SNAPSHOTS):
+        t = (k + 1) * station.period_s
+        r, r_dot = reference.at(t)
+        drift = 0.98 * drift + rng.normal(0.0, 0.01, (n, 2))  # wanders ~5 cm, as flights hold formation
+        p = r + biases + drift
+        v = r_dot + rng.normal(0.0, 0.1, (n, 2))
+        age = rng.uniform(0.0, 0.06, n)
+        cycles.append((t, p, v, age))
+    return station, clock, cycles
+
+
+def bench_station(n: int, repeats: int, budget_s: float = 0.3) -> dict:
+    station, clock, cycles = make_station(n)
+    scenario = station.scenario
+    biases, leaders, params, reference = scenario.biases, scenario.leaders, scenario.law, scenario.reference()
+    state = {"k": 0, "adjacency": None}
+
+    def station_step():
+        t, p, v, age = cycles[state["k"] % SNAPSHOTS]
+        state["k"] += 1
+        clock.now_s = t
+        station._formation(p, v, age)
+
+    def law_only():
+        t, p, v, age = cycles[state["k"] % SNAPSHOTS]
+        state["k"] += 1
+        r, r_dot = reference.at(t)
+        state["adjacency"] = formation_step(p, v, biases, leaders, r, r_dot, params,
+                                            previous_adjacency=state["adjacency"], ages_s=age).adjacency
+
+    row: dict = {"n": n}
+    for name, fn in (("law_us", law_only), ("station_us", station_step)):
+        for _ in range(SNAPSHOTS):  # warm-up: one pass over the snapshots (caches, first calls)
+            fn()
+        t0 = time.perf_counter()
+        fn()
+        once = time.perf_counter() - t0
+        batch = max(SNAPSHOTS, min(20 * SNAPSHOTS, int(budget_s / max(once, 1e-7))))
+        row[name] = best_ms_per_cycle(fn, batch, repeats) * 1e3
+    row["edges"] = station.adjacency.n_edges
+    return row
+
+
+def main_station(sizes: list[int], repeats: int, json_path: str | None) -> int:
+    rows = [bench_station(n, repeats) for n in sizes]
+    print(f"ground station formation step (GroundStation._formation), {SNAPSHOTS} drifting snapshots, "
+          f"best of {repeats}; us per cycle")
+    print(f"{'N':>6}{'edges':>7}{'formation_step':>16}{'station step':>14}")
+    for r in rows:
+        print(f"{r['n']:>6}{r['edges']:>7}{r['law_us']:>16.1f}{r['station_us']:>14.1f}")
+    print("formation_step: the law with metrics alone (baseline); station step: all of _formation")
+    if json_path:
+        with open(json_path, "w") as f:
+            json.dump({"snapshots": SNAPSHOTS, "repeats": repeats, "results": rows}, f, indent=2)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", type=int, nargs="+", default=[10, 100, 250, 1000], help="fleet sizes N")
+    ap.add_argument("--sizes", type=int, nargs="+", help="fleet sizes N (default 10 100 250 1000; "
+                    "with --station 4 30 100 250)")
+    ap.add_argument("--station", action="store_true", help="time the ground station's whole formation step")
     ap.add_argument("--repeats", type=int, default=5, help="best of this many batches (default 5)")
     ap.add_argument("--json", help="also write the results to this JSON file")
     args = ap.parse_args(argv)
+    if args.station:
+        return main_station(args.sizes or [4, 30, 100, 250], args.repeats, args.json)
 
-    rows = [bench_size(n, args.repeats) for n in args.sizes]
+    rows = [bench_size(n, args.repeats) for n in args.sizes or [10, 100, 250, 1000]]
     print(f"formation cycle, default law (hysteresis + feed-forward), d = {SENSING_RANGE_M:g} m, grid "
           f"{SPACING_M:g} m + {JITTER_M:g} m jitter, best of {args.repeats}; ms per cycle")
     print(f"{'N':>6}{'nbrs':>6}{'law index':>11}{'law naive':>11}{'ratio':>8}"
