@@ -33,7 +33,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-from gcs import graph_metrics
+from gcs import formation_kernel, graph_metrics
 
 NEIGHBOR_MODES = ("sensing", "hysteresis", "fixed")
 FEEDFORWARD_MODES = ("none", "neighbors")
@@ -173,6 +173,9 @@ class Adjacency:
     n: int
     dst: np.ndarray
     src: np.ndarray
+    memo: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    """Results other modules derive from this graph (gcs.graph_metrics: components, spectrum), kept
+    with it: formation_step hands back the previous cycle's Adjacency while the sets do not change."""
 
     def __post_init__(self) -> None:
         dst = np.asarray(self.dst, dtype=np.intp)
@@ -609,11 +612,17 @@ def formation_step(p_ne_m: np.ndarray, v_ne_m_s: np.ndarray | None, biases: np.n
     """
     p_ne_m = _points("p_ne_m", p_ne_m)
     n = len(p_ne_m)
+    if method == "auto" and 0 < n <= formation_kernel.FUSED_MAX_N:
+        return _formation_step_fused(p_ne_m, v_ne_m_s, biases, leaders, r_ne_m, r_dot_ne_m_s, params,
+                                     previous_adjacency, ages_s, valid, bias_rates_ne_m_s, with_metrics,
+                                     spectral_max_n)
     usable = _usable(p_ne_m, valid)
     if ages_s is not None:
         ages_s = _ages(ages_s, n)
         usable &= ages_s <= params.stale_after_s
     adjacency = neighbor_sets(p_ne_m, biases, params, previous_adjacency, usable, method=method)
+    if previous_adjacency is not None and adjacency == previous_adjacency:
+        adjacency = previous_adjacency  # the same sets: keep the object and what is known about it
     targets = generate(p_ne_m, v_ne_m_s, biases, leaders, r_ne_m, r_dot_ne_m_s, adjacency, params, ages_s,
                        bias_rates_ne_m_s=bias_rates_ne_m_s)
     metrics = None
@@ -622,3 +631,62 @@ def formation_step(p_ne_m: np.ndarray, v_ne_m_s: np.ndarray | None, biases: np.n
                                               previous_adjacency=previous_adjacency, valid=usable,
                                               spectral_max_n=spectral_max_n)
     return FormationCycle(adjacency=adjacency, targets=targets, valid=usable, metrics=metrics, params=params)
+
+
+_MODE_CODES = {"sensing": formation_kernel.MODE_SENSING, "hysteresis": formation_kernel.MODE_HYSTERESIS,
+               "fixed": formation_kernel.MODE_FIXED}
+_NO_POINTS = np.zeros((0, 2))
+_NO_PAIRS = np.empty(0, np.intp)
+
+
+def _formation_step_fused(p_ne_m, v_ne_m_s, biases, leaders, r_ne_m, r_dot_ne_m_s, params, previous_adjacency,
+                          ages_s, valid, bias_rates_ne_m_s, with_metrics, spectral_max_n) -> FormationCycle:
+    """formation_step for a small fleet: the same checks, then one call of the compiled kernel
+    (gcs.formation_kernel) instead of the numpy path; the same results bit for bit."""
+    n = len(p_ne_m)
+    biases = _points("biases", biases, n)
+    leaders = _mask("leaders", leaders, n)
+    r_ne_m = _vector2("r_ne_m", r_ne_m)
+    valid = _VALID_ALL[n] if valid is None else _mask("valid", valid, n)
+    feedforward = params.feedforward == "neighbors"
+    use_ages = ages_s is not None
+    if use_ages:
+        ages_s = np.asarray(ages_s, dtype=float)
+        if ages_s.shape != (n,):
+            raise ValueError(f"ages_s must have shape ({n},), got {ages_s.shape}")
+    if feedforward or (params.extrapolate and use_ages):
+        if v_ne_m_s is None:
+            raise ValueError("v_ne_m_s is needed for the velocity feed-forward and for extrapolation")
+        v_ne_m_s = _points("v_ne_m_s", v_ne_m_s, n)
+    else:
+        v_ne_m_s = _NO_POINTS
+    r_dot = _vector2("r_dot_ne_m_s", r_dot_ne_m_s) if feedforward else _NO_AGES
+    use_rates = feedforward and bias_rates_ne_m_s is not None
+    rates = _points("bias_rates_ne_m_s", bias_rates_ne_m_s, n) if use_rates else _NO_POINTS
+    previous = previous_adjacency
+    if previous is not None and previous.n != n:
+        raise ValueError(f"previous_adjacency is for {previous.n} vehicles, positions for {n}")
+
+    (dst, src, same, usable, count, p_target, v_target, has_target, errors, rms, max_error, separation,
+     pair_i, pair_j, negative_age) = formation_kernel.fused_cycle(
+        p_ne_m, v_ne_m_s, biases, leaders, r_ne_m, r_dot, ages_s if use_ages else _NO_AGES, use_ages, valid,
+        previous.dst if previous is not None else _NO_PAIRS, previous.src if previous is not None else _NO_PAIRS,
+        previous is not None, rates, use_rates, _MODE_CODES[params.neighbor_mode], float(params.sensing_range_m),
+        float(params.hysteresis_margin_m), float(params.stale_after_s), bool(params.extrapolate), feedforward,
+        with_metrics)
+    if negative_age:
+        _ages(ages_s, n)  # raises, with the message of the numpy path
+    adjacency = previous if same else Adjacency(n, dst, src)
+    targets = Targets(p_target_ne_m=p_target, v_target_ne_m_s=v_target, has_target=has_target, n_neighbors=count)
+    metrics = None
+    if with_metrics:
+        metrics = graph_metrics.assemble_cycle_metrics(
+            errors, rms, max_error, adjacency, leaders, has_target, previous, separation,
+            (pair_i, pair_j) if pair_i <= pair_j else (pair_j, pair_i), spectral_max_n)
+    return FormationCycle(adjacency=adjacency, targets=targets, valid=usable, metrics=metrics, params=params)
+
+
+_NO_AGES = np.empty(0)
+_VALID_ALL = [np.ones(k, dtype=bool) for k in range(formation_kernel.FUSED_MAX_N + 1)]
+for _mask_all in _VALID_ALL:
+    _mask_all.setflags(write=False)

@@ -22,6 +22,8 @@ from scipy.sparse.csgraph import connected_components as _csgraph_components
 from scipy.sparse.linalg import eigsh
 from scipy.spatial import cKDTree
 
+from gcs import formation_kernel
+
 DENSE_MAX_N = 64
 """Largest fleet whose Laplacian spectrum is computed densely (numpy eigvalsh). Above about this size
 OpenBLAS goes multi-threaded and on a busy 2-core machine eigvalsh(100 x 100) took 0.4-30 ms
@@ -291,25 +293,57 @@ def cycle_metrics(p_ne_m: np.ndarray, biases: np.ndarray, leaders: np.ndarray, r
     errors = formation_errors(p_ne_m, r_ne_m, biases)
     if valid is not None:
         errors = np.where(valid, errors, np.nan)
-    keys = _undirected_keys(adjacency)
-    count, labels, lambda_2, lambda_max = _graph_structure(adjacency.n, np.ascontiguousarray(keys, dtype=np.int64).tobytes(),
-                                                           spectral_max_n)
-    if previous_adjacency is not None:
-        changes = edge_changes(previous_adjacency, adjacency)
-    else:
-        changes = EdgeChanges(np.empty((0, 2), np.int64), np.empty((0, 2), np.int64))
-    sep, pair = min_separation(p_ne_m, valid)
     finite = errors[np.isfinite(errors)]
+    sep, pair = min_separation(p_ne_m, valid)
+    return assemble_cycle_metrics(errors, rms_error(errors), float(finite.max()) if len(finite) else math.nan,
+                                  adjacency, leaders, has_target, previous_adjacency, sep, pair, spectral_max_n)
+
+
+def assemble_cycle_metrics(errors_m: np.ndarray, rms_error_m: float, max_error_m: float, adjacency: Any,
+                           leaders: np.ndarray, has_target: np.ndarray, previous_adjacency: Any,
+                           min_separation_m: float, min_separation_pair: tuple[int, int],
+                           spectral_max_n: int = SPECTRAL_MAX_N) -> CycleMetrics:
+    """CycleMetrics from the per-vehicle figures (computed by `cycle_metrics` or by the compiled
+    formation kernel) plus the graph's own: structure, spectrum, leaderless components, edge changes."""
+    count, labels, lambda_2, lambda_max = graph_structure(adjacency, spectral_max_n)
+    if previous_adjacency is None:
+        changes = EdgeChanges(np.empty((0, 2), np.int64), np.empty((0, 2), np.int64))
+    elif previous_adjacency is adjacency:
+        changes = EdgeChanges(added=_NO_EDGES, broken=_NO_EDGES)
+    else:
+        changes = edge_changes(previous_adjacency, adjacency)
+    has_target = np.asarray(has_target, dtype=bool)
     return CycleMetrics(
-        errors_m=errors, rms_error_m=rms_error(errors),
-        max_error_m=float(finite.max()) if len(finite) else math.nan,
-        n_edges=len(keys), n_components=count, component_labels=labels,
-        n_leaderless_components=leaderless_components(labels, leaders),
-        n_without_target=int(np.count_nonzero(~np.asarray(has_target, dtype=bool))),
+        errors_m=errors_m, rms_error_m=float(rms_error_m), max_error_m=float(max_error_m),
+        n_edges=len(_undirected_keys(adjacency)), n_components=count, component_labels=labels,
+        n_leaderless_components=_leaderless(labels, leaders, count),
+        n_without_target=len(has_target) - int(np.count_nonzero(has_target)),
         algebraic_connectivity=lambda_2, lambda_max=lambda_max,
         edges_added=changes.added, edges_broken=changes.broken,
-        min_separation_m=sep, min_separation_pair=pair,
+        min_separation_m=float(min_separation_m), min_separation_pair=(int(min_separation_pair[0]),
+                                                                       int(min_separation_pair[1])),
     )
+
+
+def _leaderless(labels: np.ndarray, leaders: Any, n_components: int) -> int:
+    leaders = np.asarray(leaders)
+    if labels.dtype == np.int32 and leaders.dtype == bool and len(labels) == len(leaders):
+        return int(formation_kernel.leaderless_count(labels, leaders, n_components))
+    return leaderless_components(labels, leaders)
+
+
+def graph_structure(graph: Any, spectral_max_n: int = SPECTRAL_MAX_N) -> tuple[int, np.ndarray, float, float]:
+    """(components, labels, λ_2, λ_max) of the undirected graph, computed once per distinct edge set
+    (and remembered in the graph's `memo` dict when it has one, as gcs.formation.Adjacency does)."""
+    memo = getattr(graph, "memo", None)
+    key = ("structure", spectral_max_n)
+    if memo is not None and key in memo:
+        return memo[key]
+    keys = _undirected_keys(graph)
+    result = _graph_structure(graph.n, np.ascontiguousarray(keys, dtype=np.int64).tobytes(), spectral_max_n)
+    if memo is not None:
+        memo[key] = result
+    return result
 
 
 @dataclass(frozen=True)

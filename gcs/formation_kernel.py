@@ -1,0 +1,278 @@
+"""One formation cycle for a small fleet in a single compiled call (numba): eq. 3, eq. 4 and the
+per-vehicle metrics, for `gcs.formation.formation_step`.
+
+For a few vehicles the numpy path costs its call overhead on tiny arrays many times over (about 150
+numpy calls per cycle); this kernel does the same arithmetic in one loop nest. It mirrors the numpy
+code operation by operation so that the results are the same bits:
+
+  neighbour distance  sqrt(dx * dx + dy * dy), dx = x_i - x_j                 (formation._pair_distance)
+  eq. 4 sums          per vehicle, neighbours in increasing index, from 0.0  (np.bincount with weights)
+                      contribution (x_j + d_i) - d_j; leader ((Σ + r) + d_i) / (|N_i| + 1)
+  feed-forward        Σ ((v_j + ḋ_i) - ḋ_j); leader (Σ + (ṙ + ḋ_i)) / (|N_i| + 1)
+  errors              hypot((x_i - r) - d_i) (numba calls the C library's hypot, as numpy does)
+  RMS                 numpy's pairwise summation of the squares (`block_sum`), then / count
+  min separation      hypot over the pairs i < j in row-major order, first strict minimum (np.argmin)
+
+tests/test_formation.py checks the kernel against the numpy path bit for bit on random fleets.
+
+The kernel is compiled with an explicit signature when this module is imported (or loaded from
+numba's on-disk cache, `__pycache__` beside this file), so no compilation lands in a flight's cycle.
+"""
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numba import types
+
+FUSED_MAX_N = 64
+"""Largest fleet the kernel serves: the O(N^2) pair loop is still a few microseconds here, and up to
+this size min_separation uses the same all-pairs hypot (a k-d tree above it)."""
+
+MODE_SENSING, MODE_HYSTERESIS, MODE_FIXED = 0, 1, 2
+
+_PAIRWISE_BLOCK = 128
+"""numpy's PW_BLOCKSIZE: up to this many terms its pairwise sum is one 8-way unrolled loop (a recursive
+split above it, which FUSED_MAX_N never needs)."""
+
+
+def _jit(signature):
+    try:
+        return numba.njit(signature, cache=True, error_model="numpy")
+    except RuntimeError:  # no writable cache location: compile in this process
+        return numba.njit(signature, error_model="numpy")
+
+
+@_jit(types.float64(types.float64[:], types.intp))
+def block_sum(a, n):
+    """Sum of a[:n], n <= _PAIRWISE_BLOCK, in numpy's order for such a block (np.sum of a contiguous
+    float64 array: a plain loop below 8 terms, else 8 interleaved partial sums combined pairwise)."""
+    if n < 8:
+        res = 0.0
+        for k in range(n):
+            res += a[k]
+        return res
+    r0, r1, r2, r3, r4, r5, r6, r7 = a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7]
+    k = 8
+    while k < n - (n % 8):
+        r0 += a[k]
+        r1 += a[k + 1]
+        r2 += a[k + 2]
+        r3 += a[k + 3]
+        r4 += a[k + 4]
+        r5 += a[k + 5]
+        r6 += a[k + 6]
+        r7 += a[k + 7]
+        k += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while k < n:
+        res += a[k]
+        k += 1
+    return res
+
+
+# Inputs are typed read-only (any layout): writable arrays convert to that, read-only ones (shared
+# masks, frozen biases) would match no mutable signature.
+def _ro(dtype, ndim):
+    return types.Array(dtype, ndim, "A", readonly=True)
+
+
+_F1, _F2, _B1, _I1 = _ro(types.float64, 1), _ro(types.float64, 2), _ro(types.boolean, 1), _ro(types.intp, 1)
+
+_SIGNATURE = types.Tuple((
+    types.intp[:], types.intp[:], types.boolean, types.boolean[:], types.intp[:], types.float64[:, :],
+    types.float64[:, :], types.boolean[:], types.float64[:],
+    types.float64, types.float64, types.float64, types.intp, types.intp, types.boolean,
+))(
+    _F2, _F2, _F2, _B1, _F1, _F1,         # p, v, biases, leaders, r, r_dot
+    _F1, types.boolean, _B1,               # ages, use_ages, valid
+    _I1, _I1, types.boolean,               # previous dst, src, has_previous
+    _F2, types.boolean,                    # bias rates, use_rates
+    types.intp, types.float64, types.float64, types.float64,  # mode, d, margin, stale_after_s
+    types.boolean, types.boolean, types.boolean,               # extrapolate, feedforward, metrics
+)
+
+
+@_jit(_SIGNATURE)
+def fused_cycle(p, v, biases, leaders, r, r_dot, ages, use_ages, valid, prev_dst, prev_src, has_prev,
+                rates, use_rates, mode, d, margin, stale_after_s, extrapolate, feedforward, metrics):
+    """Returns (dst, src, same_as_previous, usable, count, p_target, v_target, has_target, errors,
+    rms, max_error, min_separation, pair_i, pair_j, negative_age). `valid` must be all True when
+    not given; `metrics` False leaves the metric outputs at NaN/inf/-1."""
+    n = p.shape[0]
+    nan = math.nan
+    negative_age = False
+    usable = np.empty(n, np.bool_)
+    for i in range(n):
+        ok = math.isfinite(p[i, 0]) and math.isfinite(p[i, 1]) and valid[i]
+        if use_ages:
+            if ages[i] < 0.0:
+                negative_age = True
+            ok = ok and ages[i] <= stale_after_s  # NaN: not fresh
+        usable[i] = ok
+
+    # ---- eq. 3: who is linked (symmetric), on the same distances as the numpy path
+    if mode == MODE_FIXED:
+        pts = biases
+    else:
+        pts = p
+    linkable = usable.copy()
+    if mode == MODE_FIXED:
+        for i in range(n):
+            linkable[i] = linkable[i] and math.isfinite(biases[i, 0]) and math.isfinite(biases[i, 1])
+    n_linkable = 0
+    for i in range(n):
+        if linkable[i]:
+            n_linkable += 1
+    before = np.zeros((n, n), np.bool_)
+    for k in range(prev_dst.shape[0]):
+        before[prev_dst[k], prev_src[k]] = True
+    hysteresis = mode == MODE_HYSTERESIS and has_prev
+    radius = d + margin if hysteresis else d
+    linked = np.zeros((n, n), np.bool_)
+    n_pairs = 0
+    if n_linkable >= 2:
+        for i in range(n):
+            if not linkable[i]:
+                continue
+            for j in range(i + 1, n):
+                if not linkable[j]:
+                    continue
+                dx = pts[i, 0] - pts[j, 0]
+                dy = pts[i, 1] - pts[j, 1]
+                dist = np.sqrt(dx * dx + dy * dy)
+                keep = dist <= d
+                if not keep and hysteresis:
+                    keep = dist <= radius and (before[i, j] or before[j, i])
+                if keep:
+                    linked[i, j] = True
+                    linked[j, i] = True
+                    n_pairs += 2
+    dst = np.empty(n_pairs, np.intp)
+    src = np.empty(n_pairs, np.intp)
+    k = 0
+    for i in range(n):
+        for j in range(n):
+            if linked[i, j]:
+                dst[k] = i
+                src[k] = j
+                k += 1
+    same = has_prev and prev_dst.shape[0] == n_pairs
+    if same:
+        for k in range(n_pairs):
+            if prev_dst[k] != dst[k] or prev_src[k] != src[k]:
+                same = False
+                break
+
+    # ---- eq. 4 and the feed-forward, neighbours in increasing index as np.bincount adds them
+    count = np.zeros(n, np.intp)
+    p_target = np.empty((n, 2))
+    v_target = np.zeros((n, 2))
+    has_target = np.empty(n, np.bool_)
+    for i in range(n):
+        sx = 0.0
+        sy = 0.0
+        svx = 0.0
+        svy = 0.0
+        c = 0
+        for j in range(n):
+            if not linked[i, j]:
+                continue
+            if use_ages and not ages[j] <= stale_after_s:
+                continue
+            xj = p[j, 0]
+            yj = p[j, 1]
+            if use_ages and extrapolate:
+                xj = xj + v[j, 0] * ages[j]
+                yj = yj + v[j, 1] * ages[j]
+            sx += (xj + biases[i, 0]) - biases[j, 0]
+            sy += (yj + biases[i, 1]) - biases[j, 1]
+            if feedforward:
+                if use_rates:
+                    svx += (v[j, 0] + rates[i, 0]) - rates[j, 0]
+                    svy += (v[j, 1] + rates[i, 1]) - rates[j, 1]
+                else:
+                    svx += v[j, 0]
+                    svy += v[j, 1]
+            c += 1
+        count[i] = c
+        lead = leaders[i]
+        has_target[i] = lead or c > 0
+        if lead:
+            p_target[i, 0] = ((sx + r[0]) + biases[i, 0]) / (c + 1)
+            p_target[i, 1] = ((sy + r[1]) + biases[i, 1]) / (c + 1)
+        elif c > 0:
+            p_target[i, 0] = sx / c
+            p_target[i, 1] = sy / c
+        else:
+            p_target[i, 0] = p[i, 0]
+            p_target[i, 1] = p[i, 1]
+        if feedforward and has_target[i]:
+            if lead:
+                own_x = r_dot[0] + rates[i, 0] if use_rates else r_dot[0]
+                own_y = r_dot[1] + rates[i, 1] if use_rates else r_dot[1]
+                v_target[i, 0] = (svx + own_x) / (c + 1)
+                v_target[i, 1] = (svy + own_y) / (c + 1)
+            else:
+                v_target[i, 0] = svx / c
+                v_target[i, 1] = svy / c
+
+    # ---- metrics: formation errors, their RMS and maximum, minimum separation
+    errors = np.full(n, nan)
+    rms = nan
+    max_error = nan
+    best = math.inf
+    pair_i = -1
+    pair_j = -1
+    if metrics:
+        squares = np.empty(n)
+        n_finite = 0
+        for i in range(n):
+            if usable[i]:
+                e = np.hypot((p[i, 0] - r[0]) - biases[i, 0], (p[i, 1] - r[1]) - biases[i, 1])
+                errors[i] = e
+                if math.isfinite(e):
+                    squares[n_finite] = e * e
+                    if n_finite == 0 or e > max_error:
+                        max_error = e
+                    n_finite += 1
+        if n_finite > 0:
+            rms = np.sqrt(block_sum(squares, n_finite) / n_finite)
+        first = -1
+        n_usable = 0
+        for i in range(n):
+            if usable[i]:
+                n_usable += 1
+                if first < 0:
+                    first = i
+        if n_usable >= 2:
+            pair_i = first  # np.argmin's answer when every distance is inf
+            pair_j = first
+            for i in range(n):
+                if not usable[i]:
+                    continue
+                for j in range(i + 1, n):
+                    if not usable[j]:
+                        continue
+                    dist = np.hypot(p[i, 0] - p[j, 0], p[i, 1] - p[j, 1])
+                    if dist < best:
+                        best = dist
+                        pair_i = i
+                        pair_j = j
+    return (dst, src, same, usable, count, p_target, v_target, has_target, errors,
+            rms, max_error, best, pair_i, pair_j, negative_age)
+
+
+@_jit(types.intp(_ro(types.int32, 1), _B1, types.intp))
+def leaderless_count(labels, leaders, n_components):
+    """Components with no leader in them (graph_metrics.leaderless_components for int32 labels)."""
+    anchored = np.zeros(n_components, np.bool_)
+    for i in range(labels.shape[0]):
+        if leaders[i]:
+            anchored[labels[i]] = True
+    free = n_components
+    for c in range(n_components):
+        if anchored[c]:
+            free -= 1
+    return free
