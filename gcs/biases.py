@@ -77,11 +77,29 @@ class BiasSchedule:
         # Biases in force at the start of each change (the previous change's target).
         self._before = [d0] + [c.biases for c in parsed[:-1]]
 
+    def _steady_at(self, t_s: Any) -> np.ndarray | None:
+        """For a plain number t_s outside every transition (the ground station's usual cycle), the
+        biases in force then (ḋ is zero); None when t_s is an array or falls inside a blend."""
+        if not isinstance(t_s, (float, int)) or isinstance(t_s, bool):
+            return None
+        t = float(t_s)
+        current = self.initial
+        for change in self.changes:
+            if not t >= change.t_start_s:  # NaN too, as the array path
+                break
+            if change.transition_s != 0 and (t - change.t_start_s) / change.transition_s < 1.0:
+                return None
+            current = change.biases
+        return current
+
     @property
     def n(self) -> int:
         return len(self.initial)
 
     def at(self, t_s: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        steady = self._steady_at(t_s)
+        if steady is not None:
+            return steady.copy(), np.zeros_like(steady)
         t = np.asarray(t_s, dtype=float)
         if t.ndim > 1:
             raise ValueError(f"t_s must be a scalar or a 1-D array of times, got shape {t.shape}")

@@ -40,6 +40,17 @@ def _out(xy: np.ndarray, vxy: np.ndarray, scalar: bool) -> tuple[np.ndarray, np.
     return (xy[0], vxy[0]) if scalar else (xy, vxy)
 
 
+def _scalar_time(t_s: Any) -> float | None:
+    """t_s as a float when it is a plain number (the ground station's per-cycle call), else None.
+
+    The analytic references answer a plain number without building (1, 2) arrays: the same IEEE
+    operations on Python floats, and np.sin/np.cos (not math.sin: numpy may use its own SIMD
+    implementation) on the one angle, so the figures are the bits of the array path."""
+    if isinstance(t_s, (float, int)) and not isinstance(t_s, bool):
+        return float(t_s)
+    return None
+
+
 def _vec2(name: str, value: Any) -> tuple[float, float]:
     arr = np.asarray(value, dtype=float)
     if arr.shape != (2,) or not np.isfinite(arr).all():
@@ -77,6 +88,13 @@ class Circle:
         object.__setattr__(self, "phase_rad", _finite("Circle.phase_rad", self.phase_rad))
 
     def at(self, t_s):
+        t1 = _scalar_time(t_s)
+        if t1 is not None:
+            angle = self.rate_rad_s * t1 + self.phase_rad
+            s1, c1 = float(np.sin(angle)), float(np.cos(angle))
+            rw = self.radius_m * self.rate_rad_s
+            return (np.array([self.radius_m * s1 + self.center_ne_m[0], self.radius_m * c1 + self.center_ne_m[1]]),
+                    np.array([rw * c1, -rw * s1]))
         t, scalar = _times(t_s)
         angle = self.rate_rad_s * t + self.phase_rad
         s, c = np.sin(angle), np.cos(angle)
@@ -98,6 +116,10 @@ class Line:
         object.__setattr__(self, "velocity_ne_m_s", _vec2("Line.velocity_ne_m_s", self.velocity_ne_m_s))
 
     def at(self, t_s):
+        t1 = _scalar_time(t_s)
+        if t1 is not None:
+            (x0, y0), (vx, vy) = self.start_ne_m, self.velocity_ne_m_s
+            return np.array([x0 + t1 * vx, y0 + t1 * vy]), np.array([vx, vy])
         t, scalar = _times(t_s)
         v = np.asarray(self.velocity_ne_m_s)
         r = np.asarray(self.start_ne_m) + t[:, None] * v
@@ -122,10 +144,17 @@ class FigureEight:
         object.__setattr__(self, "center_ne_m", _vec2("FigureEight.center_ne_m", self.center_ne_m))
 
     def at(self, t_s):
-        t, scalar = _times(t_s)
         w = 2.0 * math.pi / self.period_s
-        theta = w * t
         a = self.size_m / 2.0
+        t1 = _scalar_time(t_s)
+        if t1 is not None:
+            theta = w * t1
+            s1, s2 = float(np.sin(theta)), float(np.sin(2.0 * theta))
+            c1, c2 = float(np.cos(theta)), float(np.cos(2.0 * theta))
+            return (np.array([self.center_ne_m[0] + a * s1, self.center_ne_m[1] + (a / 2.0) * s2]),
+                    np.array([a * w * c1, a * w * c2]))
+        t, scalar = _times(t_s)
+        theta = w * t
         r = np.column_stack([self.center_ne_m[0] + a * np.sin(theta),
                              self.center_ne_m[1] + (a / 2.0) * np.sin(2.0 * theta)])
         r_dot = np.column_stack([a * w * np.cos(theta), a * w * np.cos(2.0 * theta)])

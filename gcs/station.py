@@ -111,8 +111,9 @@ class GroundStation:
         self.leaders = self.failover.update(t, p, age, self.r_ne_m, d)
         # Only vehicles flying the formation take part: one that a failsafe put in hold, or that is
         # landing on its own, would otherwise anchor its neighbours to where it stopped.
-        flying = np.array([self.mission.participating(sysid, track)
-                           for sysid, track in zip(self.sysids, self.fleet.tracks(self.sysids))])
+        participating, vehicles = self.mission.participating, self.fleet.vehicles
+        flying = np.fromiter([participating(sysid, vehicles.get(sysid)) for sysid in self.sysids], bool,
+                             len(self.sysids))
         cycle = law.formation_step(p, v, d, self.leaders, r, r_dot, self.scenario.law,
                                    previous_adjacency=self.adjacency, ages_s=age, bias_rates_ne_m_s=d_dot,
                                    valid=flying)
@@ -122,6 +123,10 @@ class GroundStation:
         self.last_cycle = cycle
         targets = cycle.targets
         has = np.asarray(targets.has_target, dtype=bool)
+        if has.all():  # the usual cycle: every vehicle has a target
+            np.copyto(self.targets_common, targets.p_target_ne_m)
+            np.copyto(self.target_vel, targets.v_target_ne_m_s)
+            return
         self.targets_common[has] = targets.p_target_ne_m[has]
         self.target_vel[has] = targets.v_target_ne_m_s[has]
         # A follower with no neighbours holds: keep its last target (or where it is now).
