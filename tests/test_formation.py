@@ -5,9 +5,10 @@ closed-loop checks of the paper's 4-UAV and 6-UAV formations with a test-only do
 from __future__ import annotations
 
 import math
+import struct
 import subprocess
 import sys
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -15,10 +16,12 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from gcs import formation_kernel
 from gcs import graph_metrics as gm
 from gcs.biases import BiasSchedule
-from gcs.formation import (NAIVE_MAX_N, Adjacency, LawParams, formation_step, generate, neighbor_sets,
-                           reference_generate)
+from gcs.formation import (NAIVE_MAX_N, Adjacency, FormationCycle, LawParams, Targets, formation_step, generate,
+                           neighbor_sets, reference_generate)
+from gcs.formation_kernel import FUSED_MAX_N
 from gcs.references import Circle
 
 # --------------------------------------------------------------------------- the paper's examples
@@ -253,6 +256,75 @@ def test_kdtree_neighbour_sets_equal_naive(f):
     assert kd == naive
     assert neighbor_sets(*args) == naive  # "auto"
     np.testing.assert_array_equal(kd.to_dense(), kd.to_dense().T)  # symmetric in every mode
+
+
+def _assert_same_bits(a, b, where="cycle"):
+    """Two results of formation_step are the same values, dtypes and shapes, to the bit."""
+    if isinstance(a, (FormationCycle, Targets, Adjacency, gm.CycleMetrics)):
+        assert type(a) is type(b), where
+        for field_ in fields(a):
+            if field_.name not in ("memo", "params"):
+                _assert_same_bits(getattr(a, field_.name), getattr(b, field_.name), f"{where}.{field_.name}")
+    elif isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        assert (a.dtype, a.shape) == (b.dtype, b.shape), where
+        assert a.tobytes() == b.tobytes(), f"{where}: {a} != {b}"
+    elif isinstance(a, float):
+        assert type(a) is type(b) and struct.pack("<d", a) == struct.pack("<d", b), f"{where}: {a!r} != {b!r}"
+    else:
+        assert type(a) is type(b) and a == b, f"{where}: {a!r} != {b!r}"
+
+
+@settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(fleets(max_n=FUSED_MAX_N), st.integers(0, 3))
+def test_compiled_small_fleet_path_gives_the_bits_of_the_numpy_path(f, n_lost):
+    # formation_step's "auto" runs the compiled kernel up to FUSED_MAX_N vehicles, "naive" the numpy code.
+    p = f["p"].copy()
+    p[np.random.default_rng(n_lost).integers(0, len(p), n_lost)] = np.nan  # vehicles without a position
+    args = (p, f["v"], f["biases"], f["leaders"], f["r"], f["r_dot"], f["params"])
+    kw = dict(previous_adjacency=f["previous"], ages_s=f["ages"], valid=f["valid"], bias_rates_ne_m_s=f["rates"])
+    fused = formation_step(*args, **kw)
+    numpy_path = formation_step(*args, method="naive", **kw)
+    _assert_same_bits(fused, numpy_path)
+    m = fused.metrics
+    assert m.n_leaderless_components == gm.leaderless_components(m.component_labels, f["leaders"])
+    # The next cycle, from each path's own adjacency (unchanged sets: the previous object is kept).
+    again = formation_step(*args, **{**kw, "previous_adjacency": fused.adjacency})
+    _assert_same_bits(again, formation_step(*args, method="naive", **{**kw, "previous_adjacency": numpy_path.adjacency}))
+    assert again.adjacency is fused.adjacency
+    assert again.metrics.n_edges == fused.adjacency.n_edges and again.metrics.edges_broken.shape == (0, 2)
+    without = formation_step(*args, with_metrics=False, **kw)
+    assert without.metrics is None
+    _assert_same_bits(without.targets, numpy_path.targets)
+
+
+def test_compiled_path_checks_its_inputs_as_the_numpy_path():
+    v = np.zeros((4, 2))
+    for method in ("auto", "naive"):
+        with pytest.raises(ValueError, match=r"ages_s must be >= 0 \(data from the future\?\), got min -0.5 s"):
+            formation_step(P4_INITIAL, v, B4, L4, ZERO2, ZERO2, LawParams.default(), ages_s=np.array([0, -0.5, 0, 0]),
+                           method=method)
+        with pytest.raises(ValueError, match=r"leaders must be a boolean array of shape \(4,\)"):
+            formation_step(P4_INITIAL, v, B4, np.array([1, 0, 0, 0]), ZERO2, ZERO2, LawParams.default(), method=method)
+        with pytest.raises(ValueError, match="v_ne_m_s is needed"):
+            formation_step(P4_INITIAL, None, B4, L4, ZERO2, ZERO2, LawParams.default(), method=method)
+        with pytest.raises(ValueError, match="previous_adjacency is for 3 vehicles"):
+            formation_step(P4_INITIAL, v, B4, L4, ZERO2, ZERO2, LawParams.default(),
+                           previous_adjacency=Adjacency.empty(3), method=method)
+    frozen = B4.copy()
+    frozen.setflags(write=False)  # read-only inputs (a schedule's own biases) are accepted
+    cycle = formation_step(P4_INITIAL, v, frozen, L4, np.array([0.0, 3.0]), ZERO2, LawParams.paper(D4))
+    assert cycle.adjacency.n_edges == 4 and cycle.metrics.n_components == 1
+
+
+def test_compiled_rms_sums_the_squares_in_numpys_order():
+    # np.sum of up to 128 terms: 8 interleaved partial sums; a plain left-to-right sum differs in the last bits.
+    rng = np.random.default_rng(11)
+    differs = 0
+    for n in range(0, 129):
+        a = rng.uniform(0.0, 3.0, n) ** 2
+        assert formation_kernel.block_sum(a, n) == np.sum(a), n
+        differs += n >= 8 and math.fsum(a) != np.sum(a)
+    assert differs > 0  # the order matters for these inputs: the equality above is not trivial
 
 
 def test_kdtree_equals_naive_on_exact_ties():

@@ -81,6 +81,24 @@ class TestFigureEight:
 # --------------------------------------------------------------------------- waypoints
 
 
+@pytest.mark.parametrize("ref", [
+    Circle(radius_m=5.0, rate_rad_s=-0.2, center_ne_m=(1.0, -2.0), phase_rad=0.3),
+    Line(start_ne_m=(1.5, -3.0), velocity_ne_m_s=(0.3, -0.7)),
+    FigureEight(size_m=12.0, period_s=45.0, center_ne_m=(-1.0, 2.5)),
+], ids=["circle", "line", "figure_eight"])
+def test_a_plain_time_gives_the_bits_of_the_array_path(ref):
+    # The ground station asks with a float every cycle (a shortcut without (1, 2) arrays).
+    t = np.random.default_rng(3).uniform(-50.0, 500.0, 200)
+    r_all, r_dot_all = ref.at(t)
+    for k, tk in enumerate(t.tolist()):
+        for plain in (tk, np.float64(tk), int(tk)):
+            r, r_dot = ref.at(plain)
+            expected_r, expected_v = ref.at(np.array([float(plain)]))
+            assert r.shape == r_dot.shape == (2,)
+            assert r.tobytes() == expected_r[0].tobytes() and r_dot.tobytes() == expected_v[0].tobytes()
+        assert ref.at(tk)[0].tobytes() == r_all[k].tobytes()
+
+
 class TestWaypoints:
     points = ((0.0, 0.0), (3.0, 4.0), (3.0, 4.0), (3.0, 10.0))  # 5 m, a repeated point, 6 m
 
@@ -260,6 +278,18 @@ class TestBiasSchedule:
         np.testing.assert_allclose(self.schedule.at(122.5)[0], 2.0 * D_SMALL)  # half way from D_SMALL to 3 D_SMALL
         np.testing.assert_array_equal(self.schedule.at(1e6)[0], 3 * D_SMALL)
         assert self.schedule.n == 4
+
+    def test_a_plain_time_gives_the_bits_of_the_array_path(self):
+        # A number outside the blends takes the steady shortcut; inside one, the array code.
+        t = np.array([-1.0, 0.0, 59.999, 60.0, 65.0, 70.0, 99.0, 100.0, 110.0, 120.0, 124.0, 125.0, 1e6, math.nan])
+        d_all, d_dot_all = self.schedule.at(t)
+        for k, tk in enumerate(t.tolist()):
+            d, d_dot = self.schedule.at(tk)
+            assert d.shape == d_dot.shape == (4, 2) and d.flags.writeable and d_dot.flags.writeable
+            assert d.tobytes() == d_all[k].tobytes() and d_dot.tobytes() == d_dot_all[k].tobytes(), tk
+        d, _ = self.schedule.at(0.0)
+        d += 1.0  # a fresh array each call: the schedule's own biases stay as they were
+        np.testing.assert_array_equal(self.schedule.at(0.0)[0], D_SMALL)
 
     @pytest.mark.parametrize("initial, changes, message", [
         (np.zeros((4, 3)), [], r"initial biases must have shape \(N, 2\), got \(4, 3\)"),
