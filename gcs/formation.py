@@ -673,7 +673,7 @@ def _formation_step_fused(p_ne_m, v_ne_m_s, biases, leaders, r_ne_m, r_dot_ne_m_
         previous.dst if previous is not None else _NO_PAIRS, previous.src if previous is not None else _NO_PAIRS,
         previous is not None, rates, use_rates, _MODE_CODES[params.neighbor_mode], float(params.sensing_range_m),
         float(params.hysteresis_margin_m), float(params.stale_after_s), bool(params.extrapolate), feedforward,
-        with_metrics)
+        bool(with_metrics))
     if negative_age:
         _ages(ages_s, n)  # raises, with the message of the numpy path
     adjacency = previous if same else Adjacency(n, dst, src)
