@@ -22,7 +22,8 @@ mask, formation_step with metrics, and the target latching. The station is fed a
 sequence of snapshots (the fleet drifting a few cm around its places, data 0-60 ms old, the neighbour
 graph steady as in the shipped scenarios' flights); N = 4 is scenarios/paper_4_circle.toml, other
 sizes are tools/fleet_scenario.py grids. Reported in microseconds per cycle, next to the law alone
-(formation_step on the same snapshots, the baseline column of the first table).
+(formation_step with r(t) on the same snapshots) as flights run it and through the numpy code (the
+baseline: what every fleet ran before the compiled small-fleet path, gcs/formation_kernel.py).
 
 Each figure is the best of --repeats batches (the least disturbed by other load; the machine is
 shared, compare ratios rather than absolute times across machines). Before timing, both neighbour
@@ -40,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from gcs.fleet import PX4, Fleet, VehicleTrack
-from gcs.formation import LawParams, formation_step, generate, neighbor_sets
+from gcs.formation import NAIVE_MAX_N, LawParams, formation_step, generate, neighbor_sets
 from gcs.mission import READY
 from gcs.references import Circle
 from gcs.scenario import from_dict, load
@@ -169,15 +170,20 @@ def bench_station(n: int, repeats: int, budget_s: float = 0.3) -> dict:
         clock.now_s = t
         station._formation(p, v, age)
 
-    def law_only():
-        t, p, v, age = cycles[state["k"] % SNAPSHOTS]
-        state["k"] += 1
-        r, r_dot = reference.at(t)
-        state["adjacency"] = formation_step(p, v, biases, leaders, r, r_dot, params,
-                                            previous_adjacency=state["adjacency"], ages_s=age).adjacency
+    def law(method: str):
+        def run():
+            t, p, v, age = cycles[state["k"] % SNAPSHOTS]
+            state["k"] += 1
+            r, r_dot = reference.at(t)
+            state["adjacency"] = formation_step(p, v, biases, leaders, r, r_dot, params, method=method,
+                                                previous_adjacency=state["adjacency"], ages_s=age).adjacency
+        return run
 
+    # The numpy code's own choice of neighbour search ("auto" before the compiled small-fleet path).
+    numpy_method = "naive" if n <= NAIVE_MAX_N else "kdtree"
     row: dict = {"n": n}
-    for name, fn in (("law_us", law_only), ("station_us", station_step)):
+    for name, fn in (("law_numpy_us", law(numpy_method)), ("law_us", law("auto")), ("station_us", station_step)):
+        state["adjacency"] = None
         for _ in range(SNAPSHOTS):  # warm-up: one pass over the snapshots (caches, first calls)
             fn()
         t0 = time.perf_counter()
@@ -193,10 +199,11 @@ def main_station(sizes: list[int], repeats: int, json_path: str | None) -> int:
     rows = [bench_station(n, repeats) for n in sizes]
     print(f"ground station formation step (GroundStation._formation), {SNAPSHOTS} drifting snapshots, "
           f"best of {repeats}; us per cycle")
-    print(f"{'N':>6}{'edges':>7}{'formation_step':>16}{'station step':>14}")
+    print(f"{'N':>6}{'edges':>7}{'law numpy':>11}{'law':>9}{'station step':>14}")
     for r in rows:
-        print(f"{r['n']:>6}{r['edges']:>7}{r['law_us']:>16.1f}{r['station_us']:>14.1f}")
-    print("formation_step: the law with metrics alone (baseline); station step: all of _formation")
+        print(f"{r['n']:>6}{r['edges']:>7}{r['law_numpy_us']:>11.1f}{r['law_us']:>9.1f}{r['station_us']:>14.1f}")
+    print("law: formation_step with metrics and r(t) (numpy: the numpy path, the baseline; else as flights run "
+          "it, compiled up to 64 vehicles); station step: all of _formation")
     if json_path:
         with open(json_path, "w") as f:
             json.dump({"snapshots": SNAPSHOTS, "repeats": repeats, "results": rows}, f, indent=2)
