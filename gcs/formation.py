@@ -337,6 +337,11 @@ def _pair_distance(pts: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     return np.sqrt(dx * dx + dy * dy)
 
 
+# Stand-ins for the compiled kernels' inputs that a call does not use (they take arrays, never None).
+_NO_POINTS = np.zeros((0, 2))
+_NO_AGES = np.empty(0)
+
+
 # np.take along axis 0 is several times faster than fancy indexing rows of an (N, 2) array.
 def _rows(a: np.ndarray, index: np.ndarray) -> np.ndarray:
     return np.take(a, index, axis=0)
@@ -427,7 +432,7 @@ class Targets:
 def generate(p_ne_m: np.ndarray, v_ne_m_s: np.ndarray | None, biases: np.ndarray, leaders: np.ndarray,
              r_ne_m: np.ndarray, r_dot_ne_m_s: np.ndarray, adjacency: Adjacency, params: LawParams,
              ages_s: np.ndarray | None = None, *,
-             bias_rates_ne_m_s: np.ndarray | None = None) -> Targets:
+             bias_rates_ne_m_s: np.ndarray | None = None, compiled: bool = False) -> Targets:
     """Eq. 4 for every vehicle, vectorised over the neighbour pairs.
 
     ages_s: (N,) age of the data held for each vehicle, seconds (None: all fresh). A neighbour j with
@@ -436,6 +441,7 @@ def generate(p_ne_m: np.ndarray, v_ne_m_s: np.ndarray | None, biases: np.ndarray
     bias_rates_ne_m_s: (N, 2) ḋ_i0 while biases change (gcs.biases.BiasSchedule); only used by the
     feed-forward, which is then the exact time derivative of eq. 4 for the current neighbour sets.
     v_ne_m_s may be None when neither the feed-forward nor extrapolation needs it.
+    compiled: the same sums in gcs.formation_kernel.eq4 (one call, the same bits) instead of numpy.
     """
     p_ne_m = _points("p_ne_m", p_ne_m)
     n = len(p_ne_m)
@@ -452,6 +458,17 @@ def generate(p_ne_m: np.ndarray, v_ne_m_s: np.ndarray | None, biases: np.ndarray
         raise ValueError(f"adjacency is for {adjacency.n} vehicles, positions for {n}")
 
     dst, src = adjacency.dst, adjacency.src
+    if compiled:
+        if ages_s is not None:
+            ages_s = _ages(ages_s, n)
+        rates = bias_rates_ne_m_s is not None and feedforward
+        count, p_target, v_target, has_target = formation_kernel.eq4(
+            p_ne_m, v_ne_m_s if need_v else _NO_POINTS, biases, leaders, r_ne_m,
+            _vector2("r_dot_ne_m_s", r_dot_ne_m_s) if feedforward else _NO_AGES,
+            ages_s if ages_s is not None else _NO_AGES, ages_s is not None, dst, src,
+            _points("bias_rates_ne_m_s", bias_rates_ne_m_s, n) if rates else _NO_POINTS, rates,
+            float(params.stale_after_s), bool(params.extrapolate), feedforward)
+        return Targets(p_target_ne_m=p_target, v_target_ne_m_s=v_target, has_target=has_target, n_neighbors=count)
     if ages_s is not None:
         ages_s = _ages(ages_s, n)
         fresh = ages_s.take(src) <= params.stale_after_s  # NaN age compares False: dropped
@@ -624,7 +641,7 @@ def formation_step(p_ne_m: np.ndarray, v_ne_m_s: np.ndarray | None, biases: np.n
     if previous_adjacency is not None and adjacency == previous_adjacency:
         adjacency = previous_adjacency  # the same sets: keep the object and what is known about it
     targets = generate(p_ne_m, v_ne_m_s, biases, leaders, r_ne_m, r_dot_ne_m_s, adjacency, params, ages_s,
-                       bias_rates_ne_m_s=bias_rates_ne_m_s)
+                       bias_rates_ne_m_s=bias_rates_ne_m_s, compiled=method == "auto")
     metrics = None
     if with_metrics:
         metrics = graph_metrics.cycle_metrics(p_ne_m, biases, leaders, r_ne_m, adjacency, targets.has_target,
@@ -635,7 +652,6 @@ def formation_step(p_ne_m: np.ndarray, v_ne_m_s: np.ndarray | None, biases: np.n
 
 _MODE_CODES = {"sensing": formation_kernel.MODE_SENSING, "hysteresis": formation_kernel.MODE_HYSTERESIS,
                "fixed": formation_kernel.MODE_FIXED}
-_NO_POINTS = np.zeros((0, 2))
 _NO_PAIRS = np.empty(0, np.intp)
 
 
@@ -686,7 +702,6 @@ def _formation_step_fused(p_ne_m, v_ne_m_s, biases, leaders, r_ne_m, r_dot_ne_m_
     return FormationCycle(adjacency=adjacency, targets=targets, valid=usable, metrics=metrics, params=params)
 
 
-_NO_AGES = np.empty(0)
 _VALID_ALL = [np.ones(k, dtype=bool) for k in range(formation_kernel.FUSED_MAX_N + 1)]
 for _mask_all in _VALID_ALL:
     _mask_all.setflags(write=False)

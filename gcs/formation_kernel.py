@@ -94,6 +94,70 @@ _SIGNATURE = types.Tuple((
 )
 
 
+_EQ4_SIGNATURE = types.Tuple((types.intp[:], types.float64[:, :], types.float64[:, :], types.boolean[:]))(
+    _F2, _F2, _F2, _B1, _F1, _F1,         # p, v, biases, leaders, r, r_dot
+    _F1, types.boolean, _I1, _I1,          # ages, use_ages, dst, src
+    _F2, types.boolean,                    # bias rates, use_rates
+    types.float64, types.boolean, types.boolean,  # stale_after_s, extrapolate, feedforward
+)
+
+
+@_jit(_EQ4_SIGNATURE)
+def eq4(p, v, biases, leaders, r, r_dot, ages, use_ages, dst, src, rates, use_rates, stale_after_s, extrapolate,
+        feedforward):
+    """gcs.formation.generate over the directed pairs (dst[k] <- src[k]): (count, p_target, v_target,
+    has_target). Sums run over the pairs in their order, per vehicle, from 0.0, as np.bincount does."""
+    n = p.shape[0]
+    count = np.zeros(n, np.intp)
+    sums = np.zeros((n, 4))  # Σx, Σy, Σvx, Σvy
+    for k in range(dst.shape[0]):
+        i = dst[k]
+        j = src[k]
+        if use_ages and not ages[j] <= stale_after_s:  # NaN: stale
+            continue
+        xj = p[j, 0]
+        yj = p[j, 1]
+        if use_ages and extrapolate:
+            xj = xj + v[j, 0] * ages[j]
+            yj = yj + v[j, 1] * ages[j]
+        sums[i, 0] += (xj + biases[i, 0]) - biases[j, 0]
+        sums[i, 1] += (yj + biases[i, 1]) - biases[j, 1]
+        if feedforward:
+            if use_rates:
+                sums[i, 2] += (v[j, 0] + rates[i, 0]) - rates[j, 0]
+                sums[i, 3] += (v[j, 1] + rates[i, 1]) - rates[j, 1]
+            else:
+                sums[i, 2] += v[j, 0]
+                sums[i, 3] += v[j, 1]
+        count[i] += 1
+    p_target = np.empty((n, 2))
+    v_target = np.zeros((n, 2))
+    has_target = np.empty(n, np.bool_)
+    for i in range(n):
+        c = count[i]
+        lead = leaders[i]
+        has_target[i] = lead or c > 0
+        if lead:
+            p_target[i, 0] = ((sums[i, 0] + r[0]) + biases[i, 0]) / (c + 1)
+            p_target[i, 1] = ((sums[i, 1] + r[1]) + biases[i, 1]) / (c + 1)
+        elif c > 0:
+            p_target[i, 0] = sums[i, 0] / c
+            p_target[i, 1] = sums[i, 1] / c
+        else:
+            p_target[i, 0] = p[i, 0]
+            p_target[i, 1] = p[i, 1]
+        if feedforward and has_target[i]:
+            if lead:
+                own_x = r_dot[0] + rates[i, 0] if use_rates else r_dot[0]
+                own_y = r_dot[1] + rates[i, 1] if use_rates else r_dot[1]
+                v_target[i, 0] = (sums[i, 2] + own_x) / (c + 1)
+                v_target[i, 1] = (sums[i, 3] + own_y) / (c + 1)
+            else:
+                v_target[i, 0] = sums[i, 2] / c
+                v_target[i, 1] = sums[i, 3] / c
+    return count, p_target, v_target, has_target
+
+
 @_jit(_SIGNATURE)
 def fused_cycle(p, v, biases, leaders, r, r_dot, ages, use_ages, valid, prev_dst, prev_src, has_prev,
                 rates, use_rates, mode, d, margin, stale_after_s, extrapolate, feedforward, metrics):
@@ -165,58 +229,8 @@ def fused_cycle(p, v, biases, leaders, r, r_dot, ages, use_ages, valid, prev_dst
                 same = False
                 break
 
-    # ---- eq. 4 and the feed-forward, neighbours in increasing index as np.bincount adds them
-    count = np.zeros(n, np.intp)
-    p_target = np.empty((n, 2))
-    v_target = np.zeros((n, 2))
-    has_target = np.empty(n, np.bool_)
-    for i in range(n):
-        sx = 0.0
-        sy = 0.0
-        svx = 0.0
-        svy = 0.0
-        c = 0
-        for j in range(n):
-            if not linked[i, j]:
-                continue
-            if use_ages and not ages[j] <= stale_after_s:
-                continue
-            xj = p[j, 0]
-            yj = p[j, 1]
-            if use_ages and extrapolate:
-                xj = xj + v[j, 0] * ages[j]
-                yj = yj + v[j, 1] * ages[j]
-            sx += (xj + biases[i, 0]) - biases[j, 0]
-            sy += (yj + biases[i, 1]) - biases[j, 1]
-            if feedforward:
-                if use_rates:
-                    svx += (v[j, 0] + rates[i, 0]) - rates[j, 0]
-                    svy += (v[j, 1] + rates[i, 1]) - rates[j, 1]
-                else:
-                    svx += v[j, 0]
-                    svy += v[j, 1]
-            c += 1
-        count[i] = c
-        lead = leaders[i]
-        has_target[i] = lead or c > 0
-        if lead:
-            p_target[i, 0] = ((sx + r[0]) + biases[i, 0]) / (c + 1)
-            p_target[i, 1] = ((sy + r[1]) + biases[i, 1]) / (c + 1)
-        elif c > 0:
-            p_target[i, 0] = sx / c
-            p_target[i, 1] = sy / c
-        else:
-            p_target[i, 0] = p[i, 0]
-            p_target[i, 1] = p[i, 1]
-        if feedforward and has_target[i]:
-            if lead:
-                own_x = r_dot[0] + rates[i, 0] if use_rates else r_dot[0]
-                own_y = r_dot[1] + rates[i, 1] if use_rates else r_dot[1]
-                v_target[i, 0] = (svx + own_x) / (c + 1)
-                v_target[i, 1] = (svy + own_y) / (c + 1)
-            else:
-                v_target[i, 0] = svx / c
-                v_target[i, 1] = svy / c
+    count, p_target, v_target, has_target = eq4(p, v, biases, leaders, r, r_dot, ages, use_ages, dst, src, rates,
+                                                use_rates, stale_after_s, extrapolate, feedforward)
 
     # ---- metrics: formation errors, their RMS and maximum, minimum separation
     errors = np.full(n, nan)

@@ -206,9 +206,9 @@ def _fleet(seed: int, n: int, density_m: float = 2.0, lattice: bool = False):
 
 
 @st.composite
-def fleets(draw, max_n: int = 40, lattice: bool | None = None):
+def fleets(draw, max_n: int = 40, lattice: bool | None = None, min_n: int = 1):
     seed = draw(st.integers(0, 2**32 - 1))
-    n = draw(st.integers(1, max_n))
+    n = draw(st.integers(min_n, max_n))
     lattice = draw(st.booleans()) if lattice is None else lattice
     rng, p, v, biases, leaders = _fleet(seed, n, lattice=lattice)
     mode = draw(st.sampled_from(MODES))
@@ -295,6 +295,15 @@ def test_compiled_small_fleet_path_gives_the_bits_of_the_numpy_path(f, n_lost):
     without = formation_step(*args, with_metrics=False, **kw)
     assert without.metrics is None
     _assert_same_bits(without.targets, numpy_path.targets)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(fleets(min_n=FUSED_MAX_N + 1, max_n=2 * FUSED_MAX_N))
+def test_larger_fleets_compiled_eq4_gives_the_bits_of_numpy(f):
+    # Above FUSED_MAX_N, "auto" searches neighbours with numpy and sums eq. 4 in the compiled eq4.
+    args = (f["p"], f["v"], f["biases"], f["leaders"], f["r"], f["r_dot"], f["params"])
+    kw = dict(previous_adjacency=f["previous"], ages_s=f["ages"], valid=f["valid"], bias_rates_ne_m_s=f["rates"])
+    _assert_same_bits(formation_step(*args, **kw), formation_step(*args, method="kdtree", **kw))
 
 
 def test_compiled_path_checks_its_inputs_as_the_numpy_path():
