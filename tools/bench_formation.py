@@ -21,7 +21,8 @@ flight runs it every setpoint cycle: r(t) and the biases at t, leader failover, 
 mask, formation_step with metrics, and the target latching. The station is fed a flight-like
 sequence of snapshots (the fleet drifting a few cm around its places, data 0-60 ms old, the neighbour
 graph steady as in the shipped scenarios' flights); N = 4 is scenarios/paper_4_circle.toml, other
-sizes are tools/fleet_scenario.py grids. Reported in microseconds per cycle, next to the law alone
+sizes are tools/fleet_scenario.py grids. Reported in microseconds of CPU time per cycle (the
+machine is shared: CPU time is what other load disturbs least), next to the law alone
 (formation_step with r(t) on the same snapshots) as flights run it and through the numpy code (the
 baseline: what every fleet ran before the compiled small-fleet path, gcs/formation_kernel.py).
 
@@ -69,13 +70,13 @@ def make_fleet(n: int, seed: int = 0):
     return p, v, biases, leaders, r, r_dot
 
 
-def best_ms_per_cycle(fn, cycles: int, repeats: int) -> float:
+def best_ms_per_cycle(fn, cycles: int, repeats: int, clock=time.perf_counter) -> float:
     best = math.inf
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         for _ in range(cycles):
             fn()
-        best = min(best, (time.perf_counter() - t0) / cycles)
+        best = min(best, (clock() - t0) / cycles)
     return best * 1e3
 
 
@@ -190,7 +191,7 @@ def bench_station(n: int, repeats: int, budget_s: float = 0.3) -> dict:
         fn()
         once = time.perf_counter() - t0
         batch = max(SNAPSHOTS, min(20 * SNAPSHOTS, int(budget_s / max(once, 1e-7))))
-        row[name] = best_ms_per_cycle(fn, batch, repeats) * 1e3
+        row[name] = best_ms_per_cycle(fn, batch, repeats, time.process_time) * 1e3
     row["edges"] = station.adjacency.n_edges
     return row
 
@@ -198,7 +199,7 @@ def bench_station(n: int, repeats: int, budget_s: float = 0.3) -> dict:
 def main_station(sizes: list[int], repeats: int, json_path: str | None) -> int:
     rows = [bench_station(n, repeats) for n in sizes]
     print(f"ground station formation step (GroundStation._formation), {SNAPSHOTS} drifting snapshots, "
-          f"best of {repeats}; us per cycle")
+          f"best of {repeats}; CPU us per cycle")
     print(f"{'N':>6}{'edges':>7}{'law numpy':>11}{'law':>9}{'station step':>14}")
     for r in rows:
         print(f"{r['n']:>6}{r['edges']:>7}{r['law_numpy_us']:>11.1f}{r['law_us']:>9.1f}{r['station_us']:>14.1f}")
