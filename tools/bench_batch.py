@@ -11,7 +11,9 @@ doing all packing and parsing (MAVFORMATION_CODEC=pymavlink), the baseline in th
 
 Reported: simulated seconds, the wall time of the flight (setup, flight and logs, after imports),
 the setup alone (fleet kernels loaded, links opened), and the real-time factor = simulated time /
-wall time (RTF/CPU: per second of the process's CPU time, what an idle machine would give). Targets: 100x for the paper's 4 UAVs, 5x for 100.
+wall time (RTF/CPU: per second of the process's CPU time, what an idle machine would give; RTF e2e:
+per second of the whole `formation batch`-like process, interpreter start and imports included, what
+a user waits for). Targets: 100x for the paper's 4 UAVs, 5x for 100.
 """
 from __future__ import annotations
 
@@ -21,6 +23,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -53,11 +56,17 @@ def run_one(n: int, formation_s: float, codec: str) -> dict:
     else:
         env.pop("MAVFORMATION_CODEC", None)
     with tempfile.TemporaryDirectory(prefix="bench-batch-") as tmp:
+        t0 = time.perf_counter()
         proc = subprocess.run([sys.executable, "-c", _CHILD, str(n), str(formation_s), str(Path(tmp) / "run")],
                               cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
+        process_wall_s = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"batch run N={n} ({codec}) failed: {proc.stderr.strip()[-800:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    # What a user waits for: interpreter start, imports (numba, pymavlink, numpy), setup, flight, logs.
+    result["process_wall_s"] = process_wall_s
+    result["rtf_end_to_end"] = result["sim_s"] / process_wall_s
+    return result
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     rows = []
-    print("    N   sim s   wall s  setup s     RTF  RTF/CPU  target   pymavlink RTF  speed-up  phase  formation RMS")
+    print("    N   sim s   wall s  setup s     RTF  RTF/CPU  RTF e2e  target   pymavlink RTF  speed-up  phase  formation RMS")
     for n in args.sizes:
         ours = run_one(n, args.formation_s, "ours")
         base = None if args.no_baseline else run_one(n, args.formation_s, "pymavlink")
@@ -76,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
         target = TARGETS.get(n)
         print(f"{n:5} {ours['sim_s']:7.1f} {ours['wall_s']:8.2f} {ours['setup_s']:8.2f} {ours['rtf']:7.1f}"
-              f" {ours['rtf_cpu']:8.1f}"
+              f" {ours['rtf_cpu']:8.1f} {ours['rtf_end_to_end']:8.1f}"
               f"  {target if target else '-':>6}  {base['rtf'] if base else float('nan'):14.1f}"
               f"  {ours['rtf'] / base['rtf'] if base else float('nan'):8.2f}  {ours['phase']:>5}"
               f"  {ours['formation_rms_error_m']}", flush=True)
