@@ -59,9 +59,11 @@ class VehicleTrack:
     first_heard_s: float = math.nan
     last_heard_s: float = -math.inf
     last_position_s: float = -math.inf
-    p_local_ned_m: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
-    v_ned_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    attitude_rad: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # The latest telemetry as plain floats (the receive path runs thousands of times a second);
+    # p_local_ned_m, v_ned_m_s and attitude_rad below give them as arrays.
+    position_local_ned_m: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    velocity_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    attitude_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)  # roll, pitch, yaw
     offset_ned_m: np.ndarray | None = None  # local origin in the common frame
     offset_source: str | None = None  # "spawn", "gps_origin", "home"
     origin_geo: tuple[float, float, float] | None = None  # (lat, lon, alt AMSL) of its local origin
@@ -81,8 +83,40 @@ class VehicleTrack:
 
     @property
     def mode(self) -> str:
-        autopilot = {PX4: mavlink.MAV_AUTOPILOT_PX4, ARDUPILOT: mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA}.get(self.profile, 0)
-        return modes.mode_name(autopilot, self.custom_mode)
+        return _mode_name(self.profile, self.custom_mode)
+
+    @property
+    def p_local_ned_m(self) -> np.ndarray:
+        return self._as_array("_p_array", self.position_local_ned_m)
+
+    @p_local_ned_m.setter
+    def p_local_ned_m(self, value) -> None:
+        self.position_local_ned_m = _three_floats(value)
+
+    @property
+    def v_ned_m_s(self) -> np.ndarray:
+        return self._as_array("_v_array", self.velocity_ned_m_s)
+
+    @v_ned_m_s.setter
+    def v_ned_m_s(self, value) -> None:
+        self.velocity_ned_m_s = _three_floats(value)
+
+    @property
+    def attitude_rad(self) -> np.ndarray:
+        return self._as_array("_att_array", self.attitude_rpy_rad)
+
+    @attitude_rad.setter
+    def attitude_rad(self, value) -> None:
+        self.attitude_rpy_rad = _three_floats(value)
+
+    def _as_array(self, slot: str, values: tuple) -> np.ndarray:
+        """A read-only array of `values`, built once per new message (state lives in the tuples)."""
+        cached = self.__dict__.get(slot)
+        if cached is None or cached[0] is not values:
+            array = np.array(values, float)
+            array.flags.writeable = False
+            cached = self.__dict__[slot] = (values, array)
+        return cached[1]
 
     @property
     def p_common_ned_m(self) -> np.ndarray:
@@ -123,6 +157,10 @@ class Fleet:
             "STATUSTEXT": self._statustext,
             "TIMESYNC": self._timesync,
         }
+        # Per message class: (handler or None, is a HEARTBEAT), so that the receive path makes no
+        # get_type() calls; objects of other classes go by get_type() (see _dispatch_of).
+        self._dispatch = {cls: (self._handlers.get(cls.msgname), cls.msgname == "HEARTBEAT")
+                          for cls in mavlink.mavlink_map.values()}
 
     def runner_handler(self, runner) -> Callable[[list, Any], None]:
         """The on_messages callback for one link."""
@@ -132,16 +170,18 @@ class Fleet:
 
     def handle(self, msgs, source, runner) -> None:
         now = self.clock.time()
+        vehicles, dispatch = self.vehicles, self._dispatch
         for m in msgs:
-            sysid = m.get_srcSystem()
-            if m.get_srcComponent() != mavlink.MAV_COMP_ID_AUTOPILOT1 and m.get_type() != "HEARTBEAT":
+            entry = dispatch.get(m.__class__)
+            handler, heartbeat = entry if entry is not None else self._dispatch_of(m)
+            from_autopilot = m.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1
+            if not (from_autopilot or heartbeat):
                 continue
-            track = self.vehicles.get(sysid)
+            sysid = m.get_srcSystem()
+            track = vehicles.get(sysid)
             if track is None:
-                if m.get_type() != "HEARTBEAT" or m.type == mavlink.MAV_TYPE_GCS:
+                if not heartbeat or m.type == mavlink.MAV_TYPE_GCS or not from_autopilot:
                     continue  # vehicles are discovered by their autopilot's heartbeat
-                if m.get_srcComponent() != mavlink.MAV_COMP_ID_AUTOPILOT1:
-                    continue
                 track = self._discover(sysid, m, runner, source, now)
             elif source is not None and source != track.address:
                 if now - track.last_heard_s < REBIND_AFTER_S:
@@ -151,9 +191,13 @@ class Fleet:
                 track.address = source  # its old address went silent: it moved (reconnected)
                 track.runner = runner if runner is not None else track.runner
             track.last_heard_s = now
-            handler = self._handlers.get(m.get_type())
             if handler is not None:
                 handler(track, m, now)
+
+    def _dispatch_of(self, m) -> tuple[Callable | None, bool]:
+        """(handler, is a HEARTBEAT) of a message that is not of a pymavlink dialect class."""
+        msg_type = m.get_type()
+        return self._handlers.get(msg_type), msg_type == "HEARTBEAT"
 
     def _discover(self, sysid, hb, runner, source, now) -> VehicleTrack:
         track = VehicleTrack(sysid, hb.get_srcComponent(), runner, source, profile_of(hb.autopilot), first_heard_s=now)
@@ -177,31 +221,37 @@ class Fleet:
     def _heartbeat(self, t: VehicleTrack, m, now) -> None:
         if m.type == mavlink.MAV_TYPE_GCS:
             return
-        old_mode = t.mode if t.mode_history else None
-        t.profile = profile_of(m.autopilot)
-        t.mav_type, t.base_mode, t.custom_mode, t.system_status = m.type, m.base_mode, m.custom_mode, m.system_status
-        if t.mode != old_mode:
+        profile, custom_mode = profile_of(m.autopilot), m.custom_mode
+        # The mode name only changes with (profile, custom_mode): most heartbeats skip the names.
+        changed = not t.mode_history or profile != t.profile or custom_mode != t.custom_mode
+        old_mode = t.mode if changed and t.mode_history else None
+        t.profile = profile
+        t.mav_type, t.base_mode, t.custom_mode, t.system_status = m.type, m.base_mode, custom_mode, m.system_status
+        if changed and t.mode != old_mode:
             t.mode_history.append((now, t.mode))
 
     def _local_position(self, t: VehicleTrack, m, now) -> None:
-        if not (_plausible(MAX_LOCAL_M, m.x, m.y, m.z) and _plausible(MAX_SPEED_M_S, m.vx, m.vy, m.vz)):
+        x, y, z, vx, vy, vz = m.x, m.y, m.z, m.vx, m.vy, m.vz
+        if not (_plausible3(MAX_LOCAL_M, x, y, z) and _plausible3(MAX_SPEED_M_S, vx, vy, vz)):
             t.rejected["LOCAL_POSITION_NED"] += 1
             return
         # A reordering link can deliver an older position after a newer one: keep the newest
         # (a jump back of more than 10 s is a reboot, not reordering).
-        if 0 < t.position_time_boot_ms - m.time_boot_ms < 10_000:
+        time_boot_ms = m.time_boot_ms
+        if 0 < t.position_time_boot_ms - time_boot_ms < 10_000:
             t.out_of_order += 1
             return
-        t.position_time_boot_ms = m.time_boot_ms
-        t.p_local_ned_m = np.array([m.x, m.y, m.z], float)
-        t.v_ned_m_s = np.array([m.vx, m.vy, m.vz], float)
+        t.position_time_boot_ms = time_boot_ms
+        t.position_local_ned_m = (x, y, z)
+        t.velocity_ned_m_s = (vx, vy, vz)
         t.last_position_s = now
 
     def _attitude(self, t: VehicleTrack, m, now) -> None:
-        if not _plausible(100.0, m.roll, m.pitch, m.yaw):
+        roll, pitch, yaw = m.roll, m.pitch, m.yaw
+        if not _plausible3(100.0, roll, pitch, yaw):
             t.rejected["ATTITUDE"] += 1
             return
-        t.attitude_rad = np.array([m.roll, m.pitch, m.yaw], float)
+        t.attitude_rpy_rad = (roll, pitch, yaw)
 
     def _extended_sys_state(self, t: VehicleTrack, m, now) -> None:
         t.landed_state = m.landed_state
@@ -248,25 +298,56 @@ class Fleet:
         """Common-frame planar positions, velocities, altitudes and data ages for `sysids`.
 
         Vehicles never heard, or without a position or frame offset, get NaN and infinite age."""
-        n = len(sysids)
-        p = np.full((n, 2), np.nan)
-        v = np.zeros((n, 2))
-        z = np.full(n, np.nan)
-        age = np.full(n, np.inf)
-        for k, sysid in enumerate(sysids):
-            t = self.vehicles.get(sysid)
-            if t is None or t.offset_ned_m is None or not np.isfinite(t.p_local_ned_m).all():
-                continue
-            pc = t.p_common_ned_m
-            p[k] = pc[:2]
-            z[k] = pc[2]
-            v[k] = t.v_ned_m_s[:2]
-            age[k] = now - t.last_position_s
-        return p, v, z, age
+        # Rows as Python floats, one array per output at the end (float additions as numpy's).
+        nan, inf, isfinite, vehicles = math.nan, math.inf, math.isfinite, self.vehicles
+        p_rows, v_rows, z_list, age_list = [], [], [], []
+        for sysid in sysids:
+            t = vehicles.get(sysid)
+            offset = t.offset_ned_m if t is not None else None
+            if offset is not None:
+                x, y, zz = t.position_local_ned_m
+                if isfinite(x) and isfinite(y) and isfinite(zz):
+                    ox, oy, oz = offset.tolist()
+                    vx, vy, _ = t.velocity_ned_m_s
+                    p_rows.append((x + ox, y + oy))
+                    v_rows.append((vx, vy))
+                    z_list.append(zz + oz)
+                    age_list.append(now - t.last_position_s)
+                    continue
+            p_rows.append((nan, nan))
+            v_rows.append((0.0, 0.0))
+            z_list.append(nan)
+            age_list.append(inf)
+        n = len(p_rows)
+        return (np.array(p_rows, float).reshape(n, 2), np.array(v_rows, float).reshape(n, 2),
+                np.array(z_list, float), np.array(age_list, float))
 
 
 def _plausible(limit: float, *values: float) -> bool:
     return all(abs(v) <= limit for v in values)  # False for NaN and inf too
+
+
+def _plausible3(limit: float, a: float, b: float, c: float) -> bool:
+    """`_plausible` of three values, without the generator (the per-message checks)."""
+    return abs(a) <= limit and abs(b) <= limit and abs(c) <= limit
+
+
+def _three_floats(value) -> tuple[float, float, float]:
+    x, y, z = np.asarray(value, float).reshape(3).tolist()
+    return x, y, z
+
+
+_AUTOPILOT_OF_PROFILE = {PX4: mavlink.MAV_AUTOPILOT_PX4, ARDUPILOT: mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA}
+_MODE_NAMES: dict[tuple[str, int], str] = {}  # (profile, custom_mode) -> name, bounded below
+
+
+def _mode_name(profile: str, custom_mode: int) -> str:
+    name = _MODE_NAMES.get((profile, custom_mode))
+    if name is None:
+        name = modes.mode_name(_AUTOPILOT_OF_PROFILE.get(profile, 0), custom_mode)
+        if len(_MODE_NAMES) < 4096:  # custom_mode is whatever a sender put there: do not grow without end
+            _MODE_NAMES[(profile, custom_mode)] = name
+    return name
 
 
 def _on_earth(lat_e7: int, lon_e7: int) -> bool:
