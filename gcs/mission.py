@@ -33,6 +33,7 @@ ABSENT, CONFIGURING, TAKEOFF_CMD, ARMING, CLIMBING, MODE_CMD, READY, OUT, LANDIN
 # Modes in which a vehicle is landing or going home by its own decision (a failsafe): not overridden.
 SELF_LANDING_MODES = {"AUTO.LAND", "AUTO.RTL", "LAND", "RTL", "SMART_RTL"}
 STREAMING_STATES = {TAKEOFF_CMD, ARMING, CLIMBING, MODE_CMD, READY}
+STREAMING_PHASES = ("takeoff", "formation")  # fleet phases in which setpoints go out
 
 
 @dataclass
@@ -98,7 +99,8 @@ class Mission:
         if self.started_s is None:
             self.started_s = now
             self.phase_since_s = now
-        tracks = {s: fleet.vehicles.get(s) for s in self.sysids}
+        vehicles = fleet.vehicles
+        tracks = {s: vehicles.get(s) for s in self.sysids}
         if self.phase == "waiting":
             missing = [s for s, t in tracks.items() if t is None or not _has_position(t)]
             if not missing:
@@ -149,6 +151,8 @@ class Mission:
         elif vm.was_external and vm.state not in (LANDING, LANDED):
             vm.was_external = False
             self._failsafe(vm, now, "mode_change", mode=t.mode, armed=t.armed)
+        if t.statustexts_received == vm.statustexts_seen:
+            return  # nothing new (the common case: no copy of the deque)
         new = min(t.statustexts_received - vm.statustexts_seen, len(t.statustexts))
         vm.statustexts_seen = t.statustexts_received
         for _, _, text in list(t.statustexts)[len(t.statustexts) - new:]:
@@ -169,8 +173,11 @@ class Mission:
     def _step_vehicle(self, vm: VehicleMission, t: VehicleTrack, now: float, runner) -> None:
         if runner is None:
             return
-        done = all(p.done for p in vm.pending)
-        failed = [p.result for p in vm.pending if p.done and not p.result.accepted]
+        if vm.pending:
+            done = all(p.done for p in vm.pending)
+            failed = [p.result for p in vm.pending if p.done and not p.result.accepted]
+        else:
+            done, failed = True, []
         if vm.state == ABSENT:
             self._discover(vm, t, now, runner)
         elif vm.state == CONFIGURING and done:
@@ -181,7 +188,7 @@ class Mission:
                                 t.system_id)
             if t.profile != ARDUPILOT and _home_amsl(t) is None:
                 return  # PX4's takeoff altitude is AMSL: wait for GLOBAL_POSITION_INT / HOME_POSITION
-            x, y, _ = t.p_local_ned_m
+            x, y, _ = t.position_local_ned_m
             vm.hold_local_ned = [float(x), float(y), -self.altitude_m]
             self._begin_step(vm, t, now, runner, 0)
         elif vm.state in STEP_STATES:
@@ -278,7 +285,7 @@ class Mission:
 
     def streaming(self, sysid: int) -> bool:
         """Whether setpoints go to this vehicle now."""
-        return self.vehicles[sysid].state in STREAMING_STATES and self.phase in ("takeoff", "formation")
+        return self.vehicles[sysid].state in STREAMING_STATES and self.phase in STREAMING_PHASES
 
 
 # ---------------------------------------------------------------------- the takeoff sequences
@@ -306,7 +313,7 @@ def _cmd_mode(m: Mission, vm: VehicleMission, t: VehicleTrack, now: float, runne
 
 
 def _at_altitude(m: Mission, t: VehicleTrack) -> bool:
-    return t.p_local_ned_m[2] <= -(m.altitude_m - ALTITUDE_REACHED_M)
+    return t.position_local_ned_m[2] <= -(m.altitude_m - ALTITUDE_REACHED_M)
 
 
 def _mode_confirmed(m: Mission, t: VehicleTrack) -> bool:
@@ -345,8 +352,8 @@ def _has_position(t: VehicleTrack) -> bool:
 def _home_amsl(t: VehicleTrack) -> float | None:
     if t.home_geo is not None:
         return t.home_geo[2]
-    if t.global_geo is not None and math.isfinite(t.p_local_ned_m[2]):
-        return t.global_geo[2] + float(t.p_local_ned_m[2])  # AMSL minus height above the local origin
+    if t.global_geo is not None and math.isfinite(t.position_local_ned_m[2]):
+        return t.global_geo[2] + float(t.position_local_ned_m[2])  # AMSL minus height above the local origin
     return None
 
 

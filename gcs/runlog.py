@@ -40,6 +40,9 @@ VEHICLE_COLUMNS = ["t_s", "phase", "formation_t_s", "sysid", "role", "x_m", "y_m
 CYCLE_COLUMNS = ["t_s", "phase", "formation_t_s", "r_x_m", "r_y_m", "rms_error_m", "max_error_m", "n_edges",
                  "n_components", "n_leaderless_components", "algebraic_connectivity", "min_separation_m",
                  "edges_added", "edges_broken", "n_without_target"]
+ROWS_PER_WRITE = 256  # table rows buffered before they go to the file (flush/close drain them)
+ATTITUDES_PER_PASS = 4096  # attitude samples buffered before the tilt maxima are brought up to date
+_RAD2DEG = 180.0 / math.pi  # the factor np.degrees multiplies by: the same rounding
 
 
 def _fmt(value, digits: int = 4):
@@ -85,12 +88,48 @@ class RunRecorder:
         self._max_components: int | None = None
         self.edge_breaks = 0
         self.edge_additions = 0
-        self.max_roll_deg = np.zeros(n)
-        self.max_pitch_deg = np.zeros(n)
-        self.max_tilt_deg = np.zeros(n)
+        self._max_roll_deg = np.zeros(n)
+        self._max_pitch_deg = np.zeros(n)
+        self._max_tilt_deg = np.zeros(n)
+        # Formation-phase attitudes not yet in the maxima: vehicle indices and (roll, pitch) in rad.
+        self._attitude_index: list[int] = []
+        self._attitude_rp_rad: list[tuple[float, float]] = []
         self.setpoints_at_formation_start: int | None = None
         self.setpoints_at_formation_end: int | None = None
         self._n = 0
+        self._pending = {"metrics.csv": [], "formation.csv": []}  # rows not yet handed to the writer
+        self._neighbor_key = None  # (adjacency, sysids) whose neighbour strings are cached
+        self._neighbor_strings: list[str] = []
+
+    # The attitude maxima over the formation phase, up to date whenever read.
+    @property
+    def max_roll_deg(self) -> np.ndarray:
+        self._update_attitude_maxima()
+        return self._max_roll_deg
+
+    @property
+    def max_pitch_deg(self) -> np.ndarray:
+        self._update_attitude_maxima()
+        return self._max_pitch_deg
+
+    @property
+    def max_tilt_deg(self) -> np.ndarray:
+        self._update_attitude_maxima()
+        return self._max_tilt_deg
+
+    def _update_attitude_maxima(self) -> None:
+        """Fold the buffered attitudes into the maxima: one numpy pass for many cycles (maxima do
+        not depend on the grouping, and each value goes through the same element-wise steps)."""
+        if not self._attitude_index:
+            return
+        index = np.array(self._attitude_index, dtype=np.intp)
+        att_deg = np.degrees(np.array(self._attitude_rp_rad, float).reshape(-1, 2))
+        self._attitude_index, self._attitude_rp_rad = [], []
+        roll, pitch = np.abs(att_deg[:, 0]), np.abs(att_deg[:, 1])
+        tilt = np.degrees(np.arccos(np.clip(np.cos(np.radians(roll)) * np.cos(np.radians(pitch)), -1.0, 1.0)))
+        np.maximum.at(self._max_roll_deg, index, roll)
+        np.maximum.at(self._max_pitch_deg, index, pitch)
+        np.maximum.at(self._max_tilt_deg, index, tilt)
 
     def _open(self, name: str, columns: list[str]):
         f = open(self.run_dir / name, "w", newline="")
@@ -99,36 +138,38 @@ class RunRecorder:
         writer.writerow(columns)
         return writer
 
-    def _write(self, name: str, writer, row: list) -> None:
-        if self.guard is None:
-            writer.writerow(row)
-        else:
-            self.guard.call(name, writer.writerow, row)
-
     def _write_rows(self, name: str, writer, rows: list) -> None:
         if self.guard is None:
             writer.writerows(rows)
         else:
             self.guard.call(name, writer.writerows, rows)
 
+    def _drain(self) -> None:
+        """Hand every buffered row to its writer (through the guard, as each write)."""
+        for name, writer in (("metrics.csv", self._vehicle_csv), ("formation.csv", self._cycle_csv)):
+            rows = self._pending[name]
+            if rows and writer is not None:
+                self._pending[name] = []
+                self._write_rows(name, writer, rows)
+
     def cycle(self, station, now: float, p, z, age) -> None:
         self._n += 1
         mission = station.mission
+        phase = mission.phase
         t_run = now - (mission.started_s or now)
         ft = station.formation_time_s
-        formation = mission.phase == "formation"
+        formation = phase == "formation"
         cyc = station.last_cycle if formation else None
         metrics = cyc.metrics if cyc is not None else None
         sysids = station.sysids
         tracks = station.fleet.tracks(sysids)
         heard = [k for k, t in enumerate(tracks) if t is not None]
-        att_deg = np.degrees(np.array([tracks[k].attitude_rad[:2] for k in heard], float).reshape(-1, 2))
+        attitudes = [tracks[k].attitude_rpy_rad for k in heard]
         if formation and heard:
-            roll, pitch = np.abs(att_deg[:, 0]), np.abs(att_deg[:, 1])
-            tilt = np.degrees(np.arccos(np.clip(np.cos(np.radians(roll)) * np.cos(np.radians(pitch)), -1.0, 1.0)))
-            self.max_roll_deg[heard] = np.maximum(self.max_roll_deg[heard], roll)
-            self.max_pitch_deg[heard] = np.maximum(self.max_pitch_deg[heard], pitch)
-            self.max_tilt_deg[heard] = np.maximum(self.max_tilt_deg[heard], tilt)
+            self._attitude_index += heard
+            self._attitude_rp_rad += [(a[0], a[1]) for a in attitudes]
+            if len(self._attitude_index) >= ATTITUDES_PER_PASS:
+                self._update_attitude_maxima()
         if formation and metrics is not None:
             if self.setpoints_at_formation_start is None:
                 self.setpoints_at_formation_start = station.setpoints_sent
@@ -138,39 +179,78 @@ class RunRecorder:
             self.edge_additions += len(metrics.edges_added)
         if self._vehicle_csv is None or (self._n - 1) % self.every:
             return
-        phase = mission.phase
         ft_out = _fmt(ft) if ft is not None else ""
         t_out = _fmt(t_run)
         if heard:
-            # Column by column: one numpy pass per quantity instead of a formatting call per cell
-            # (the table has a row per vehicle per cycle: 5,000 rows/s for 250 vehicles).
-            idx = np.array(heard)
-            target = station.targets_common[idx] if formation else np.full((len(idx), 2), np.nan)
-            errors = metrics.errors_m[idx] if metrics is not None else None
-            neighbor_lists = cyc.adjacency.to_lists() if cyc is not None else None
-            n_neighbors = cyc.targets.n_neighbors[idx].tolist() if cyc is not None else [""] * len(idx)
-            stats = [tracks[k].link_stats() for k in heard]
-            columns = zip(
-                [sysids[k] for k in heard], ["leader" if station.leaders[k] else "follower" for k in heard],
-                _fmt_column(p[idx, 0]), _fmt_column(p[idx, 1]), _fmt_column(z[idx]),
-                _fmt_column(target[:, 0]), _fmt_column(target[:, 1]),
-                _fmt_column(errors) if errors is not None else [""] * len(idx), n_neighbors,
-                [";".join(str(sysids[j]) for j in neighbor_lists[k]) for k in heard] if neighbor_lists
-                else [""] * len(idx),
-                _fmt_column(att_deg[:, 0], 3), _fmt_column(att_deg[:, 1], 3),
-                [tracks[k].mode for k in heard], [int(tracks[k].armed) for k in heard], _fmt_column(age[idx], 3),
-                [_fmt(st.loss_ratio) if st else "" for st in stats])
-            self._write_rows("metrics.csv", self._vehicle_csv, [[t_out, phase, ft_out, *row] for row in columns])
+            self._vehicle_rows(station, t_out, phase, ft_out, heard, tracks, attitudes, cyc, metrics, formation,
+                               p, z, age)
         if metrics is not None:
-            self._write("formation.csv", self._cycle_csv, [
-                t_out, phase, ft_out, _fmt(float(station.r_ne_m[0])), _fmt(float(station.r_ne_m[1])),
-                _fmt(metrics.rms_error_m), _fmt(metrics.max_error_m), metrics.n_edges, metrics.n_components,
-                metrics.n_leaderless_components, _fmt(metrics.algebraic_connectivity),
-                _fmt(metrics.min_separation_m), len(metrics.edges_added), len(metrics.edges_broken),
-                metrics.n_without_target])
+            r = station.r_ne_m
+            row = [t_out, phase, ft_out, _fmt(float(r[0])), _fmt(float(r[1])),
+                   _fmt(metrics.rms_error_m), _fmt(metrics.max_error_m), metrics.n_edges, metrics.n_components,
+                   metrics.n_leaderless_components, _fmt(metrics.algebraic_connectivity),
+                   _fmt(metrics.min_separation_m), len(metrics.edges_added), len(metrics.edges_broken),
+                   metrics.n_without_target]
         else:
-            blank = [""] * (len(CYCLE_COLUMNS) - 3)
-            self._write("formation.csv", self._cycle_csv, [t_out, phase, ft_out] + blank)
+            row = [t_out, phase, ft_out] + [""] * (len(CYCLE_COLUMNS) - 3)
+        self._append("formation.csv", row)
+
+    def _vehicle_rows(self, station, t_out, phase, ft_out, heard, tracks, attitudes, cyc, metrics, formation,
+                      p, z, age) -> None:
+        """metrics.csv rows of the vehicles heard: the cells as `_fmt` makes them, from Python floats
+        (one tolist() per quantity; the table has a row per vehicle per cycle)."""
+        sysids = station.sysids
+        p_rows, z_list, age_list = p.tolist(), z.tolist(), age.tolist()
+        targets = station.targets_common.tolist() if formation else None
+        errors = metrics.errors_m.tolist() if metrics is not None else None
+        n_neighbors = cyc.targets.n_neighbors.tolist() if cyc is not None else None
+        neighbors = self._neighbors(cyc.adjacency, sysids) if cyc is not None else None
+        leaders = np.asarray(station.leaders).tolist()
+        rows = self._pending["metrics.csv"]
+        for k, (roll, pitch, _) in zip(heard, attitudes):
+            track = tracks[k]
+            x, y = p_rows[k]
+            zk, a = z_list[k], age_list[k]
+            roll, pitch = roll * _RAD2DEG, pitch * _RAD2DEG
+            if targets is not None:
+                tx, ty = targets[k]
+                tx = round(tx, 4) if tx - tx == 0.0 else ""  # x - x is 0.0 for finite x only
+                ty = round(ty, 4) if ty - ty == 0.0 else ""
+            else:
+                tx = ty = ""
+            if errors is not None:
+                e = errors[k]
+                e = round(e, 4) if e - e == 0.0 else ""
+            else:
+                e = ""
+            stats = track.link_stats()
+            rows.append([
+                t_out, phase, ft_out, sysids[k], "leader" if leaders[k] else "follower",
+                round(x, 4) if x - x == 0.0 else "", round(y, 4) if y - y == 0.0 else "",
+                round(zk, 4) if zk - zk == 0.0 else "", tx, ty, e,
+                n_neighbors[k] if n_neighbors is not None else "", neighbors[k] if neighbors is not None else "",
+                round(roll, 3) if roll - roll == 0.0 else "", round(pitch, 3) if pitch - pitch == 0.0 else "",
+                track.mode, int(track.armed), round(a, 3) if a - a == 0.0 else "",
+                _fmt(stats.loss_ratio) if stats else ""])
+        if len(rows) >= ROWS_PER_WRITE:
+            self._drain()
+
+    def _neighbors(self, adjacency, sysids) -> list[str]:
+        """Each vehicle's neighbours as "sysid;sysid" (kept while the graph stays the same)."""
+        key = self._neighbor_key
+        if key is None or key[0] is not adjacency or key[1] is not sysids:
+            full_key = (adjacency, sysids, adjacency.n, adjacency.dst.tobytes(), adjacency.src.tobytes())
+            if key is None or key[1] is not sysids or key[2:] != full_key[2:]:
+                names = [str(s) for s in sysids]
+                self._neighbor_strings = [";".join([names[j] for j in js]) for js in adjacency.to_lists()]
+            self._neighbor_key = full_key
+        return self._neighbor_strings
+
+    def _append(self, name: str, row: list) -> None:
+        rows = self._pending[name]
+        rows.append(row)
+        if len(rows) >= ROWS_PER_WRITE:
+            self._drain()
 
     def _note_formation_cycle(self, ft: float, metrics) -> None:
         errors = metrics.errors_m.copy()
@@ -196,6 +276,7 @@ class RunRecorder:
         self._max_components = max(self._max_components or 0, int(metrics.n_components))
 
     def flush(self) -> None:
+        self._drain()
         for name, f in self._files:
             if self.guard is None:
                 f.flush()
@@ -203,6 +284,8 @@ class RunRecorder:
                 self.guard.call(name, f.flush)
 
     def close(self) -> None:
+        if self._files:
+            self._drain()
         files, self._files = self._files, []
         for name, f in files:
             if self.guard is None:

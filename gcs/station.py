@@ -22,7 +22,7 @@ from protocol.ticktiming import TickStats
 from . import formation as law
 from .failover import Failover
 from .fleet import Fleet
-from .mission import Mission
+from .mission import STREAMING_PHASES, STREAMING_STATES, Mission
 from .scenario import Scenario
 
 TIMESYNC_PERIOD_S = 1.0  # round-trip latency probe to every vehicle
@@ -139,29 +139,41 @@ class GroundStation:
                 runner.send(mavlink.MAVLink_timesync_message(0, int(now * 1e9)), sysid)
 
     def _send_setpoints(self, now: float) -> None:
+        mission = self.mission
+        if mission.phase not in STREAMING_PHASES:
+            return  # Mission.streaming is False for every vehicle
         feedforward = self.scenario.law.feedforward != "none"
         yaw = self.scenario.mission.yaw_rad
         t_ms = int(now * 1000) & 0xFFFFFFFF
-        formation = self.mission.phase == "formation"
+        # Python floats per vehicle: the same IEEE arithmetic as on the arrays, without a numpy
+        # call per vehicle (this runs for every vehicle at the setpoint rate).
+        formation = mission.phase == "formation"
+        targets = self.targets_common.tolist() if formation else None
+        velocities = self.target_vel.tolist() if formation and feedforward else None
+        down_m = -self.scenario.altitude_m
+        isfinite, vehicles, missions, runner_of = math.isfinite, self.fleet.vehicles, mission.vehicles, self.runner_of
+        message, frame = mavlink.MAVLink_set_position_target_local_ned_message, mavlink.MAV_FRAME_LOCAL_NED
         for k, sysid in enumerate(self.sysids):
-            if not self.mission.streaming(sysid):
+            vm = missions[sysid]
+            if vm.state not in STREAMING_STATES:
                 continue
-            track = self.fleet.vehicles.get(sysid)
-            vm = self.mission.vehicles[sysid]
-            runner = self.runner_of(track) if track is not None else None
+            track = vehicles.get(sysid)
+            runner = runner_of(track) if track is not None else None
             if runner is None or track.offset_ned_m is None or vm.hold_local_ned is None:
                 continue
-            if formation and np.isfinite(self.targets_common[k]).all():
-                local = self.targets_common[k] - track.offset_ned_m[:2]
-                x, y = float(local[0]), float(local[1])
-                vx, vy = (float(self.target_vel[k, 0]), float(self.target_vel[k, 1])) if feedforward else (0.0, 0.0)
-                mask = MASK_POSITION_VELOCITY if feedforward else MASK_POSITION
+            ox, oy, oz = track.offset_ned_m.tolist()
+            if formation and isfinite(targets[k][0]) and isfinite(targets[k][1]):
+                x, y = targets[k][0] - ox, targets[k][1] - oy
+                if feedforward:
+                    vx, vy = velocities[k]
+                    mask = MASK_POSITION_VELOCITY
+                else:
+                    vx = vy = 0.0
+                    mask = MASK_POSITION
             else:
                 x, y, _ = vm.hold_local_ned
                 vx = vy = 0.0
                 mask = MASK_POSITION
-            z = -self.scenario.altitude_m - float(track.offset_ned_m[2])
-            runner.send(mavlink.MAVLink_set_position_target_local_ned_message(
-                t_ms, sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, mask, x, y, z, vx, vy, 0.0, 0.0, 0.0, 0.0, yaw, 0.0),
-                sysid)
+            runner.send(message(t_ms, sysid, 1, frame, mask, x, y, down_m - oz, vx, vy, 0.0, 0.0, 0.0, 0.0, yaw, 0.0),
+                        sysid)
             self.setpoints_sent += 1
