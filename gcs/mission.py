@@ -173,11 +173,13 @@ class Mission:
     def _step_vehicle(self, vm: VehicleMission, t: VehicleTrack, now: float, runner) -> None:
         if runner is None:
             return
-        if vm.pending:
-            done = all(p.done for p in vm.pending)
-            failed = [p.result for p in vm.pending if p.done and not p.result.accepted]
-        else:
-            done, failed = True, []
+        done, failed = True, []  # every pending command answered; the answers that refused
+        for pending in vm.pending:
+            result = pending.result
+            if result is None:
+                done = False
+            elif not result.accepted:
+                failed.append(result)
         if vm.state == ABSENT:
             self._discover(vm, t, now, runner)
         elif vm.state == CONFIGURING and done:

@@ -18,9 +18,10 @@ class ProgressPrinter:
 
     def __call__(self, station, now: float) -> None:
         mission = station.mission
-        for t, text in mission.events[self._events_seen:]:
-            print(f"{self.prefix}: t={t - (mission.started_s or 0):7.1f} s  {text}", file=self.stream, flush=True)
-        self._events_seen = len(mission.events)
+        if len(mission.events) > self._events_seen:  # most cycles: nothing new, no copy of the list
+            for t, text in mission.events[self._events_seen:]:
+                print(f"{self.prefix}: t={t - (mission.started_s or 0):7.1f} s  {text}", file=self.stream, flush=True)
+            self._events_seen = len(mission.events)
         if now - self._last_s < self.every_s:
             return
         self._last_s = now

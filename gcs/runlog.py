@@ -98,7 +98,7 @@ class RunRecorder:
         self.setpoints_at_formation_end: int | None = None
         self._n = 0
         self._pending = {"metrics.csv": [], "formation.csv": []}  # rows not yet handed to the writer
-        self._neighbor_key = None  # (adjacency, sysids) whose neighbour strings are cached
+        self._neighbor_key = None  # (adjacency, sysids, graph bytes) of the cached neighbour strings
         self._neighbor_strings: list[str] = []
 
     # The attitude maxima over the formation phase, up to date whenever read.
@@ -179,8 +179,9 @@ class RunRecorder:
             self.edge_additions += len(metrics.edges_added)
         if self._vehicle_csv is None or (self._n - 1) % self.every:
             return
-        ft_out = _fmt(ft) if ft is not None else ""
-        t_out = _fmt(t_run)
+        # Cells repeated on every row, as the text csv would make of them (repr for a float).
+        ft_out = _cell(_fmt(ft)) if ft is not None else ""
+        t_out = _cell(_fmt(t_run))
         if heard:
             self._vehicle_rows(station, t_out, phase, ft_out, heard, tracks, attitudes, cyc, metrics, formation,
                                p, z, age)
@@ -236,14 +237,15 @@ class RunRecorder:
             self._drain()
 
     def _neighbors(self, adjacency, sysids) -> list[str]:
-        """Each vehicle's neighbours as "sysid;sysid" (kept while the graph stays the same)."""
+        """Each vehicle's neighbours as "sysid;sysid", kept while the graph stays the same (most cycles)."""
         key = self._neighbor_key
-        if key is None or key[0] is not adjacency or key[1] is not sysids:
-            full_key = (adjacency, sysids, adjacency.n, adjacency.dst.tobytes(), adjacency.src.tobytes())
-            if key is None or key[1] is not sysids or key[2:] != full_key[2:]:
-                names = [str(s) for s in sysids]
-                self._neighbor_strings = [";".join([names[j] for j in js]) for js in adjacency.to_lists()]
-            self._neighbor_key = full_key
+        if key is not None and key[0] is adjacency and key[1] is sysids:
+            return self._neighbor_strings
+        graph = (adjacency.n, adjacency.dst.tobytes(), adjacency.src.tobytes())
+        if key is None or key[1] is not sysids or key[2] != graph:
+            names = [str(s) for s in sysids]
+            self._neighbor_strings = [";".join([names[j] for j in js]) for js in adjacency.to_lists()]
+        self._neighbor_key = (adjacency, sysids, graph)
         return self._neighbor_strings
 
     def _append(self, name: str, row: list) -> None:
@@ -355,10 +357,12 @@ class RunRecorder:
         }
 
 
-def _fmt_column(values: np.ndarray, digits: int = 4) -> list:
-    """`_fmt` of every element: rounded floats, '' for NaN/inf."""
-    values = np.asarray(values, dtype=float)
-    return ["" if v != v or v in (np.inf, -np.inf) else round(v, digits) for v in values.tolist()]
+def _cell(value):
+    """The text csv.writer writes for `value` (floats as repr, other non-strings as str; no field
+    here holds a delimiter or quote, so none is quoted): the same bytes when given instead."""
+    if isinstance(value, str):
+        return value
+    return repr(value) if isinstance(value, float) else str(value)
 
 
 def _round(value, digits: int = 4):
