@@ -179,7 +179,7 @@ class RunRecorder:
             self.edge_additions += len(metrics.edges_added)
         if self._vehicle_csv is None or (self._n - 1) % self.every:
             return
-        # Cells repeated on every row, as the text csv would make of them (repr for a float).
+        # Cells repeated on every row: turned into their text once per cycle, not once per row.
         ft_out = _cell(_fmt(ft)) if ft is not None else ""
         t_out = _cell(_fmt(t_run))
         if heard:
@@ -358,11 +358,9 @@ class RunRecorder:
 
 
 def _cell(value):
-    """The text csv.writer writes for `value` (floats as repr, other non-strings as str; no field
-    here holds a delimiter or quote, so none is quoted): the same bytes when given instead."""
-    if isinstance(value, str):
-        return value
-    return repr(value) if isinstance(value, float) else str(value)
+    """The text csv.writer writes for `value` (str() of a non-string; no field here holds a
+    delimiter or a quote, so none is quoted): the same bytes when given instead."""
+    return value if isinstance(value, str) else str(value)
 
 
 def _round(value, digits: int = 4):

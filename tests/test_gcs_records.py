@@ -167,3 +167,17 @@ def test_a_message_of_another_class_is_dispatched_by_its_type_name():
     msg.pack(Sender(9, 1).mav)  # sets the header (source ids) as a decoded message has it
     fleet.handle([msg], ("127.0.0.1", 14590), None)
     assert fleet.vehicles[9].mode == "GUIDED" and fleet.vehicles[9].profile == "ardupilot"
+
+
+def test_cells_turned_into_text_once_are_the_bytes_csv_writes():
+    import io
+
+    from gcs.runlog import _cell, _fmt
+    rng = np.random.default_rng(3)
+    values = [_fmt(float(v)) for v in rng.normal(0.0, 300.0, 500)] + [_fmt(np.float64(12.345678)), 0.0, -0.0, 7, ""]
+
+    def text(row):
+        out = io.StringIO()
+        csv.writer(out).writerow(row)
+        return out.getvalue()
+    assert text(values) == text([_cell(v) for v in values])
