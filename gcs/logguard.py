@@ -61,8 +61,16 @@ class _Guarded:
     def write(self, *args: Any) -> None:
         self._guard.call(self._name, self._target.write, *args)
 
-    def write_frame(self, *args: Any) -> None:
-        self._guard.call(self._name, self._target.write_frame, *args)
+    def write_frame(self, t_unix_s: float, frame: bytes) -> None:
+        # LogGuard.call, unrolled: this runs once per packet of the run.
+        guard, name = self._guard, self._name
+        if name in guard._failed:
+            guard.dropped[name] += 1
+            return
+        try:
+            self._target.write_frame(t_unix_s, frame)
+        except OSError as exc:
+            guard.fail(name, exc)
 
     def flush(self, *args: Any) -> None:
         self._guard.call(self._name, self._target.flush, *args)

@@ -85,6 +85,10 @@ _MAX_UDP_PAYLOAD_BYTES = 0xFFFF - _IPV4_HEADER.size - _UDP_HEADER.size   # 65507
 _ETHERNET_IPV4_UDP_PREFIX = _ETHERNET_HEADER.pack(bytes(6), bytes(6), _ETHERTYPE_IPV4)
 
 
+_TLOG_MAX_S = 1.8e13
+"""Below 2**64 microseconds (1.8447e13 s) with margin: times under it need no further check."""
+
+
 def _unix_s_to_us(t_unix_s: float) -> int:
     """Round (not truncate) to whole microseconds: the one conversion both writers use."""
     if not math.isfinite(t_unix_s) or t_unix_s < 0:
@@ -227,10 +231,14 @@ class TlogWriter(_CaptureFile):
     def write_frame(self, t_unix_s: float, frame: bytes) -> None:
         """Record a frame this process framed itself (our parser's output or our packer's), whose
         length is right by construction: `write` without re-reading its header (per packet, hot)."""
-        t_us = _unix_s_to_us(t_unix_s)
-        if t_us >= 1 << 64:
-            raise ValueError(f"timestamp {t_unix_s!r} s does not fit the tlog's 64-bit microseconds")
-        self._write_record(_TLOG_TIMESTAMP.pack(t_us) + frame)
+        if not 0.0 <= t_unix_s < _TLOG_MAX_S:  # the usual case in one comparison (NaN fails it too)
+            t_us = _unix_s_to_us(t_unix_s)  # raises for NaN, inf and negative times
+            if t_us >= 1 << 64:
+                raise ValueError(f"timestamp {t_unix_s!r} s does not fit the tlog's 64-bit microseconds")
+        record = _TLOG_TIMESTAMP.pack(round(t_unix_s * 1_000_000)) + frame  # as _unix_s_to_us rounds
+        self._file.write(record)  # _write_record, inline: once per packet of the run
+        self.packets_written += 1
+        self.bytes_written += len(record)
 
 
 class PcapWriter(_CaptureFile):
