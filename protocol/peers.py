@@ -10,7 +10,7 @@ from typing import Hashable
 _MAX_FORWARD_GAP = 128
 
 
-@dataclass
+@dataclass(slots=True)  # attributes read per message: slots are faster to reach
 class PeerStats:
     """Link health of one remote component, estimated from its MAVLink sequence numbers."""
 

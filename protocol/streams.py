@@ -10,7 +10,7 @@ CATCH_UP_SLOTS = 3
 MessageProvider = Callable[[float], Optional[mavlink.MAVLink_message]]
 
 
-@dataclass
+@dataclass(slots=True)  # attributes read per message: slots are faster to reach
 class Stream:
     msg_id: int
     provider: MessageProvider
