@@ -178,10 +178,12 @@ class Autopilot:
         else:
             self.profile.enter_failsafe_mode(action, now)
 
-    def update(self, now: float) -> None:
+    def update(self, now: float, on_ground: bool | None = None) -> None:
         """Periodic logic (the host calls this at its control rate): land detection, behaviour
-        progress, failsafes, and the setpoint written into the fleet arrays."""
-        on_ground = self.on_ground
+        progress, failsafes, and the setpoint written into the fleet arrays. `on_ground`: the
+        fleet's on_ground[i] as a bool, if the caller has it (the host converts the array once)."""
+        if on_ground is None:
+            on_ground = bool(self.fleet.on_ground[self.i])
         if on_ground:
             if self.on_ground_since_s is None:
                 self.on_ground_since_s = now
@@ -190,10 +192,12 @@ class Autopilot:
             if self.armed:
                 self.took_off = True
         self.profile.update(now)
-        if self.armed:
+        if self.armed and self.on_ground_since_s is not None:  # every auto-disarm needs "landed"
             self._auto_disarm(now)
-        self._progress_nav(now)
-        self._write_fleet_setpoint(now)
+        nav = self.nav
+        if nav == NAV_TAKEOFF or nav == NAV_RTL:  # the behaviours that progress by position
+            self._progress_nav(now)
+        self._write_fleet_setpoint(now, on_ground)  # the autopilot logic never moves the vehicle
 
     def _auto_disarm(self, now: float) -> None:
         landed = self.landed(now)
@@ -216,16 +220,27 @@ class Autopilot:
             if np.hypot(*self.p_local()[:2]) < RTL_ARRIVED_M:
                 self.set_nav(NAV_LAND, now)
 
-    def _write_fleet_setpoint(self, now: float) -> None:
-        f, i = self.fleet, self.i
-        f.armed[i] = self.armed and not (self.on_ground and self.nav in (NAV_IDLE, NAV_HOLD)) \
-            and not (self.nav == NAV_LAND and self.landed(now))
+    def _write_fleet_setpoint(self, now: float, on_ground: bool | None = None) -> None:
+        f, i, nav = self.fleet, self.i, self.nav
+        if on_ground is None:
+            on_ground = bool(f.on_ground[i])
+        f.armed[i] = self.armed and not (on_ground and (nav == NAV_IDLE or nav == NAV_HOLD)) \
+            and not (nav == NAV_LAND and self.landed(now))
         # Static targets are written once; moving ones (takeoff ramp, yaw rate) every tick.
-        sp = self.setpoint if self.nav == NAV_EXTERNAL else None
-        moving = self.nav == NAV_TAKEOFF or (sp is not None and math.isfinite(sp.yaw_rate_rad_s))
+        sp = self.setpoint if nav == NAV_EXTERNAL else None
+        moving = nav == NAV_TAKEOFF or (sp is not None and math.isfinite(sp.yaw_rate_rad_s))
         if not (self.setpoint_dirty or moving):
             return
         self.setpoint_dirty = False
+        if nav == NAV_EXTERNAL:
+            sp = self.profile.active_setpoint(now)
+            if sp is not None:
+                if math.isfinite(sp.yaw_rad):
+                    self.yaw_sp_rad = sp.yaw_rad
+                elif math.isfinite(sp.yaw_rate_rad_s):
+                    self.yaw_sp_rad = _wrap(self.yaw_sp_rad + sp.yaw_rate_rad_s * self.profile.update_period_s)
+                f.write_setpoint_row(i, sp.values, self.yaw_sp_rad)  # one cheap write, every setpoint
+                return
         nan3 = _NAN3
         pos, vel, acc = nan3, nan3, nan3
         if self.nav == NAV_TAKEOFF:
@@ -240,16 +255,8 @@ class Autopilot:
             vel = np.array([0.0, 0.0, self.profile.land_speed_m_s()])
         elif self.nav == NAV_RTL:
             pos = np.array([0.0, 0.0, self.hold_local[2]])
-        elif self.nav == NAV_EXTERNAL:
-            sp = self.profile.active_setpoint(now)
-            if sp is None:
-                pos = self.hold_local
-            else:
-                pos, vel, acc = sp.pos_ned, sp.vel_ned, sp.acc_ned
-                if math.isfinite(sp.yaw_rad):
-                    self.yaw_sp_rad = sp.yaw_rad
-                elif math.isfinite(sp.yaw_rate_rad_s):
-                    self.yaw_sp_rad = _wrap(self.yaw_sp_rad + sp.yaw_rate_rad_s * self.profile.update_period_s)
+        elif self.nav == NAV_EXTERNAL:  # no active setpoint (above): hold
+            pos = self.hold_local
         f.sp_pos_ned[i] = pos
         f.sp_vel_ned[i] = vel
         f.sp_acc_ned[i] = acc
@@ -281,12 +288,12 @@ class Autopilot:
         self.ep.ack(cmd, result)
 
     def _on_setpoint(self, m) -> None:
-        now = self.now()
-        if m.target_system != self.system_id:
+        if m.target_system != self.ep.system_id:
             self.counters["setpoint_not_for_us"] += 1  # PX4 takes setpoints addressed to it only
             return
+        now = self.clock.time()
         parsed = parse_local_ned(m, self.profile.setpoint_frames)
-        if isinstance(parsed, str):
+        if parsed.__class__ is str:
             self.counters["setpoint_refused"] += 1
             if now - self._said_at.get(parsed, -math.inf) >= 1.0:  # each reason at most once a second
                 self._said_at[parsed] = now

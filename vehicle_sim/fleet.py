@@ -123,6 +123,7 @@ class Fleet:
         telemetry (one conversion for every provider) and None otherwise: readers fall back to the
         live arrays, so a write to the state between ticks is always seen."""
         self._kernel_params = None  # (params it was packed from, packed vector), see _step_numba
+        self._sp_views: tuple = (None,) * 5  # see write_setpoint_row
         if engine == "numba":
             self._load_kernels()
 
@@ -188,6 +189,35 @@ class Fleet:
         self._x[i, ROT] = self.params.hover_thrust_n / 4.0
         self.on_ground[i] = False
         self.ctrl.omega_prev_body_rad_s[i] = 0.0
+
+    def write_setpoint_row(self, i: int, values, yaw_rad: float) -> None:
+        """sp_pos_ned[i], sp_vel_ned[i], sp_acc_ned[i] = `values` (nine floats, in that order) and
+        sp_yaw_rad[i] = yaw_rad, for vehicle i >= 0. The autopilots do this for every setpoint they
+        take: element writes through flat memoryviews of the four arrays are ~4x cheaper than four
+        numpy row assignments. The views follow the arrays if one is rebound."""
+        v = self._sp_views
+        if (v[0] is not self.sp_pos_ned or v[1] is not self.sp_vel_ned or v[2] is not self.sp_acc_ned
+                or v[3] is not self.sp_yaw_rad):
+            v = self._sp_views = self._make_sp_views()
+        views = v[4]
+        if views is None:  # not plain C-contiguous float arrays (until the next step fixes them)
+            self.sp_pos_ned[i], self.sp_vel_ned[i], self.sp_acc_ned[i] = values[0:3], values[3:6], values[6:9]
+            self.sp_yaw_rad[i] = yaw_rad
+            return
+        p, vel, acc, yaw = views
+        if not 0 <= i < self.n:  # a negative index would not count from the end here
+            raise IndexError(f"vehicle {i} is not in this fleet of {self.n}")
+        j = 3 * i
+        p[j], p[j + 1], p[j + 2], vel[j], vel[j + 1], vel[j + 2], acc[j], acc[j + 1], acc[j + 2] = values
+        yaw[i] = yaw_rad
+
+    def _make_sp_views(self) -> tuple:
+        arrays = (self.sp_pos_ned, self.sp_vel_ned, self.sp_acc_ned, self.sp_yaw_rad)
+        shapes = ((self.n, 3), (self.n, 3), (self.n, 3), (self.n,))
+        if all(isinstance(a, np.ndarray) and a.dtype == float and a.shape == shape and a.flags.c_contiguous
+               and a.flags.writeable for a, shape in zip(arrays, shapes)):
+            return (*arrays, tuple(memoryview(a.reshape(-1)) for a in arrays))
+        return (*arrays, None)
 
     # ---- the tick
     def step(self, n_steps: int = 1) -> None:

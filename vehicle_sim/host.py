@@ -187,8 +187,8 @@ class VehicleHost:
         if target_steps > self.physics_steps:
             fleet.step(target_steps - self.physics_steps)
             self.physics_steps = target_steps
-        for update in self._updates:
-            update(now)
+        for update, on_ground in zip(self._updates, fleet.on_ground.tolist()):  # bools converted once
+            update(now, on_ground)
         # The telemetry providers read the state as floats converted once for the whole fleet.
         fleet.tick_rows = fleet.state.tolist()
         try:

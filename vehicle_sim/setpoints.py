@@ -39,6 +39,25 @@ class Setpoint:
     type_mask: int
     frame: int
 
+    def __getattr__(self, name: str):
+        # Only reached for an attribute not in the instance dict: the three vectors of a setpoint
+        # parse_local_ned made, built from its nine floats the first time one is read (most
+        # setpoints are only written into the fleet arrays, from the floats, and never read as arrays).
+        values = self.__dict__.get("_values")
+        if values is None or name not in ("pos_ned", "vel_ned", "acc_ned"):
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        vectors = np.array(values)  # one array, the three vectors are views of it
+        self.__dict__.update(pos_ned=vectors[0:3], vel_ned=vectors[3:6], acc_ned=vectors[6:9])
+        return self.__dict__[name]
+
+    @property
+    def values(self) -> list[float]:
+        """pos_ned, vel_ned, acc_ned as nine floats (NaN where ignored); a list not to be modified."""
+        values = self.__dict__.get("_values")
+        if values is None:  # made with Setpoint(...): read the arrays each time (they may be changed)
+            return self.pos_ned.tolist() + self.vel_ned.tolist() + self.acc_ned.tolist()
+        return values
+
     @cached_property
     def has_position(self) -> bool:
         """Any position component controlled (asked every tick in ArduPilot GUIDED: computed once)."""
@@ -82,7 +101,7 @@ def parse_local_ned(msg, supported_frames=(mavlink.MAV_FRAME_LOCAL_NED,)) -> Set
         return f"setpoint frame {msg.coordinate_frame} unsupported"
     if mask & _FORCE_BIT:
         return "force setpoints unsupported"
-    getter, used = _plan(mask)
+    getter, used = _PLANS.get(mask & _VECTOR_BITS) or _plan(mask)
     if not used:
         return "setpoint ignores every field"
     values = [_NAN] * 9
@@ -100,12 +119,13 @@ def parse_local_ned(msg, supported_frames=(mavlink.MAV_FRAME_LOCAL_NED,)) -> Set
     if not mask & _YAW_RATE_BIT and not math.isfinite(yaw_rate):
         return "setpoint yaw_rate is not finite"
     # What Setpoint(...) builds, without the frozen dataclass's per-field object.__setattr__ calls
-    # (this runs for every setpoint of every vehicle): the three vectors are views of one array.
-    vectors = np.array(values)
+    # (this runs for every setpoint of every vehicle); the vectors are made when first read (see
+    # Setpoint.__getattr__). Used position components are finite, so has_position is in the mask.
     sp = _new(Setpoint)
-    sp.__dict__.update(pos_ned=vectors[0:3], vel_ned=vectors[3:6], acc_ned=vectors[6:9], yaw_rad=yaw,
-                       yaw_rate_rad_s=yaw_rate, type_mask=mask, frame=int(msg.coordinate_frame))
+    _set_dict(sp, {"_values": values, "yaw_rad": yaw, "yaw_rate_rad_s": yaw_rate, "type_mask": mask,
+                   "frame": int(msg.coordinate_frame), "has_position": mask & 7 != 7})
     return sp
 
 
 _new = object.__new__
+_set_dict = Setpoint.__dict__["__dict__"].__set__  # the instance dict in one assignment, past the frozen __setattr__
