@@ -374,3 +374,28 @@ def test_gain_columns_follow_the_gain_matrix():
         assert gains.matrix[0, cols[k]] == getattr(ControlGains(), name)
     # Every gain the numpy controller reads is one the kernels read too.
     assert set(kernels.GAIN_FIELDS) == set(ControlGains.field_names())
+
+
+def test_write_setpoint_row_equals_numpy_row_writes():
+    """Fleet.write_setpoint_row (memoryview element writes) against plain numpy row assignment,
+    also after an array is rebound (the views follow) or replaced by a non-array (numpy fallback)."""
+    rng = np.random.default_rng(7)
+    fast, slow = Fleet(5), Fleet(5)
+    for step in range(60):
+        if step == 20:
+            fast.sp_vel_ned = np.zeros((5, 3))  # rebound: the old views must not be written
+            slow.sp_vel_ned = np.zeros((5, 3))
+        if step == 40:
+            fast.sp_acc_ned = [[0.0] * 3] * 5  # not an array: the fallback path
+            slow.sp_acc_ned = np.zeros((5, 3))
+        i = int(rng.integers(5))
+        values = [math.nan if rng.random() < 0.3 else float(v) for v in rng.normal(size=9)]
+        yaw = float(rng.normal())
+        fast.write_setpoint_row(i, values, yaw)
+        slow.sp_pos_ned[i], slow.sp_vel_ned[i], slow.sp_acc_ned[i] = values[0:3], values[3:6], values[6:9]
+        slow.sp_yaw_rad[i] = yaw
+        for name in ("sp_pos_ned", "sp_vel_ned", "sp_acc_ned", "sp_yaw_rad"):
+            assert np.array_equal(np.asarray(getattr(fast, name)), getattr(slow, name), equal_nan=True), name
+    for bad in (-1, 5):
+        with pytest.raises(IndexError):
+            fast.write_setpoint_row(bad, [0.0] * 9, 0.0)

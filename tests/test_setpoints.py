@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings, strategies as st
 
 from protocol.codec import FrameParser, mavlink, new_mav
@@ -126,3 +127,17 @@ def test_plans_are_cached_per_vector_mask_only():
         msg.type_mask = mask
         parse_local_ned(msg)
     assert 0 < len(setpoints._PLANS) <= 512  # a sender cycling masks cannot grow it without bound
+
+
+def test_values_are_the_three_vectors_for_parsed_and_constructed_setpoints():
+    msg = mavlink.MAVLink_set_position_target_local_ned_message(0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED,
+                                                                MASK_POSITION_VELOCITY, 1.0, -2.0, -3.0,
+                                                                0.5, 0.0, -0.25, 9.0, 9.0, 9.0, 0.3, 0.1)
+    parsed, made = parse_local_ned(msg), reference_parse(msg)
+    for sp in (parsed, made):
+        want = np.concatenate([sp.pos_ned, sp.vel_ned, sp.acc_ned])
+        assert np.array_equal(np.array(sp.values), want, equal_nan=True)
+    fresh = parse_local_ned(msg)
+    assert fresh.values == parsed.values and "pos_ned" not in vars(fresh)  # no arrays until read
+    with pytest.raises(AttributeError):
+        fresh.no_such_field

@@ -195,6 +195,8 @@ class Fleet:
         sp_yaw_rad[i] = yaw_rad, for vehicle i >= 0. The autopilots do this for every setpoint they
         take: element writes through flat memoryviews of the four arrays are ~4x cheaper than four
         numpy row assignments. The views follow the arrays if one is rebound."""
+        if not 0 <= i < self.n:  # a negative index would not count from the end in the views
+            raise IndexError(f"vehicle {i} is not in this fleet of {self.n}")
         v = self._sp_views
         if (v[0] is not self.sp_pos_ned or v[1] is not self.sp_vel_ned or v[2] is not self.sp_acc_ned
                 or v[3] is not self.sp_yaw_rad):
@@ -205,8 +207,6 @@ class Fleet:
             self.sp_yaw_rad[i] = yaw_rad
             return
         p, vel, acc, yaw = views
-        if not 0 <= i < self.n:  # a negative index would not count from the end here
-            raise IndexError(f"vehicle {i} is not in this fleet of {self.n}")
         j = 3 * i
         p[j], p[j + 1], p[j + 2], vel[j], vel[j + 1], vel[j + 2], acc[j], acc[j + 1], acc[j + 2] = values
         yaw[i] = yaw_rad
