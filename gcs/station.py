@@ -137,10 +137,18 @@ class GroundStation:
     def _send_timesync(self, now: float) -> None:
         """TIMESYNC requests (tc1 = 0, ts1 = our clock): the answers give each link's round trip."""
         self._last_timesync_s = now
+        # TIMESYNC names no target system: every vehicle at an address answers one request. On a
+        # shared link (many vehicles behind one address) one request per sysid would be answered
+        # N times each, N^2 replies a second; so one request per link and address.
+        asked = set()
         for sysid in self.sysids:
             track = self.fleet.vehicles.get(sysid)
             runner = self.runner_of(track) if track is not None else None
-            if runner is not None:
+            if runner is None:
+                continue
+            key = (id(runner), runner.endpoint.address_of(sysid))
+            if key not in asked:
+                asked.add(key)
                 runner.send(mavlink.MAVLink_timesync_message(0, int(now * 1e9)), sysid)
 
     def _send_setpoints(self, now: float) -> None:

@@ -142,3 +142,37 @@ def test_paper_4_bias_change_is_followed(tmp_path):
     assert before == pytest.approx(2 * math.sqrt(2), abs=0.3)  # UAV1-UAV2 distance, 2 m biases
     assert after == pytest.approx(4 * math.sqrt(2), abs=0.3)  # after: 4 m biases
     assert s["max_components"] == 1
+
+
+def test_one_timesync_request_per_shared_link_not_per_vehicle():
+    # TIMESYNC names no target: on a shared link every vehicle answers every request, so a request
+    # per sysid would draw N^2 replies a second (62,500 for 250 vehicles; it once saturated a host).
+    import numpy as np
+
+    from gcs.fleet import Fleet
+    from gcs.station import GroundStation
+    from protocol.clock import VirtualScheduler
+    from protocol.codec import mavlink
+    from protocol.endpoint import Endpoint, EndpointConfig
+    from protocol.netsim import VirtualNetwork
+    from vehicle_sim.host import HostConfig, VehicleHost
+
+    scenario = load("scenarios/paper_6_triangle.toml")
+    sched = VirtualScheduler()
+    net = VirtualNetwork(sched)
+    spawns = np.column_stack([scenario.spawns, np.zeros(scenario.n)])
+    host = VehicleHost(HostConfig(count=scenario.n, spawn_ned=spawns, geo_origin=scenario.geo_origin), sched)
+    gcs_address = ("127.0.0.1", 14550)
+    host.attach_virtual_shared(net, ("127.0.0.1", 14555), gcs_address)
+    gcs = Endpoint(EndpointConfig(255, 190))
+    runner = net.attach(gcs, gcs_address)
+    fleet = Fleet(sched, scenario.geo_origin, {v.sysid: spawns[k] for k, v in enumerate(scenario.vehicles)})
+    runner.on_messages = fleet.runner_handler(runner)
+    station = GroundStation(scenario, sched, fleet, lambda track: track.runner if track else None)
+    host.start()
+    station.start()
+    sched.run_until(10.0)
+    replies = sum(p.by_type[mavlink.MAVLINK_MSG_ID_TIMESYNC] for p in gcs.peers.values())
+    assert len(fleet.vehicles) == scenario.n == 6
+    assert scenario.n * 8 <= replies <= scenario.n * 11  # about one per vehicle per second
+    assert all(track.rtt_s is not None for track in fleet.vehicles.values())
