@@ -1,6 +1,6 @@
 """`formation bench`: every benchmark of the project in one command, each against its baseline.
 
-    formation bench [--quick] [--json bench.json] [--fleet-sizes 50 100 175 250] [--shards 1]
+    formation bench [--quick] [--json bench.json] [--fleet-sizes 50 100 175 250] [--shards 1] [--links shared]
 
   1. real-time fleet  (tools/bench_fleet.py)      vehicle-sim + gcs processes over real UDP at full rates;
                                                    the largest N that keeps them (baseline: the smallest N)
@@ -84,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="smaller fleets and shorter flights (~3 min)")
     ap.add_argument("--fleet-sizes", type=int, nargs="+", help="real-time fleet sizes (default 50 100 175 250)")
     ap.add_argument("--shards", type=int, default=1, help="vehicle-sim processes in the real-time fleet")
+    ap.add_argument("--links", choices=("per-vehicle", "shared"), default="per-vehicle",
+                    help="real-time fleet's links: a port per vehicle (PX4 layout) or one shared link per host")
     ap.add_argument("--event-loop", choices=("asyncio", "uvloop"), default="asyncio",
                     help="event loop of the real-time fleet's processes (uvloop: optional extra)")
     ap.add_argument("--skip", nargs="+", default=[], choices=["fleet", "batch", "formation", "protocol", "physics"])
@@ -96,7 +98,8 @@ def main(argv: list[str] | None = None) -> int:
         tmp = Path(tmp_name)
         if "fleet" not in args.skip:
             results["fleet"] = _part("real-time fleet (separate processes, real UDP)", bench_fleet.main,
-                                     ["--sizes", *map(str, sizes), "--shards", str(args.shards), "--event-loop", args.event_loop,
+                                     ["--sizes", *map(str, sizes), "--shards", str(args.shards), "--links", args.links,
+                                      "--event-loop", args.event_loop,
                                       "--formation-s", "8" if args.quick else "15"], tmp, "fleet")
         if "batch" not in args.skip:
             results["batch"] = _part("batch (virtual clock, full MAVLink)", bench_batch.main,
