@@ -40,6 +40,10 @@ class _Histogram:
             {"max": round(1e3 * self.max_s, 2)}
 
 
+MAX_LATE_KEPT = 10_000
+"""Start times of late runs kept (when they happened: start-up, a burst, a stall of the machine)."""
+
+
 class TickStats:
     """Runs of one periodic task: `record(due_s, start_s, end_s)` after each."""
 
@@ -49,16 +53,26 @@ class TickStats:
         self.late = 0
         self.lateness = _Histogram()
         self.duration = _Histogram()
+        self.late_at_s: list[float] = []  # due times of the first MAX_LATE_KEPT late runs
 
     def record(self, due_s: float, start_s: float, end_s: float) -> None:
         self.runs += 1
         lateness_s = start_s - due_s
         if lateness_s > self.period_s:
             self.late += 1  # started after the next run was already due: missed its slot
+            if len(self.late_at_s) < MAX_LATE_KEPT:
+                self.late_at_s.append(due_s)
         self.lateness.add(lateness_s)
         self.duration.add(end_s - start_s)
 
-    def as_dict(self) -> dict:
-        return {"period_ms": round(1e3 * self.period_s, 3), "runs": self.runs, "late": self.late,
-                "late_fraction": (self.late / self.runs) if self.runs else 0.0,
-                "lateness_ms": self.lateness.as_dict_ms(), "duration_ms": self.duration.as_dict_ms()}
+    def late_between(self, t0_s: float, t1_s: float) -> int:
+        """Late runs due in [t0_s, t1_s] (of those kept)."""
+        return sum(1 for t in self.late_at_s if t0_s <= t <= t1_s)
+
+    def as_dict(self, with_times: bool = False) -> dict:
+        out = {"period_ms": round(1e3 * self.period_s, 3), "runs": self.runs, "late": self.late,
+               "late_fraction": (self.late / self.runs) if self.runs else 0.0,
+               "lateness_ms": self.lateness.as_dict_ms(), "duration_ms": self.duration.as_dict_ms()}
+        if with_times:
+            out["late_due_s"] = [round(t, 4) for t in self.late_at_s]
+        return out

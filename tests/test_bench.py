@@ -134,3 +134,14 @@ def test_udp_receive_bench_counts_every_datagram_it_was_sent(mode):
     assert r["sent"] >= n * 10 and r["sent"] % n == 0  # whole bursts, one frame per sender each
     assert r["received"] == r["sent"]  # 8 senders on loopback fit any receive buffer
     assert 0 < r["cpu_us_per_datagram"] < 1e5
+
+
+def test_tick_stats_keep_when_the_late_runs_were_due():
+    stats = TickStats(period_s=0.01)
+    for k in range(100):
+        due = 0.01 * k
+        stats.record(due, due + (0.03 if k in (10, 11, 60) else 0.001), due + 0.002)
+    assert stats.late == 3 and stats.late_at_s == pytest.approx([0.10, 0.11, 0.60])
+    assert stats.late_between(0.0, 0.5) == 2 and stats.late_between(0.5, 1.0) == 1
+    assert stats.as_dict(with_times=True)["late_due_s"] == [0.1, 0.11, 0.6]
+    assert "late_due_s" not in stats.as_dict()  # summary.json stays small

@@ -16,7 +16,8 @@ What is measured, and where from:
     worst vehicle's ratio to the requested rate is reported;
   * late: host ticks (vehicle-sim --stats-json) and GCS cycles (summary.json cycle_timing) that
     started after the next one was due; a physics step belongs to its tick, so a late tick is a
-    late physics step;
+    late physics step. Over the whole run (start-up and landing included: the pass rule) and, in
+    brackets, over the formation phase alone (the window the rates are measured over);
   * the GCS cycle: from the telemetry snapshot to the last setpoint handed to the sockets, p95;
   * CPU: each process's user+system time over the formation phase (/proc), as a share of one core;
   * baseline: an empty 100 Hz asyncio timer in this process, first: the share of slots the machine
@@ -48,6 +49,7 @@ VEHICLE_PORT_BASE = 33000
 GCS_PORT_BASE = 23000
 REQUESTED_HZ = {"LOCAL_POSITION_NED": 50.0, "ATTITUDE": 10.0, "HEARTBEAT": 1.0}
 SETPOINT_HZ = 20.0
+HOST_TICK_HZ = 100.0  # vehicle-sim --control-rate default: the host tick whose lateness is counted
 RATE_TOLERANCE = 0.05
 LATE_LIMIT = 0.01
 CYCLE_P95_LIMIT_MS = 10.0
@@ -229,6 +231,11 @@ def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | No
     result["rates"] = _tlog_rates(run_dir / "flight.tlog", n)
     if "formation" in watcher.marks and "landing" in watcher.marks:
         (ta, ca), (tb, cb) = watcher.marks["formation"], watcher.marks["landing"]
+        # The hosts' clock is the event loop's, time.monotonic(), as the watcher's marks.
+        in_window = sum(1 for t in ticks for due in t.get("late_due_s", ()) if ta <= due <= tb)
+        result["host_ticks"]["formation_window"] = {
+            "s": round(tb - ta, 2), "late": in_window,
+            "late_fraction": in_window / max(1.0, (tb - ta) * HOST_TICK_HZ * shards)}
         shares = [(b - a) / (tb - ta) for a, b in zip(ca, cb)]
         result["cpu_share_of_one_core"] = {"gcs": round(shares[0], 3),
                                            "vehicle_sim": [round(s, 3) for s in shares[1:]]}
@@ -263,12 +270,18 @@ def format_row(r: dict) -> str:
     cycle = r["gcs_cycle"]
     return (f"{r['n']:>5} {r['shards']:>3}  {worst('LOCAL_POSITION_NED')} {worst('ATTITUDE')} {worst('HEARTBEAT')} "
             f"{worst('SET_POSITION_TARGET_LOCAL_NED')}  {100 * (r['host_ticks']['late_fraction'] or 0):6.2f}% "
+            f"({_window_late(r)}) "
             f"{100 * cycle.get('late_fraction', 0):6.2f}%  {cycle.get('duration_ms', {}).get('p95', float('nan')):6.2f}  "
             f"{cpu.get('gcs', float('nan')):5.2f} {sims:>11}  {'PASS' if r['ok'] else 'fail'}")
 
 
-HEADER = ("    N  sh  LPOS Hz  ATT Hz   HB Hz   SP Hz  late ticks late cycles  p95 ms  gcs cpu  sim cpu   \n"
+HEADER = ("    N  sh  LPOS Hz  ATT Hz   HB Hz   SP Hz  late ticks (in formation) late cycles  p95 ms  gcs cpu  sim cpu\n"
           "                 (worst vehicle; requested 50 / 10 / 1 / 20)")
+
+
+def _window_late(r: dict) -> str:
+    window = r.get("host_ticks", {}).get("formation_window")
+    return f"{100 * window['late_fraction']:5.2f}%" if window else "    -"
 
 
 def main(argv: list[str] | None = None) -> int:

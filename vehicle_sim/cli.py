@@ -200,7 +200,7 @@ def write_host_stats(path: str, host: VehicleHost) -> None:
     """What a benchmark needs from this process: tick timing, physics kept, CPU used."""
     stats = {"count": host.config.count, "first_index": host.config.first_index, "sim_time_s": host.sim_time_s,
              "physics_rate_hz": host.config.physics_rate_hz, "physics_steps": host.physics_steps,
-             "ticks": host.tick_stats.as_dict(), "cpu_s": time.process_time()}
+             "ticks": host.tick_stats.as_dict(with_times=True), "clock": "monotonic", "cpu_s": time.process_time()}
     with open(path, "w") as f:
         json.dump(stats, f, indent=2)
 
