@@ -6,7 +6,9 @@
                                                    the largest N that keeps them (baseline: the smallest N)
   2. batch            (tools/bench_batch.py)      `formation batch` real-time factor, 4 UAVs and N = 100
                                                    (baseline: the same flights with pymavlink's codec)
-  3. formation cycle  (tools/bench_formation.py)  the law per cycle against N (baseline: O(N^2) search)
+  3. formation cycle  (tools/bench_formation.py)  the law per cycle against N (baseline: O(N^2) search);
+                                                   the station's whole step as flights run it, compiled
+                                                   up to 64 vehicles (baseline: the law's numpy path)
   4. endpoint         (tools/bench_protocol.py)   our MAVLink endpoint (baseline: raw pymavlink)
      UDP receive      (tools/bench_udp.py)        ground-station CPU per datagram over real UDP, shared
                                                    and per-vehicle sockets (baseline: a raw pymavlink loop)
@@ -62,6 +64,9 @@ def summarise(results: dict) -> list[tuple[str, str, str]]:
     for r in results.get("formation", {}).get("results", []):
         rows.append((f"formation cycle N={r['n']}, ms (x naive)",
                      f"{r['law_metrics_kdtree_ms']:.3f} ({r['law_metrics_ratio']:.1f})", "-"))
+    for r in results.get("station", {}).get("results", []):
+        rows.append((f"formation step N={r['n']}: station us per cycle (law x numpy path)",
+                     f"{r['station_us']:.0f} ({r['law_numpy_us'] / r['law_us']:.1f})", "-"))
     proto = results.get("protocol")
     if proto:
         rows.append(("endpoint round trip / raw pymavlink", f"{proto['round_trip']['ratio']:.2f}", ">= 0.65"))
@@ -108,6 +113,10 @@ def main(argv: list[str] | None = None) -> int:
         if "formation" not in args.skip:
             results["formation"] = _part("formation cycle against N", bench_formation.main,
                                          ["--sizes", "10", "100", "250", "1000", "--repeats", "3"], tmp, "formation")
+            results["station"] = _part("ground station's formation step per cycle (as flights run it)",
+                                       bench_formation.main,
+                                       ["--station", "--sizes", "4", "30", "100", "250", "--repeats", "3"],
+                                       tmp, "station")
         if "protocol" not in args.skip:
             results["protocol"] = _part("endpoint against raw pymavlink", bench_protocol.main,
                                         ["--messages", "10000" if args.quick else "20000", "--repeats", "3"],
