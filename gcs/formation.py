@@ -182,6 +182,9 @@ class Adjacency:
         src = np.asarray(self.src, dtype=np.intp)
         if dst.shape != src.shape or dst.ndim != 1:
             raise ValueError(f"Adjacency: dst and src must be equal-length 1-D arrays, got {dst.shape} and {src.shape}")
+        if len(dst) and not (0 <= min(dst.min(), src.min()) and max(dst.max(), src.max()) < self.n):
+            # The compiled law indexes with these unchecked: out of range would write past its arrays.
+            raise ValueError(f"Adjacency: vehicle indices must be in 0..{self.n - 1}")
         object.__setattr__(self, "dst", dst)
         object.__setattr__(self, "src", src)
 

@@ -38,10 +38,13 @@ split above it, which FUSED_MAX_N never needs)."""
 
 
 def _jit(signature):
-    try:
-        return numba.njit(signature, cache=True, error_model="numpy")
-    except RuntimeError:  # no writable cache location: compile in this process
-        return numba.njit(signature, error_model="numpy")
+    def wrap(fn):
+        # numba looks for a cache location when the decorator is applied, not when it is made.
+        try:
+            return numba.njit(signature, cache=True, error_model="numpy")(fn)
+        except RuntimeError:  # "cannot cache function ...: no locator available": compile uncached
+            return numba.njit(signature, error_model="numpy")(fn)
+    return wrap
 
 
 @_jit(types.float64(types.float64[:], types.intp))

@@ -86,3 +86,11 @@ class _Guarded:
 
     def __getattr__(self, attr: str) -> Any:
         return getattr(self._target, attr)
+
+
+def flush_all(*logs) -> None:
+    """Flush every log given (None skipped): run-record tables, tlog, pcap. Called before a run's
+    summary says how it ended, so that a failing last write is in it."""
+    for log in logs:
+        if log is not None:
+            log.flush()

@@ -27,7 +27,7 @@ from protocol.signing import Signing
 from protocol.udp import open_link
 
 from .fleet import Fleet
-from .logguard import LogGuard
+from .logguard import LogGuard, flush_all
 from .runlog import RunRecorder, write_json
 from .rundir import check_free_space, write_resolved_scenario
 from .scenario import Scenario
@@ -134,6 +134,7 @@ class RealtimeRun:
             loop.set_exception_handler(previous_handler)
             if self.station is not None:
                 self.station.stop()
+                flush_all(recorder, tlog, pcap)  # a failing last write is in the summary below
                 try:
                     summary = recorder.summary(self.station, wall_time_s=time.perf_counter() - wall0,
                                                clock="real-time", links=self._link_stats())

@@ -17,8 +17,8 @@ summary.json fields (names are stable; scripts read them):
     duplicate_sysids {sysid: [addresses that claimed it]} (two systems with one id; empty if none),
     ended: how the run ended: completed | aborted | sigint | sigterm | log_error | error,
     interrupted (signals received, real time), log_errors: [{log, errno, error, dropped_writes}] (a log
-    that could not be written: it stopped, the fleet was landed), error (last line of an unexpected
-    exception's traceback),
+    that could not be written: it stopped, the fleet was landed; for the two tables a dropped write
+    is a batch of up to 256 buffered rows), error (last line of an unexpected exception's traceback),
     failsafes: [{sysid, t_s, kind, ...}]   failsafes the vehicles declared, as the ground station saw
                    them; t_s is run time (as in metrics.csv); kind "mode_change" (left OFFBOARD/GUIDED
                    uncommanded: + mode, armed) or "statustext" (+ text),

@@ -47,7 +47,10 @@ class _DatagramSocket:
         sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
             sock.setblocking(False)
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+            except OSError:
+                pass  # Linux caps the size silently; some systems refuse it (ENOBUFS): keep their default
             sock.bind(address)
         except OSError:
             sock.close()

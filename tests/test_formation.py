@@ -743,3 +743,41 @@ class TestClosedLoop:
         assert predicted == pytest.approx(0.385, abs=0.005)
         assert measured == pytest.approx(predicted, rel=0.1)  # the rest: the 20 Hz sample-and-hold
         assert measured > 0.3
+
+
+def test_compiled_law_runs_when_no_cache_location_is_writable(tmp_path):
+    """A read-only install with no writable home or NUMBA_CACHE_DIR: the ground station still
+    imports, compiles its kernel uncached, and gives the numpy path's bits."""
+    import os
+
+    code = (
+        "import numba.core.caching as c\n"
+        "def refuse(self):\n"
+        "    raise OSError('read-only')\n"
+        "c._CacheLocator.ensure_cache_path = refuse\n"
+        "import numpy as np\n"
+        "import gcs.station\n"
+        "from gcs.formation import LawParams, formation_step\n"
+        "p = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 2.0], [2.0, 2.0]])\n"
+        "args = (p, np.zeros((4, 2)), np.zeros((4, 2)), np.array([True, False, False, False]),\n"
+        "        np.zeros(2), np.zeros(2), LawParams.default(3.0))\n"
+        "a, b = formation_step(*args), formation_step(*args, method='naive')\n"
+        "assert a.targets.p_target_ne_m.tobytes() == b.targets.p_target_ne_m.tobytes()\n"
+        "assert a.metrics.rms_error_m == b.metrics.rms_error_m\n"
+        "print('ok')\n")
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parent.parent)
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+def test_adjacency_refuses_vehicle_indices_outside_the_fleet():
+    # The compiled law reads a previous Adjacency's pairs without bounds checks.
+    from gcs.formation import Adjacency
+
+    with pytest.raises(ValueError, match="0..2"):
+        Adjacency(3, [0, 2], [7, 1000])
+    with pytest.raises(ValueError, match="0..2"):
+        Adjacency(3, [-1], [0])
+    assert Adjacency(3, [0, 2], [1, 1]).n == 3 and Adjacency(0, [], []).n == 0

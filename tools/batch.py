@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 
 from gcs.fleet import Fleet
-from gcs.logguard import LogGuard
+from gcs.logguard import LogGuard, flush_all
 from gcs.runlog import RunRecorder, write_json
 from gcs.rundir import check_free_space, make_run_dir, write_resolved_scenario
 from gcs.scenario import Scenario
@@ -122,6 +122,7 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
                 observe(so_far)
         station.stop()
         host.stop()
+        flush_all(recorder, tlog, pcap_writer)  # a failing last write is in the summary below
         summary = recorder.summary(station, wall_time_s=time.perf_counter() - wall0, clock="virtual",
                                    links=_link_stats(net, scenario))
         summary["signing"] = signing_summary(signing, host.signing)

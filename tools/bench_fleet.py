@@ -233,9 +233,11 @@ def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | No
         (ta, ca), (tb, cb) = watcher.marks["formation"], watcher.marks["landing"]
         # The hosts' clock is the event loop's, time.monotonic(), as the watcher's marks.
         in_window = sum(1 for t in ticks for due in t.get("late_due_s", ()) if ta <= due <= tb)
+        # A host keeps the times of its first MAX_LATE_KEPT late ticks: past that the window's count is unknown.
+        complete = all(len(t.get("late_due_s", ())) == t.get("late", 0) for t in ticks)
         result["host_ticks"]["formation_window"] = {
-            "s": round(tb - ta, 2), "late": in_window,
-            "late_fraction": in_window / max(1.0, (tb - ta) * HOST_TICK_HZ * shards)}
+            "s": round(tb - ta, 2), "late": in_window if complete else None,
+            "late_fraction": in_window / max(1.0, (tb - ta) * HOST_TICK_HZ * shards) if complete else None}
         shares = [(b - a) / (tb - ta) for a, b in zip(ca, cb)]
         result["cpu_share_of_one_core"] = {"gcs": round(shares[0], 3),
                                            "vehicle_sim": [round(s, 3) for s in shares[1:]]}
@@ -281,7 +283,7 @@ HEADER = ("    N  sh  LPOS Hz  ATT Hz   HB Hz   SP Hz  late ticks (in formation)
 
 def _window_late(r: dict) -> str:
     window = r.get("host_ticks", {}).get("formation_window")
-    return f"{100 * window['late_fraction']:5.2f}%" if window else "    -"
+    return f"{100 * window['late_fraction']:5.2f}%" if window and window["late_fraction"] is not None else "    -"
 
 
 def main(argv: list[str] | None = None) -> int:
