@@ -130,7 +130,6 @@ def laplacian(graph: Any, kind: str = "combinatorial") -> sp.csr_matrix:
 
 
 def _dense_laplacian(graph: Any, kind: str) -> np.ndarray:
-    n = graph.n
     i, j, w, diag = _laplacian_parts(graph, kind)
     lap = np.diag(diag)
     lap[i, j] = -w

@@ -213,25 +213,13 @@ class RunRecorder:
             x, y = p_rows[k]
             zk, a = z_list[k], age_list[k]
             roll, pitch = roll * _RAD2DEG, pitch * _RAD2DEG
-            if targets is not None:
-                tx, ty = targets[k]
-                tx = round(tx, 4) if tx - tx == 0.0 else ""  # x - x is 0.0 for finite x only
-                ty = round(ty, 4) if ty - ty == 0.0 else ""
-            else:
-                tx = ty = ""
-            if errors is not None:
-                e = errors[k]
-                e = round(e, 4) if e - e == 0.0 else ""
-            else:
-                e = ""
+            tx, ty = (_num(targets[k][0]), _num(targets[k][1])) if targets is not None else ("", "")
             stats = track.link_stats()
             rows.append([
                 t_out, phase, ft_out, sysids[k], "leader" if leaders[k] else "follower",
-                round(x, 4) if x - x == 0.0 else "", round(y, 4) if y - y == 0.0 else "",
-                round(zk, 4) if zk - zk == 0.0 else "", tx, ty, e,
+                _num(x), _num(y), _num(zk), tx, ty, _num(errors[k]) if errors is not None else "",
                 n_neighbors[k] if n_neighbors is not None else "", neighbors[k] if neighbors is not None else "",
-                round(roll, 3) if roll - roll == 0.0 else "", round(pitch, 3) if pitch - pitch == 0.0 else "",
-                track.mode, int(track.armed), round(a, 3) if a - a == 0.0 else "",
+                _num(roll, 3), _num(pitch, 3), track.mode, int(track.armed), _num(a, 3),
                 _fmt(stats.loss_ratio) if stats else ""])
         if len(rows) >= ROWS_PER_WRITE:
             self._drain()
@@ -355,6 +343,11 @@ class RunRecorder:
             "warnings": list(s.warnings),
             "duplicate_sysids": {str(k): list(v) for k, v in getattr(station.fleet, "duplicate_sysids", {}).items()},
         }
+
+
+def _num(value: float, digits: int = 4):
+    """`_fmt` of a Python float: rounded, '' for NaN and inf (value - value is 0.0 for finite only)."""
+    return round(value, digits) if value - value == 0.0 else ""
 
 
 def _cell(value):
