@@ -80,6 +80,7 @@ class Endpoint:
         self.drops: Counter[str] = Counter()  # well-formed packets we refuse or do not follow: not_for_us, bad_sysid, own_echo, route_kept, ack_wrong_source
         self.packets_sent = 0
         self.bytes_sent = 0
+        self.forwarded = 0  # frames of our system's other components sent on their behalf (forward())
         self.commands = CommandTracker(config.command_timeout_s, config.command_retries)
         self.streams = StreamTable()
         self.on_valid_packet: Callable[[bytes, float], None] | None = None  # tap for recorders (.tlog): (frame, now)
@@ -210,6 +211,17 @@ class Endpoint:
         for address in self._broadcast:
             outbox.append((data, address))
 
+    def forward(self, frame: bytes, target_system: int | None = None) -> None:
+        """Queue a frame another component of our system packed, as a MAVLink router forwards it:
+        to the target's route, otherwise to every destination. Not counted as ours."""
+        self.forwarded += 1
+        address = self._routes.get(target_system) if target_system is not None else None
+        if address is not None:
+            self._outbox.append((frame, address))
+            return
+        for address in self._broadcast:
+            self._outbox.append((frame, address))
+
     def datagrams_to_send(self) -> list[tuple[bytes, Address]]:
         out = self._outbox
         if not out:
@@ -221,6 +233,12 @@ class Endpoint:
         """A fixed destination (udpout, tcp): broadcasts go there even before anything was heard."""
         if address not in self._remotes:
             self._remotes = (*self._remotes, address)
+            self._rebuild_broadcast()
+
+    def remove_remote(self, address: Address) -> None:
+        """A fixed destination went away (a TCP client hung up): broadcasts stop going there."""
+        if address in self._remotes:
+            self._remotes = tuple(a for a in self._remotes if a != address)
             self._rebuild_broadcast()
 
     def _rebuild_broadcast(self) -> None:

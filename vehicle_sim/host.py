@@ -4,8 +4,9 @@ endpoint per vehicle, on a virtual or a real-time scheduler.
 Tick order, written down once: at every control tick (default 100 Hz) the host (1) integrates the
 physics up to the tick's time in fixed steps (500 Hz by default; the fleet runs its position and
 attitude loops at their own rates inside those steps), then (2) runs every autopilot's update
-(land detection, behaviours, failsafes, setpoints into the fleet arrays), then (3) polls every
-endpoint's timers (telemetry streams, heartbeats) and flushes. Incoming MAVLink is handled as it
+(land detection, behaviours, failsafes, setpoints into the fleet arrays), then (3) hands the frames
+of the vehicles' other components (camera, gimbal, companion) to their vehicle's endpoint, and (4)
+polls every endpoint's timers (telemetry streams, heartbeats) and flushes. Incoming MAVLink is handled as it
 arrives.
 
 Several hosts can serve one fleet: each takes a contiguous block of vehicle indices
@@ -22,6 +23,7 @@ import numpy as np
 from protocol import layout
 from protocol.clock import Scheduler
 from protocol.codec import mavlink
+from protocol.components import parse_kinds
 from protocol.endpoint import Endpoint, EndpointConfig
 from protocol.geo import GeoOrigin
 from protocol.netsim import DEFAULT_EPOCH_S
@@ -30,6 +32,7 @@ from protocol.ticktiming import TickStats
 
 from .ardupilot import ArduPilotProfile
 from .autopilot import Autopilot
+from .components import SimComponent
 from .fleet import Fleet
 from .params import ControlGains, QuadParams
 from .px4 import PX4Profile
@@ -69,6 +72,9 @@ class HostConfig:
     sends and drops unsigned or badly signed frames. None: no signing."""
     allow_unsigned: tuple[str, ...] = DEFAULT_ALLOW_UNSIGNED
     """With signing: messages accepted unsigned (by name)."""
+    components: tuple[str, ...] = ()
+    """Other MAVLink components on every vehicle ('camera', 'gimbal', 'companion'; vehicle_sim/components.py),
+    forwarded over the vehicle's link."""
 
     def __post_init__(self) -> None:
         if self.count < 1:
@@ -88,6 +94,7 @@ class HostConfig:
         if self.signing_key is not None and len(self.signing_key) != KEY_LEN:
             raise ValueError(f"signing_key must be {KEY_LEN} bytes, got {len(self.signing_key)}")
         message_ids(self.allow_unsigned, "allow_unsigned")
+        parse_kinds(self.components)
         ratio = self.physics_rate_hz / self.control_rate_hz
         if abs(ratio - round(ratio)) > 1e-9 or ratio < 1:
             raise ValueError("physics_rate_hz must be a whole multiple of control_rate_hz")
@@ -125,6 +132,10 @@ class VehicleHost:
             ep.streams.stagger(k / config.count)  # spread the fleet's telemetry over the ticks
             self.endpoints.append(ep)
             self.autopilots.append(ap)
+        # Each vehicle's other components, sending through its endpoint (their frames signed on its link id).
+        self.components: list[list[SimComponent]] = [
+            [SimComponent(kind, ep.system_id, now, ep.config.signing.sign if ep.config.signing else None)
+             for kind in config.components] for ep in self.endpoints] if config.components else []
         self.runners: list = []
         self._updates = [ap.update for ap in self.autopilots]  # bound once, called every tick
         self._steps_per_tick = int(round(config.physics_rate_hz / config.control_rate_hz))
@@ -191,6 +202,10 @@ class VehicleHost:
             update(now, on_ground)
         # The telemetry providers read the state as floats converted once for the whole fleet.
         fleet.tick_rows = fleet.state.tolist()
+        for ep, components in zip(self.endpoints, self.components):  # none unless configured
+            for component in components:
+                for frame in component.poll(now):
+                    ep.forward(frame)
         try:
             for runner in self.runners:
                 runner.poll(now)
