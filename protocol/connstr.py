@@ -6,6 +6,7 @@
     udpout:127.0.0.1:14540?bind=127.0.0.1:14580
                                send to a fixed peer from a fixed local port (a PX4-style vehicle)
     tcp:127.0.0.1:5760         TCP client (how ArduPilot SITL is reached)
+    tcpin:127.0.0.1:5760       TCP server, any number of clients (what ArduPilot SITL's SERIAL0 is)
 
 The `scheme://host:port` spelling is accepted too (`udp://:14540` listens on all interfaces).
 """
@@ -13,7 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-_SCHEMES = {"udpin": "udpin", "udp": "udpin", "udpout": "udpout", "tcp": "tcp"}
+_SCHEMES = {"udpin": "udpin", "udp": "udpin", "udpout": "udpout", "tcp": "tcp", "tcpin": "tcpin"}
 
 
 class ConnectionStringError(ValueError):
@@ -22,7 +23,7 @@ class ConnectionStringError(ValueError):
 
 @dataclass(frozen=True)
 class ConnectionSpec:
-    kind: str  # "udpin" | "udpout" | "tcp"
+    kind: str  # "udpin" | "udpout" | "tcp" | "tcpin"
     host: str
     port: int
     bind: tuple[str, int] | None = None  # local address for udpout
@@ -56,8 +57,8 @@ def parse_connection(text: str) -> ConnectionSpec:
         scheme, sep, rest = text.partition(":")
     if not sep or scheme.lower() not in _SCHEMES:
         raise ConnectionStringError(
-            f"{original!r}: unknown connection type; use udpin:HOST:PORT, udpout:HOST:PORT[?bind=HOST:PORT] "
-            "or tcp:HOST:PORT")
+            f"{original!r}: unknown connection type; use udpin:HOST:PORT, udpout:HOST:PORT[?bind=HOST:PORT], "
+            "tcp:HOST:PORT or tcpin:HOST:PORT")
     kind = _SCHEMES[scheme.lower()]
     rest, _, query = rest.partition("?")
     host, port = _host_port(rest, original)

@@ -8,12 +8,14 @@ their own, clear of each other, of PX4's and of Linux's ephemeral ports (32768-6
     ground station side: 20000 + i        vehicle side: 30000 + i
 
 A shared link (QGroundControl style) carries every sysid on one port instead, 14550 by default.
+Over TCP, as ArduPilot SITL's instance i serves its SERIAL0: vehicle i listens on 5760 + 10 i.
 """
 from __future__ import annotations
 
 MAX_VEHICLES = 254  # sysids 1..254; 255 is the ground station
 PX4_RANGE = 40
 SHARED_LINK_PORT = 14550
+SITL_TCP_PORT, SITL_TCP_STRIDE = 5760, 10
 
 
 def _check(index: int) -> None:
@@ -36,3 +38,9 @@ def vehicle_port(index: int) -> int:
     """Where vehicle `index` listens (its API/offboard link)."""
     _check(index)
     return 14580 + index if index < PX4_RANGE else 30000 + index
+
+
+def tcp_port(index: int, base: int = SITL_TCP_PORT) -> int:
+    """Where vehicle `index` serves TCP (ArduPilot SITL: 5760 + 10 i)."""
+    _check(index)
+    return base + SITL_TCP_STRIDE * index

@@ -1,4 +1,4 @@
-"""Real-time driver: endpoints on asyncio sockets (UDP in/out, TCP client).
+"""Real-time driver: endpoints on asyncio sockets (UDP in/out, TCP client, TCP server).
 
 The only module besides the clocks that touches sockets and wall-clock time. Fault models apply
 per direction: `faults_out` to what we send, `faults_in` to what we receive (so one side can give a
@@ -7,6 +7,11 @@ delivered with `loop.call_at`. Each direction draws from its own random stream.
 
 `open_link` puts one endpoint on a connection; `open_shared_link` puts many systems on one socket
 (QGroundControl style), parsing each datagram once.
+
+A TCP server (`tcpin:`, as ArduPilot SITL serves its SERIAL0) takes any number of clients: each is a
+byte stream of its own, addressed by its peer address; while connected it is one of the endpoint's
+fixed destinations (it hears the heartbeat and telemetry before it says anything), and it stops
+being one when it hangs up.
 """
 from __future__ import annotations
 
@@ -99,6 +104,24 @@ class _Stream(asyncio.Protocol):
         self.link._tcp_lost()
 
 
+class _ServerStream(asyncio.Protocol):
+    """One client of a TCP server link."""
+
+    def __init__(self, link: "_SocketLink") -> None:
+        self.link = link
+        self.peer: Address | None = None
+
+    def connection_made(self, transport) -> None:
+        self.peer = transport.get_extra_info("peername")[:2]
+        self.link._client_connected(self.peer, transport)
+
+    def data_received(self, data: bytes) -> None:
+        self.link._received(data, self.peer, stream=True)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.link._client_lost(self.peer)
+
+
 class _SocketLink:
     """A socket, the two fault/capture paths around it, and a receiver (`self.runner`)."""
 
@@ -108,6 +131,7 @@ class _SocketLink:
         self.loop = asyncio.get_running_loop()
         self.spec = spec
         self.socket_errors = 0
+        self.connect_error: OSError | None = None  # tcp: why the first connection attempt failed
         self.runner: Any = None
         self._transport: asyncio.BaseTransport | None = None
         self._closed = False
@@ -123,11 +147,24 @@ class _SocketLink:
         self.in_path = LinkPath(self.loop, self._to_receiver, faults_in, rng_in, pcap, self.epoch_offset_s,
                                 self.run_start_s)
         self.local_address: tuple[str, int] | None = None
+        self._clients: dict[Address, asyncio.Transport] = {}  # tcpin: connected clients by peer address
+        self._server: asyncio.AbstractServer | None = None
 
     async def _open(self) -> None:
         spec = self.spec
         if spec.kind == "tcp":
-            await self._connect_tcp()
+            try:
+                await self._connect_tcp()
+            except OSError as exc:
+                # The server is not up yet (SITL still starting, a vehicle rebooting): keep trying
+                # every TCP_RECONNECT_S, as MAVProxy does; the caller may report `connect_error`.
+                self.connect_error = exc
+                self._tcp_lost()
+            return
+        if spec.kind == "tcpin":
+            self._server = await self.loop.create_server(lambda: _ServerStream(self), spec.host, spec.port,
+                                                         reuse_address=True)
+            self.local_address = self._server.sockets[0].getsockname()[:2]
             return
         local = spec.address if spec.kind == "udpin" else (spec.bind or ("0.0.0.0", 0))
         transport = _DatagramSocket(self.loop, local, self)
@@ -143,6 +180,20 @@ class _SocketLink:
         self._transport = None
         if not self._closed:
             self.loop.call_later(TCP_RECONNECT_S, self._reconnect)
+
+    def _client_connected(self, peer: Address, transport) -> None:
+        if self._closed:
+            transport.close()
+            return
+        self._clients[peer] = transport
+        self._on_client(peer, True)
+
+    def _client_lost(self, peer: Address) -> None:
+        if self._clients.pop(peer, None) is not None:
+            self._on_client(peer, False)
+
+    def _on_client(self, peer: Address, connected: bool) -> None:
+        """A TCP client came or went (the link's endpoints learn it as a destination)."""
 
     def _reconnect(self) -> None:
         if self._closed:
@@ -168,11 +219,17 @@ class _SocketLink:
         return local
 
     def _sendto(self, data: bytes, src: Address, dst: Address) -> bool:
-        transport = self._transport
-        if transport is None or transport.is_closing():
+        transport = self._transport if self.spec.kind != "tcpin" else self._server
+        if transport is None or (self.spec.kind != "tcpin" and transport.is_closing()):
             return False  # reconnecting: counted as not sent, not recorded as delivered
         if self.spec.kind == "tcp":
             transport.write(data)
+            return True
+        if self.spec.kind == "tcpin":
+            client = self._clients.get(dst)
+            if client is None or client.is_closing():
+                return False  # that client hung up
+            client.write(data)
             return True
         try:
             transport.sendto(data, dst)
@@ -201,6 +258,12 @@ class _SocketLink:
         if self._transport is not None:
             self._transport.close()
             self._transport = None
+        if self._server is not None:
+            self._server.close()
+            self._server = None
+        for client in list(self._clients.values()):
+            client.close()
+        self._clients.clear()
 
 
 class MavlinkLink(_SocketLink):
@@ -214,6 +277,12 @@ class MavlinkLink(_SocketLink):
         # Only once the socket exists: the first heartbeat is due at once and must not be lost.
         self.runner = EndpointRunner(self.endpoint, self.loop, self._transmit, on_messages, tlog,
                                      self.epoch_offset_s, timers)
+
+    def _on_client(self, peer: Address, connected: bool) -> None:
+        if connected:
+            self.endpoint.add_remote(peer)
+        else:
+            self.endpoint.remove_remote(peer)
 
     def send(self, msg, target_system: int | None = None) -> None:
         self.runner.send(msg, target_system)
@@ -251,7 +320,16 @@ class SharedMavlinkLink(_SocketLink):
             tlog: PacketLog | None = None, timers: bool = True) -> EndpointRunner:
         if self.spec.kind in ("udpout", "tcp"):
             endpoint.add_remote(self.spec.address)
+        for peer in self._clients:
+            endpoint.add_remote(peer)
         return self.runner.add(endpoint, on_messages, tlog, timers)
+
+    def _on_client(self, peer: Address, connected: bool) -> None:
+        for runner in self.runner.runners.values():
+            if connected:
+                runner.endpoint.add_remote(peer)
+            else:
+                runner.endpoint.remove_remote(peer)
 
 
 async def _resolved(spec: ConnectionSpec) -> ConnectionSpec:

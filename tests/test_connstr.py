@@ -65,8 +65,8 @@ def test_spec_is_immutable_and_hashable():
     assert {spec: 1}[parse_connection("udpout://127.0.0.1:14540?bind=127.0.0.1:14580")] == 1
 
 
-UNKNOWN = ("unknown connection type; use udpin:HOST:PORT, udpout:HOST:PORT[?bind=HOST:PORT] "
-           "or tcp:HOST:PORT")
+UNKNOWN = ("unknown connection type; use udpin:HOST:PORT, udpout:HOST:PORT[?bind=HOST:PORT], "
+           "tcp:HOST:PORT or tcpin:HOST:PORT")
 
 
 @pytest.mark.parametrize("text, message", [

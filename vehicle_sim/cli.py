@@ -4,8 +4,12 @@
                                                # sends to the ground station on 14540+i
     vehicle-sim --count 4 --autopilot ardupilot
     vehicle-sim --count 20 --shared udpout:127.0.0.1:14550   # all on one link (QGroundControl)
+    vehicle-sim --count 4 --autopilot ardupilot --tcp   # ArduPilot SITL's layout: vehicle i serves
+                                               # TCP on 127.0.0.1:5760+10i (gcs --connect tcp:...)
     vehicle-sim --count 100 --first-index 100  # a second host serving vehicles 100..199
     vehicle-sim --count 4 --signing-key fleet.key  # MAVLink 2 signing (key: `formation keygen fleet.key`)
+    vehicle-sim --count 4 --components camera,companion   # each vehicle also carries a camera (compid 100)
+                                               # and a companion computer (191), heartbeats and all
 
 Ctrl-C or SIGTERM stops cleanly (exit 0); an unexpected error stops the host with a message (exit 4).
 It writes no logs (the ground station records the traffic). Port layout for more than 40 vehicles:
@@ -22,6 +26,7 @@ import time
 import traceback
 
 from protocol import eventloop, layout
+from protocol.components import KINDS, parse_kinds
 from protocol.geo import GeoOrigin
 from protocol.signing import DEFAULT_ALLOW_UNSIGNED, load_key_file
 from protocol.udp import open_link, open_shared_link
@@ -63,6 +68,13 @@ def parse_rate(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"--rate {text!r}: use MESSAGE=HZ, e.g. LOCAL_POSITION_NED=50") from None
 
 
+def parse_components(text: str) -> tuple[str, ...]:
+    try:
+        return parse_kinds([name.strip() for name in text.split(",") if name.strip()], "--components")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def parse_origin(text: str) -> GeoOrigin:
     try:
         lat, lon, alt = (float(v) for v in text.split(","))
@@ -86,6 +98,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--gcs-port", type=int,
                     help="ground-station port for vehicle 0, consecutive for the others (default: PX4 layout)")
     ap.add_argument("--shared", metavar="CONN", help="put every vehicle on this one link, e.g. udpout:127.0.0.1:14550")
+    ap.add_argument("--tcp", action="store_true",
+                    help="serve each vehicle on TCP instead of UDP, ArduPilot SITL's layout: vehicle i listens "
+                         "on --bind-host:5760+10i (any number of clients)")
+    ap.add_argument("--tcp-port", type=int, default=layout.SITL_TCP_PORT,
+                    help=f"with --tcp: port of vehicle 0 (default {layout.SITL_TCP_PORT}), +10 per vehicle")
     ap.add_argument("--param", type=parse_param, action="append", default=[], metavar="NAME=VALUE",
                     help="autopilot parameter for every vehicle (repeatable)")
     ap.add_argument("--rate", type=parse_rate, action="append", default=[], metavar="MESSAGE=HZ",
@@ -98,6 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--allow-unsigned", action="append", metavar="MESSAGE",
                     help=f"with --signing-key: accept this message unsigned (repeatable; default "
                          f"{', '.join(DEFAULT_ALLOW_UNSIGNED)})")
+    ap.add_argument("--components", type=parse_components, default=(), metavar="KIND,...",
+                    help=f"other MAVLink components on every vehicle, forwarded over its link with their own "
+                         f"HEARTBEATs ({', '.join(f'{k}: {v.description}' for k, v in KINDS.items())})")
     ap.add_argument("--duration", type=float, help="stop after this many seconds (default: run until Ctrl-C)")
     eventloop.add_argument(ap)
     ap.add_argument("--stats-json", metavar="PATH", help="write tick timing and CPU use here at exit (benchmarks)")
@@ -119,7 +139,8 @@ async def run(args) -> int:
                         control_rate_hz=args.control_rate, geo_origin=args.origin, params=dict(args.param),
                         rates_hz=dict(args.rate),
                         signing_key=load_key_file(args.signing_key) if args.signing_key else None,
-                        allow_unsigned=tuple(args.allow_unsigned or DEFAULT_ALLOW_UNSIGNED))
+                        allow_unsigned=tuple(args.allow_unsigned or DEFAULT_ALLOW_UNSIGNED),
+                        components=args.components)
     host = VehicleHost(config, loop, epoch_unix_s=time.time() - loop.time())
     links = []
     try:
@@ -128,6 +149,12 @@ async def run(args) -> int:
             links.append(shared)
             for ep, ap in zip(host.endpoints, host.autopilots):
                 host.add_runner(shared.add(ep, ap.on_messages, timers=False))
+        elif args.tcp:
+            for k, (ep, ap) in enumerate(zip(host.endpoints, host.autopilots)):
+                port = layout.tcp_port(host.index_of(k) - args.first_index, args.tcp_port)
+                link = await open_link(f"tcpin:{args.bind_host}:{port}", ep, ap.on_messages, timers=False)
+                links.append(link)
+                host.add_runner(link.runner)
         else:
             for k, (ep, ap) in enumerate(zip(host.endpoints, host.autopilots)):
                 vport, gport = ports(args, host.index_of(k))
@@ -142,7 +169,8 @@ async def run(args) -> int:
         return 2
     first_v, first_g = ports(args, args.first_index)
     if not args.quiet:
-        where = args.shared or f"vehicle 0 on {args.bind_host}:{first_v} -> {args.gcs_host}:{first_g}"
+        where = args.shared or (f"vehicle 0 serving tcp {args.bind_host}:{args.tcp_port} (+10 per vehicle)" if args.tcp
+                                else f"vehicle 0 on {args.bind_host}:{first_v} -> {args.gcs_host}:{first_g}")
         signed = f", signed (unsigned accepted: {', '.join(config.allow_unsigned) or 'none'})" if host.signing else ""
         print(f"vehicle-sim: {args.count} {args.autopilot} vehicles, sysids {args.first_index + 1}.."
               f"{args.first_index + args.count}, {where}{signed}", flush=True)
