@@ -323,12 +323,16 @@ _COLUMNS = [
     ("id", "id", 3, 0, ">"), ("role", "R", 1, 0, "<"), ("mode", "mode", 8, 2, "<"), ("arm", "arm", 3, 4, "<"),
     ("x", "x", 6, 1, ">"), ("y", "y", 6, 1, ">"), ("alt", "alt", 5, 5, ">"), ("target", "target x,y", 11, 3, ">"),
     ("err", "err", 5, 0, ">"), ("nbrs", "neighbours", 10, 3, "<"), ("loss", "loss", 5, 4, ">"),
-    ("age", "age", 5, 2, ">"), ("rtt", "rtt", 5, 6, ">"), ("state", "state", 11, 1, "<"),
+    ("age", "age", 5, 2, ">"), ("rtt", "rtt", 5, 6, ">"), ("comps", "comps", 9, 7, "<"),
+    ("state", "state", 11, 1, "<"),
 ]
+# How the components column names a vehicle's other components (by MAV_TYPE name).
+COMPONENT_ABBREVIATIONS = {"CAMERA": "cam", "GIMBAL": "gim", "ONBOARD_CONTROLLER": "cc", "ADSB": "adsb"}
+COMPONENT_STALE_S = 3.0  # a component not heard for this long is shown dimmed with a "?"
 
 
-def _table_columns(width: int, with_rtt: bool) -> list[tuple[str, str, int, str]]:
-    cols = [c for c in _COLUMNS if with_rtt or c[0] != "rtt"]
+def _table_columns(width: int, with_rtt: bool, with_components: bool = False) -> list[tuple[str, str, int, str]]:
+    cols = [c for c in _COLUMNS if (with_rtt or c[0] != "rtt") and (with_components or c[0] != "comps")]
     while cols and sum(c[2] for c in cols) + len(cols) - 1 > width:
         worst = max(range(len(cols)), key=lambda i: (cols[i][3], i))
         if cols[worst][3] == 0:
@@ -389,6 +393,7 @@ def _vehicle_cells(snap: _Snapshot, k: int) -> dict[str, tuple[str, str]]:
         cells["age"] = (text, "bold yellow" if snap.stale[k] else ("yellow" if age > snap.stale_s / 2 else "dim"))
     rtt = _f(getattr(t, "rtt_s", math.nan)) if t is not None else math.nan
     cells["rtt"] = (f"{rtt * 1e3:.0f}ms" if math.isfinite(rtt) else "—", "dim")
+    cells["comps"] = _components_cell(t, snap.now)
     vm = snap.vm[k]
     state = snap.states[k]
     rejoins = int(getattr(vm, "rejoins", 0) or 0) if vm is not None else 0
@@ -399,10 +404,25 @@ def _vehicle_cells(snap: _Snapshot, k: int) -> dict[str, tuple[str, str]]:
     return cells
 
 
+def _components_cell(t, now: float) -> tuple[str, str]:
+    """The vehicle's other components (camera, gimbal, companion...), "?" after a silent one."""
+    components = getattr(t, "components", None) if t is not None else None
+    if not components:
+        return ("", "")
+    names, silent = [], False
+    for _, c in sorted(components.items()):
+        name = COMPONENT_ABBREVIATIONS.get(c.kind, c.kind.lower())
+        if now - c.last_heard_s > COMPONENT_STALE_S:
+            name, silent = name + "?", True
+        names.append(name)
+    return (",".join(names), "yellow" if silent else "dim")
+
+
 def _table(snap: _Snapshot, width: int, max_lines: int) -> list[Text]:
     n = snap.n
     with_rtt = any(t is not None and math.isfinite(_f(getattr(t, "rtt_s", math.nan))) for t in snap.tracks)
-    cols = _table_columns(width, with_rtt)
+    with_components = any(t is not None and getattr(t, "components", None) for t in snap.tracks)
+    cols = _table_columns(width, with_rtt, with_components)
     head = Text(no_wrap=True, overflow="crop", end="")
     for i, (name, label, w, align) in enumerate(cols):
         if i:
@@ -449,6 +469,10 @@ def _fleet_summary(snap: _Snapshot, shown: int, truncated: bool) -> list[tuple[s
         if i:
             parts.append((", ", ""))
         parts.append((f"{c} {s}", STATE_STYLE.get(s, "")))
+    membership = getattr(snap.station, "membership", None)
+    if snap.formation and membership is not None and len(membership.in_formation_now) == n:
+        flying = int(np.count_nonzero(membership.in_formation_now))
+        parts += [("  │ in formation ", "dim"), (f"{flying}/{n}", "green" if flying == n else "bold yellow")]
     finite = np.isfinite(snap.errors)
     if snap.metrics is not None and finite.any():
         e = snap.errors[finite]

@@ -16,6 +16,15 @@ from; a message for its sysid from another address while the bound one is still 
 systems claiming one id (or a routing loop): it is dropped and reported in `duplicate_sysids`
 (and the summary). An address that stayed silent for REBIND_AFTER_S gives the id up (a vehicle
 that reconnected from a new port).
+
+A vehicle is its autopilot component: the one whose HEARTBEAT says it is a flight controller
+(protocol/components.py). Mode, armed state, profile, liveness and telemetry come from it alone.
+Cameras, gimbals, companion computers and other ground stations send HEARTBEATs too, under a
+vehicle's sysid or their own; they are kept as `ComponentTrack`s (`Fleet.components`, a vehicle's
+`track.components`), never as vehicles, and their address never binds or rebinds a vehicle.
+
+With signing on, frames accepted only because their message is allowed unsigned (RADIO_STATUS)
+reach their handler and nothing else: they discover nothing, bind nothing and are not liveness.
 """
 from __future__ import annotations
 
@@ -28,12 +37,15 @@ import numpy as np
 
 from protocol import modes
 from protocol.codec import mavlink
+from protocol.components import is_autopilot, type_name
 from protocol.geo import GeoOrigin
+from protocol.signing import accepted_unsigned
 
 PX4, ARDUPILOT, UNKNOWN = "px4", "ardupilot", "unknown"
 REBIND_AFTER_S = 3.0
 MAX_LOCAL_M = 1e5  # beyond 100 km of its own origin a reported position is garbage
 MAX_SPEED_M_S = 1e3
+MAX_COMPONENTS = 1024  # component records kept: spoofed sysids/compids must not grow memory without end
 
 
 def profile_of(autopilot: int) -> str:
@@ -42,6 +54,31 @@ def profile_of(autopilot: int) -> str:
     if autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
         return ARDUPILOT
     return UNKNOWN
+
+
+@dataclass(slots=True)
+class ComponentTrack:
+    """A component heard by its HEARTBEAT that is not a vehicle's autopilot (camera, gimbal, companion
+    computer, another ground station), or a second autopilot claiming a vehicle's sysid."""
+
+    system_id: int
+    component_id: int
+    mav_type: int
+    autopilot: int
+    address: Any
+    first_heard_s: float
+    last_heard_s: float
+    heartbeats: int = 1
+
+    @property
+    def kind(self) -> str:
+        return type_name(self.mav_type)
+
+    def as_dict(self, t0_s: float = 0.0) -> dict:
+        return {"sysid": self.system_id, "compid": self.component_id, "type": self.kind,
+                "autopilot": self.autopilot, "address": _fmt_address(self.address),
+                "first_heard_t_s": round(self.first_heard_s - t0_s, 3),
+                "last_heard_t_s": round(self.last_heard_s - t0_s, 3), "heartbeats": self.heartbeats}
 
 
 @dataclass
@@ -58,6 +95,7 @@ class VehicleTrack:
     landed_state: int = mavlink.MAV_LANDED_STATE_UNDEFINED
     first_heard_s: float = math.nan
     last_heard_s: float = -math.inf
+    last_heartbeat_s: float = -math.inf  # of its autopilot: mode and armed state are as fresh as this
     last_position_s: float = -math.inf
     # The latest telemetry as plain floats (the receive path runs thousands of times a second);
     # p_local_ned_m, v_ned_m_s and attitude_rad below give them as arrays.
@@ -76,6 +114,7 @@ class VehicleTrack:
     statustexts: deque = field(default_factory=lambda: deque(maxlen=20))
     statustexts_received: int = 0  # all ever received (the deque keeps the latest)
     mode_history: deque = field(default_factory=lambda: deque(maxlen=64))  # (t, mode name), latest changes
+    components: dict = field(default_factory=dict)  # compid -> ComponentTrack: the system's other components
 
     @property
     def armed(self) -> bool:
@@ -146,6 +185,9 @@ class Fleet:
         self.on_new_vehicle: Callable[[VehicleTrack], None] | None = None
         self.duplicate_sysid_warnings: list[str] = []
         self.duplicate_sysids: dict[int, list[str]] = {}  # sysid -> every address that claimed it
+        self.components: dict[int, dict[int, ComponentTrack]] = {}  # sysid -> compid -> a non-autopilot component
+        self.components_not_kept = 0  # heard beyond MAX_COMPONENTS
+        self._component_count = 0
         self._handlers = {
             "HEARTBEAT": self._heartbeat,
             "LOCAL_POSITION_NED": self._local_position,
@@ -174,23 +216,33 @@ class Fleet:
         for m in msgs:
             entry = dispatch.get(m.__class__)
             handler, heartbeat = entry if entry is not None else self._dispatch_of(m)
-            from_autopilot = m.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1
-            if not (from_autopilot or heartbeat):
-                continue
-            sysid = m.get_srcSystem()
+            header = m._header
+            sysid, compid = header.srcSystem, header.srcComponent
             track = vehicles.get(sysid)
-            if track is None:
-                if not heartbeat or m.type == mavlink.MAV_TYPE_GCS or not from_autopilot:
-                    continue  # vehicles are discovered by their autopilot's heartbeat
-                track = self._discover(sysid, m, runner, source, now)
-            elif source is not None and source != track.address:
+            if heartbeat:
+                if not is_autopilot(m.type, m.autopilot):
+                    self._component(sysid, compid, m, source, now)  # a camera, a gimbal, another GCS...
+                    continue
+                if track is None:
+                    if accepted_unsigned(m):
+                        continue  # unauthenticated: discovers nothing
+                    track = self._discover(sysid, m, runner, source, now)  # a vehicle is its autopilot
+                elif compid != track.component_id:
+                    self._component(sysid, compid, m, source, now)  # a second autopilot on one sysid
+                    continue
+            elif track is None or compid != track.component_id:
+                continue  # not from a vehicle's autopilot: its telemetry is not the vehicle's
+            if source is not None and source != track.address:
+                if accepted_unsigned(m):
+                    continue  # unauthenticated: binds nothing, and is not the vehicle's data
                 if now - track.last_heard_s < REBIND_AFTER_S:
                     self._report_duplicate(track, source)
                     track.rejected["duplicate_sysid"] += 1
                     continue
                 track.address = source  # its old address went silent: it moved (reconnected)
                 track.runner = runner if runner is not None else track.runner
-            track.last_heard_s = now
+            if not accepted_unsigned(m):
+                track.last_heard_s = now
             if handler is not None:
                 handler(track, m, now)
 
@@ -200,7 +252,8 @@ class Fleet:
         return self._handlers.get(msg_type), msg_type == "HEARTBEAT"
 
     def _discover(self, sysid, hb, runner, source, now) -> VehicleTrack:
-        track = VehicleTrack(sysid, hb.get_srcComponent(), runner, source, profile_of(hb.autopilot), first_heard_s=now)
+        track = VehicleTrack(sysid, hb.get_srcComponent(), runner, source, profile_of(hb.autopilot), first_heard_s=now,
+                             components=self.components.setdefault(sysid, {}))
         if sysid in self.spawn_offsets:
             track.offset_ned_m = self.spawn_offsets[sysid].copy()
             track.offset_source = "spawn"
@@ -208,6 +261,29 @@ class Fleet:
         if self.on_new_vehicle is not None:
             self.on_new_vehicle(track)
         return track
+
+    def _component(self, sysid: int, compid: int, hb, source, now: float) -> None:
+        """Keep a non-autopilot component's record (what it is, where from, when last heard)."""
+        if accepted_unsigned(hb):
+            return  # unauthenticated: not even a component record
+        known = self.components.get(sysid)
+        component = known.get(compid) if known is not None else None
+        if component is None:
+            if self._component_count >= MAX_COMPONENTS:
+                self.components_not_kept += 1
+                return
+            self._component_count += 1
+            component = ComponentTrack(sysid, compid, hb.type, hb.autopilot, source, now, now)
+            self.components.setdefault(sysid, {})[compid] = component
+            return
+        component.mav_type, component.autopilot, component.address = hb.type, hb.autopilot, source
+        component.last_heard_s = now
+        component.heartbeats += 1
+
+    def other_components(self) -> list[ComponentTrack]:
+        """Components of systems that are not vehicles of the fleet (other ground stations, say)."""
+        return [c for sysid, comps in sorted(self.components.items()) if sysid not in self.vehicles
+                for _, c in sorted(comps.items())]
 
     def _report_duplicate(self, track, source) -> None:
         addresses = self.duplicate_sysids.setdefault(track.system_id, [_fmt_address(track.address)])
@@ -219,14 +295,13 @@ class Fleet:
 
     # ------------------------------------------------------------------ message handlers
     def _heartbeat(self, t: VehicleTrack, m, now) -> None:
-        if m.type == mavlink.MAV_TYPE_GCS:
-            return
         profile, custom_mode = profile_of(m.autopilot), m.custom_mode
         # The mode name only changes with (profile, custom_mode): most heartbeats skip the names.
         changed = not t.mode_history or profile != t.profile or custom_mode != t.custom_mode
         old_mode = t.mode if changed and t.mode_history else None
         t.profile = profile
         t.mav_type, t.base_mode, t.custom_mode, t.system_status = m.type, m.base_mode, custom_mode, m.system_status
+        t.last_heartbeat_s = now
         if changed and t.mode != old_mode:
             t.mode_history.append((now, t.mode))
 
