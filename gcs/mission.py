@@ -3,13 +3,18 @@ station's cycle (the same code on the virtual clock and in real time).
 
 Fleet phases: waiting (for every expected vehicle) -> takeoff -> formation (the scenario's
 duration) -> landing -> done; or aborted (someone never showed up or never got airborne: the rest
-land).
+land). Before anything is armed, every vehicle found must be disarmed and not in the air: one that
+is already flying belongs to someone else (another run's vehicles on our ports), and the run is
+refused (`refused`, phase aborted) without a command sent.
 
-Per vehicle, PX4: configure telemetry rates -> NAV_TAKEOFF (param7 = home AMSL + altitude) -> arm
--> climb (hold setpoints already streaming, as PX4 requires for offboard) -> OFFBOARD -> ready.
-ArduPilot: configure -> GUIDED -> arm -> NAV_TAKEOFF (param7 = altitude) -> climb -> ready. A
-ready vehicle that leaves its offboard/guided mode (a failsafe) is asked back while its telemetry
-is fresh. Landing: NAV_LAND, then wait for disarm.
+Per vehicle, as soon as its autopilot's HEARTBEAT is heard: ask for the telemetry we fly on
+(SET_MESSAGE_INTERVAL; ArduCopter streams nothing until asked), again every STREAM_RETRY_S until
+LOCAL_POSITION_NED arrives. Then, PX4: NAV_TAKEOFF (param7 = home AMSL + altitude) -> arm -> climb
+(hold setpoints already streaming, as OFFBOARD needs a recent setpoint) -> OFFBOARD -> ready.
+ArduPilot: GUIDED -> arm -> NAV_TAKEOFF (param7 = altitude) -> climb -> ready, with no setpoint
+before the climb is done (in GUIDED a position target replaces the takeoff, and while landed one
+keeps ArduCopter on the ground). A ready vehicle that leaves its offboard/guided mode (a failsafe)
+is asked back while its telemetry is fresh. Landing: NAV_LAND, then wait for disarm.
 """
 from __future__ import annotations
 
@@ -24,6 +29,9 @@ from .fleet import ARDUPILOT, PX4, VehicleTrack
 
 ALTITUDE_REACHED_M = 0.3
 MODE_RETRY_S = 2.0
+STREAM_RETRY_S = 2.0  # telemetry requested again this often until LOCAL_POSITION_NED arrives
+EXTENDED_SYS_STATE_HZ = 1.0  # landed state: the pre-flight check and landing
+HEARTBEAT_STALE_S = 2.5  # a mode heard longer ago than this is not known now (PX4's heartbeat timeout)
 ARDU_GUIDED = 4
 
 # Vehicle states
@@ -32,7 +40,7 @@ ABSENT, CONFIGURING, TAKEOFF_CMD, ARMING, CLIMBING, MODE_CMD, READY, OUT, LANDIN
     "failed")
 # Modes in which a vehicle is landing or going home by its own decision (a failsafe): not overridden.
 SELF_LANDING_MODES = {"AUTO.LAND", "AUTO.RTL", "LAND", "RTL", "SMART_RTL"}
-STREAMING_STATES = {TAKEOFF_CMD, ARMING, CLIMBING, MODE_CMD, READY}
+STREAMING_STATES = {TAKEOFF_CMD, ARMING, CLIMBING, MODE_CMD, READY}  # PX4: hold setpoints from takeoff on
 STREAMING_PHASES = ("takeoff", "formation")  # fleet phases in which setpoints go out
 
 
@@ -47,6 +55,8 @@ class VehicleMission:
     rejoins: int = 0  # times it came back into the formation after leaving it
     away_since_s: float | None = None
     step_index: int = 0
+    last_stream_request_s: float = -math.inf
+    stream_requests: int = 0
     was_external: bool = False  # last seen in OFFBOARD/GUIDED (leaving it uncommanded is a failsafe)
     statustexts_seen: int = 0
 
@@ -66,6 +76,8 @@ class Mission:
         self.started_s: float | None = None
         self.formation_start_s: float | None = None
         self.abort_reason: str | None = None
+        self.refused: str | None = None  # the pre-flight check refused the run (nothing was armed)
+        self.formation_completed = False  # the formation phase ran its whole duration
         self.events: list[tuple[float, str]] = []
         # Failsafes the vehicles declared, as the ground station saw them: {sysid, t_s, kind, mode | text}.
         self.failsafes: list[dict] = []
@@ -102,12 +114,27 @@ class Mission:
         vehicles = fleet.vehicles
         tracks = {s: vehicles.get(s) for s in self.sysids}
         if self.phase == "waiting":
+            problems = [p for t in tracks.values() if (p := _not_ready_to_arm(t)) is not None]
+            if problems:  # as soon as one is found: nothing of ours is armed yet
+                self.refused = self.abort_reason = (
+                    f"{'; '.join(problems)} before this run armed anything: another run's or an operator's "
+                    f"vehicles? Land and disarm them (or stop their simulator) first")
+                self._enter("aborted", now, self.abort_reason)
+                return
             missing = [s for s, t in tracks.items() if t is None or not _has_position(t)]
             if not missing:
                 self._enter("takeoff", now)
             elif now - self.phase_since_s > self.timeouts.wait_timeout_s:
-                self.abort_reason = (f"vehicles {', '.join(map(str, missing))} not heard within "
-                                     f"{self.timeouts.wait_timeout_s:g} s (no HEARTBEAT + LOCAL_POSITION_NED)")
+                unheard = [s for s in missing if tracks[s] is None]
+                silent = [s for s in missing if tracks[s] is not None]
+                parts = []
+                if unheard:
+                    parts.append(f"vehicles {', '.join(map(str, unheard))} not heard (no autopilot HEARTBEAT)")
+                if silent:
+                    asked = max(self.vehicles[s].stream_requests for s in silent)
+                    parts.append(f"vehicles {', '.join(map(str, silent))} heard but sent no LOCAL_POSITION_NED "
+                                 f"(asked {asked} times)")
+                self.abort_reason = f"{'; '.join(parts)} within {self.timeouts.wait_timeout_s:g} s"
                 self._enter("aborted", now, self.abort_reason)
                 return
         for sysid, vm in self.vehicles.items():
@@ -125,6 +152,7 @@ class Mission:
                 self.abort_reason = f"takeoff did not complete for vehicles {', '.join(stuck)}"
                 self._start_landing(now, self.abort_reason)
         elif self.phase == "formation" and now - self.formation_start_s >= formation_duration_s:
+            self.formation_completed = True
             self._start_landing(now, "formation phase complete")
         elif self.phase == "landing":
             if all(vm.state in (LANDED, FAILED, ABSENT) for vm in self.vehicles.values()):
@@ -181,18 +209,11 @@ class Mission:
             elif not result.accepted:
                 failed.append(result)
         if vm.state == ABSENT:
-            self._discover(vm, t, now, runner)
-        elif vm.state == CONFIGURING and done:
-            if failed and t.profile == ARDUPILOT:  # older ArduPilot: the legacy stream request
-                for stream, hz in ((mavlink.MAV_DATA_STREAM_POSITION, self.rates.position_hz),
-                                   (mavlink.MAV_DATA_STREAM_EXTRA1, self.rates.attitude_hz)):
-                    runner.send(mavlink.MAVLink_request_data_stream_message(t.system_id, 1, stream, int(hz), 1),
-                                t.system_id)
-            if t.profile != ARDUPILOT and _home_amsl(t) is None:
-                return  # PX4's takeoff altitude is AMSL: wait for GLOBAL_POSITION_INT / HOME_POSITION
-            x, y, _ = t.position_local_ned_m
-            vm.hold_local_ned = [float(x), float(y), -self.altitude_m]
-            self._begin_step(vm, t, now, runner, 0)
+            vm.state = CONFIGURING
+            vm.note(now, f"heard ({t.profile}, compid {t.component_id}): requesting telemetry")
+            self._request_streams(vm, t, now, runner)
+        elif vm.state == CONFIGURING:
+            self._configure(vm, t, now, runner, done, failed)
         elif vm.state in STEP_STATES:
             self._advance(vm, t, now, runner, done, failed)
         elif vm.state == READY and self.phase == "formation":
@@ -202,7 +223,7 @@ class Mission:
             vm.note(now, "landed on its own: out of the formation")
         elif vm.state == LANDING:
             if not vm.pending and t.armed:
-                vm.pending = [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_NAV_LAND, [])]
+                vm.pending = [runner.command_long(t.system_id, t.component_id, mavlink.MAV_CMD_NAV_LAND, [])]
             elif done and not t.armed and t.landed_state in (mavlink.MAV_LANDED_STATE_ON_GROUND,
                                                              mavlink.MAV_LANDED_STATE_UNDEFINED):
                 vm.state = LANDED
@@ -229,19 +250,44 @@ class Mission:
         if t.telemetry_age_s(now) < 1.0 and done and now - vm.last_mode_request_s > MODE_RETRY_S:
             vm.pending = _cmd_mode(self, vm, t, now, runner)
 
-    def _discover(self, vm: VehicleMission, t: VehicleTrack, now: float, runner) -> None:
+    def _request_streams(self, vm: VehicleMission, t: VehicleTrack, now: float, runner) -> None:
+        """The telemetry the mission and the law fly on, at the scenario's rates."""
+        vm.last_stream_request_s = now
+        vm.stream_requests += 1
+        attitude_us = 1e6 / self.rates.attitude_hz if self.rates.attitude_hz > 0 else -1
+        vm.pending = [runner.command_long(t.system_id, t.component_id, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                          [msg_id, us])
+                      for msg_id, us in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / self.rates.position_hz),
+                                         (mavlink.MAVLINK_MSG_ID_ATTITUDE, attitude_us),
+                                         (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 1e6 / EXTENDED_SYS_STATE_HZ))]
+
+    def _configure(self, vm: VehicleMission, t: VehicleTrack, now: float, runner, done: bool, failed: list) -> None:
+        """Until its telemetry streams and its frame is known; then, in the takeoff phase, take off."""
         if t.offset_ned_m is None and now - vm.last_mode_request_s > MODE_RETRY_S:
             # No known spawn offset: place its local frame from its GPS origin / home.
             vm.last_mode_request_s = now
             for msg_id in (mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mavlink.MAVLINK_MSG_ID_HOME_POSITION):
-                runner.command_long(t.system_id, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, [msg_id])
-        if self.phase == "takeoff" and _has_position(t) and t.offset_ned_m is not None:
-            vm.state = CONFIGURING
-            vm.note(now, f"configuring ({t.profile})")
-            attitude_us = 1e6 / self.rates.attitude_hz if self.rates.attitude_hz > 0 else -1
-            vm.pending = [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, us])
-                          for msg_id, us in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / self.rates.position_hz),
-                                             (mavlink.MAVLINK_MSG_ID_ATTITUDE, attitude_us))]
+                runner.command_long(t.system_id, t.component_id, mavlink.MAV_CMD_REQUEST_MESSAGE, [msg_id])
+        if done and failed and t.profile == ARDUPILOT and vm.stream_requests == 1:
+            # An ArduPilot that refuses SET_MESSAGE_INTERVAL (older firmware): the legacy stream request.
+            for stream, hz in ((mavlink.MAV_DATA_STREAM_POSITION, self.rates.position_hz),
+                               (mavlink.MAV_DATA_STREAM_EXTRA1, self.rates.attitude_hz)):
+                runner.send(mavlink.MAVLink_request_data_stream_message(t.system_id, t.component_id, stream,
+                                                                        int(hz), 1), t.system_id)
+            vm.pending = []  # asked once; the retries below go by SET_MESSAGE_INTERVAL again
+        if not _has_position(t):
+            if done and now - vm.last_stream_request_s >= STREAM_RETRY_S:
+                if vm.stream_requests == 1:
+                    vm.note(now, "no LOCAL_POSITION_NED yet: requesting telemetry again")
+                self._request_streams(vm, t, now, runner)
+            return
+        if self.phase != "takeoff" or not done or t.offset_ned_m is None:
+            return
+        if t.profile != ARDUPILOT and _home_amsl(t) is None:
+            return  # PX4's takeoff altitude is AMSL: wait for GLOBAL_POSITION_INT / HOME_POSITION
+        x, y, _ = t.position_local_ned_m
+        vm.hold_local_ned = [float(x), float(y), -self.altitude_m]
+        self._begin_step(vm, t, now, runner, 0)
 
     def _begin_step(self, vm: VehicleMission, t: VehicleTrack, now: float, runner, index: int) -> None:
         steps = _steps(t)
@@ -285,23 +331,45 @@ class Mission:
         return (track is not None and self.vehicles[sysid].state == READY and track.armed
                 and _in_external_mode(track))
 
-    def streaming(self, sysid: int) -> bool:
+    def streaming(self, sysid: int, track: VehicleTrack | None) -> bool:
         """Whether setpoints go to this vehicle now."""
-        return self.vehicles[sysid].state in STREAMING_STATES and self.phase in STREAMING_PHASES
+        return (track is not None and self.phase in STREAMING_PHASES
+                and streams_setpoints(self.vehicles[sysid].state, track.profile))
+
+    def why_out(self, sysid: int, track: VehicleTrack | None, now: float, stale_after_s: float) -> str:
+        """Why a vehicle is not flying the formation now (for the summary and the log)."""
+        vm = self.vehicles[sysid]
+        if track is None:
+            return "never heard"
+        if vm.state == FAILED or vm.state == OUT:
+            why = next((text for _, text in reversed(vm.events)), vm.state)
+        elif now - track.last_heartbeat_s > HEARTBEAT_STALE_S:
+            why = f"no HEARTBEAT for {now - track.last_heartbeat_s:.1f} s (mode unknown)"
+        elif not track.armed:
+            why = f"disarmed ({track.mode})"
+        elif not _in_external_mode(track):
+            why = f"left {_external_mode_name(track)} (now {track.mode})"
+        elif vm.state != READY:
+            why = vm.state
+        else:
+            why = f"no telemetry for {track.telemetry_age_s(now):.1f} s"
+        said = [text for t_s, _, text in track.statustexts if now - t_s <= 5.0 and "failsafe" in text.lower()]
+        return why + (f"; it said {said[-1]!r}" if said else "")
 
 
 # ---------------------------------------------------------------------- the takeoff sequences
 def _cmd_takeoff_px4(m: Mission, vm: VehicleMission, t: VehicleTrack, now: float, runner):
-    return [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_NAV_TAKEOFF,
+    return [runner.command_long(t.system_id, t.component_id, mavlink.MAV_CMD_NAV_TAKEOFF,
                                 [0, 0, 0, math.nan, math.nan, math.nan, _home_amsl(t) + m.altitude_m])]
 
 
 def _cmd_takeoff_ardupilot(m: Mission, vm: VehicleMission, t: VehicleTrack, now: float, runner):
-    return [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_NAV_TAKEOFF, [0, 0, 0, 0, 0, 0, m.altitude_m])]
+    return [runner.command_long(t.system_id, t.component_id, mavlink.MAV_CMD_NAV_TAKEOFF,
+                                [0, 0, 0, 0, 0, 0, m.altitude_m])]
 
 
 def _cmd_arm(m: Mission, vm: VehicleMission, t: VehicleTrack, now: float, runner):
-    return [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1])]
+    return [runner.command_long(t.system_id, t.component_id, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1])]
 
 
 def _cmd_mode(m: Mission, vm: VehicleMission, t: VehicleTrack, now: float, runner):
@@ -311,7 +379,7 @@ def _cmd_mode(m: Mission, vm: VehicleMission, t: VehicleTrack, now: float, runne
         params = [mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, ARDU_GUIDED]
     else:
         params = [mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, modes.PX4_OFFBOARD, 0]
-    return [runner.command_long(t.system_id, 1, mavlink.MAV_CMD_DO_SET_MODE, params)]
+    return [runner.command_long(t.system_id, t.component_id, mavlink.MAV_CMD_DO_SET_MODE, params)]
 
 
 def _at_altitude(m: Mission, t: VehicleTrack) -> bool:
@@ -341,6 +409,26 @@ STEP_STATES = {step.state for step in PX4_STEPS + ARDUPILOT_STEPS}
 
 def _steps(t: VehicleTrack) -> tuple[Step, ...]:
     return ARDUPILOT_STEPS if t.profile == ARDUPILOT else PX4_STEPS
+
+
+def streams_setpoints(state: str, profile: str) -> bool:
+    """Whether a vehicle in mission `state` gets setpoints: PX4 from the takeoff command on (OFFBOARD
+    needs a recent setpoint), ArduPilot only once its GUIDED takeoff is done."""
+    return state == READY or (profile != ARDUPILOT and state in STREAMING_STATES)
+
+
+def _not_ready_to_arm(t: VehicleTrack | None) -> str | None:
+    """Why a vehicle found before the run armed anything is not ours to take off (None: it is)."""
+    if t is None:
+        return None
+    if t.armed:
+        altitude = -t.position_local_ned_m[2]
+        where = f", {altitude:.1f} m up" if math.isfinite(altitude) else ""
+        return f"vehicle {t.system_id} is already armed ({t.mode}{where})"
+    if t.landed_state in (mavlink.MAV_LANDED_STATE_IN_AIR, mavlink.MAV_LANDED_STATE_TAKEOFF,
+                          mavlink.MAV_LANDED_STATE_LANDING):
+        return f"vehicle {t.system_id} says it is in the air"
+    return None
 
 
 def _external_mode_name(t: VehicleTrack) -> str:

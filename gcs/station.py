@@ -7,7 +7,7 @@ Each cycle, in this order:
   3. during the formation phase, run the law (eq. 3-4, with r(t) for the leaders and the biases
      in force at t) and latch a hold target for followers without neighbours;
   4. send SET_POSITION_TARGET_LOCAL_NED to every streaming vehicle, converted into its local frame;
-  5. record the cycle's metrics.
+  5. record the cycle's metrics, and who flew the formation (gcs/membership.py).
 """
 from __future__ import annotations
 
@@ -22,7 +22,8 @@ from protocol.ticktiming import TickStats
 from . import formation as law
 from .failover import Failover
 from .fleet import Fleet
-from .mission import STREAMING_PHASES, STREAMING_STATES, Mission
+from .membership import FormationMembership
+from .mission import HEARTBEAT_STALE_S, STREAMING_PHASES, Mission, streams_setpoints
 from .scenario import Scenario
 
 TIMESYNC_PERIOD_S = 1.0  # round-trip latency probe to every vehicle
@@ -45,6 +46,7 @@ class GroundStation:
         self.leaders = scenario.leaders
         self.failover = Failover(scenario.failover, list(scenario.sysids), scenario.leaders)
         self.period_s = 1.0 / scenario.rates.setpoint_hz
+        self.membership = FormationMembership(self.sysids, scenario.metrics.min_held_share)
         self.adjacency: law.Adjacency | None = None
         self.last_cycle: law.FormationCycle | None = None
         self.targets_common = np.full((scenario.n, 2), np.nan)
@@ -114,6 +116,7 @@ class GroundStation:
         participating, vehicles = self.mission.participating, self.fleet.vehicles
         flying = np.fromiter([participating(sysid, vehicles.get(sysid)) for sysid in self.sysids], bool,
                              len(self.sysids))
+        self._note_membership(t, flying, age)
         cycle = law.formation_step(p, v, d, self.leaders, r, r_dot, self.scenario.law,
                                    previous_adjacency=self.adjacency, ages_s=age, bias_rates_ne_m_s=d_dot,
                                    valid=flying)
@@ -133,6 +136,19 @@ class GroundStation:
         unset = ~has & ~np.isfinite(self.targets_common).all(axis=1)
         self.targets_common[unset] = p[unset]
         self.target_vel[~has] = 0.0
+
+    def _note_membership(self, t_formation_s: float, flying: np.ndarray, age: np.ndarray) -> None:
+        """Who flies the formation this cycle: flying it (ready, armed, OFFBOARD/GUIDED, as its last
+        HEARTBEAT says, and that one recent) with fresh telemetry."""
+        stale_s = self.scenario.law.stale_after_s
+        now = self.scheduler.time()
+        vehicles, mission, sysids = self.fleet.vehicles, self.mission, self.sysids
+        in_formation = flying & (age <= stale_s)
+        for k in np.flatnonzero(in_formation).tolist():
+            if now - vehicles[sysids[k]].last_heartbeat_s > HEARTBEAT_STALE_S:
+                in_formation[k] = False  # its mode is not known now (after an outage, say)
+        self.membership.update(t_formation_s, self.period_s, in_formation,
+                               lambda k: mission.why_out(sysids[k], vehicles.get(sysids[k]), now, stale_s))
 
     def _send_timesync(self, now: float) -> None:
         """TIMESYNC requests (tc1 = 0, ts1 = our clock): the answers give each link's round trip."""
@@ -168,10 +184,10 @@ class GroundStation:
         message, frame = mavlink.MAVLink_set_position_target_local_ned_message, mavlink.MAV_FRAME_LOCAL_NED
         for k, sysid in enumerate(self.sysids):
             vm = missions[sysid]
-            if vm.state not in STREAMING_STATES:
-                continue
             track = vehicles.get(sysid)
-            runner = runner_of(track) if track is not None else None
+            if track is None or not streams_setpoints(vm.state, track.profile):
+                continue
+            runner = runner_of(track)
             if runner is None or track.offset_ned_m is None or vm.hold_local_ned is None:
                 continue
             ox, oy, oz = track.offset_ned_m.tolist()
@@ -187,6 +203,6 @@ class GroundStation:
                 x, y, _ = vm.hold_local_ned
                 vx = vy = 0.0
                 mask = MASK_POSITION
-            runner.send(message(t_ms, sysid, 1, frame, mask, x, y, down_m - oz, vx, vy, 0.0, 0.0, 0.0, 0.0, yaw, 0.0),
+            runner.send(message(t_ms, sysid, track.component_id, frame, mask, x, y, down_m - oz, vx, vy, 0.0, 0.0, 0.0, 0.0, yaw, 0.0),
                         sysid)
             self.setpoints_sent += 1
