@@ -10,20 +10,22 @@ Start the vehicles first (e.g. `vehicle-sim --count 4`, PX4 SITL, ArduPilot SITL
 Ctrl-C or SIGTERM lands the fleet; a second one stops at once. Logs are closed either way, also on
 an error; summary.json's "ended" says how the run ended.
 
-Exit status: 0 mission completed, 1 mission aborted, 2 bad input or a pre-flight check failed (run
-directory not writable, too little free space), 3 a log could not be written during the flight
-(the fleet was landed), 4 an unexpected error, 130 / 143 interrupted by SIGINT / SIGTERM.
+Exit status (gcs/outcome.py): 0 the formation was flown, 1 it was not (the mission aborted, or the
+formation was not held: one line says why), 2 bad input or a pre-flight check failed (run directory
+not writable, too little free space, vehicles already armed or flying: nothing was armed), 3 a log
+could not be written during the flight (the fleet was landed), 4 an unexpected error, 130 / 143 / 129
+interrupted by SIGINT / SIGTERM / SIGHUP.
 """
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import traceback
 
 from protocol import eventloop
 
 from .dashboard import Dashboard, use_dashboard
+from .outcome import EXIT_ERROR, exit_status, outcome_line
 from .progress import ProgressPrinter, print_summary
 from .realtime import RealtimeRun, default_connections
 from .rundir import RunDirError, make_run_dir
@@ -92,20 +94,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"gcs: unexpected error; logs closed in {run_dir}\n{run.error}", file=sys.stderr)
         return EXIT_ERROR
     print_summary(summary, run_dir)
+    line = outcome_line(summary)
+    if line:
+        print(f"gcs: {line}", file=sys.stderr)
     return exit_status(summary)
-
-
-EXIT_LOG_ERROR, EXIT_ERROR = 3, 4
-EXIT_SIGNAL = {"sigint": 128 + signal.SIGINT, "sigterm": 128 + signal.SIGTERM}
-
-
-def exit_status(summary: dict) -> int:
-    ended = summary.get("ended")
-    if ended == "log_error" or "log_errors" in summary:
-        return EXIT_LOG_ERROR
-    if ended in EXIT_SIGNAL:
-        return EXIT_SIGNAL[ended]
-    return 0 if summary.get("mission", {}).get("phase") == "done" else 1
 
 
 if __name__ == "__main__":

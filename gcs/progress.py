@@ -50,9 +50,15 @@ def print_summary(summary: dict, run_dir, stream=None) -> None:
           f"{summary.get('steady_window_s')} s; converged after {summary.get('convergence_time_s')} s; "
           f"min separation {summary.get('min_separation_m')} m; edge breaks {summary.get('edge_breaks')}",
           file=stream)
+    formation = summary.get("formation")
+    if formation:
+        print(f"  formation: {formation.get('verdict')}", file=stream)
     for v in summary.get("vehicles", []):
+        comps = ",".join(f"{c['type'].lower()}" for c in v.get("components", []))
         print(f"  sysid {v['sysid']:3} {v['role']:8} rms {v['rms_error_m']} m  final {v['final_error_m']} m  "
-              f"max tilt {v['max_tilt_deg']} deg", file=stream)
+              f"max tilt {v['max_tilt_deg']} deg  in formation {v.get('in_formation_s')} s"
+              + (f"  (left {len(v['left_formation'])}x: {v['left_formation'][-1]['why']})"
+                 if v.get("left_formation") else "") + (f"  components: {comps}" if comps else ""), file=stream)
     print(f"  {summary.get('duration_s')} s of formation flight, wall {summary.get('wall_time_s')} s, "
           f"real-time factor {summary.get('realtime_factor')}", file=stream)
     signing = summary_line(summary.get("signing", {}))

@@ -24,10 +24,11 @@ from protocol.endpoint import Endpoint, EndpointConfig
 from protocol.faults import build_link, link_rng
 from protocol.recording import PcapWriter, TlogWriter, trim_tlog
 from protocol.signing import Signing
-from protocol.udp import open_link
+from protocol.udp import TCP_RECONNECT_S, open_link
 
 from .fleet import Fleet
 from .logguard import LogGuard, flush_all
+from .outcome import ended
 from .runlog import RunRecorder, write_json
 from .rundir import check_free_space, write_resolved_scenario
 from .scenario import Scenario
@@ -70,8 +71,8 @@ class RealtimeRun:
 
     async def run(self) -> dict:
         """Fly; returns the summary (also written as summary.json), whose "ended" says how the run
-        ended: completed, aborted, sigint, sigterm, log_error (a log could not be written: the fleet
-        was landed) or error (an unexpected exception; `self.error` holds its traceback)."""
+        ended (gcs/outcome.py: completed only if the formation was flown; `self.error` holds the
+        traceback of an unexpected exception)."""
         loop = asyncio.get_running_loop()
         s = self.scenario
         wall0 = time.perf_counter()
@@ -110,6 +111,9 @@ class RealtimeRun:
                                        rng=link_rng(s.seed, f"gcs-link-{k}", "both") if has_faults else None)
                 link.runner.on_messages = fleet.runner_handler(link.runner)
                 self.links.append(link)
+                if link.connect_error is not None:
+                    print(f"gcs: {conn}: {link.connect_error.strerror or link.connect_error}; retrying every "
+                          f"{TCP_RECONNECT_S:g} s", file=sys.stderr, flush=True)
             station = GroundStation(s, loop, fleet, lambda track: track.runner if track else None, recorder)
             self.station = station
             if self.signing is not None:
@@ -162,13 +166,10 @@ class RealtimeRun:
         return summary
 
     def _ended(self) -> str:
-        if self.error:
-            return "error"
-        if self.guard is not None and self.guard.failures:
-            return "log_error"
-        if self.signals:
-            return self.signals[0]
-        return "aborted" if self.station is not None and self.station.mission.phase == "aborted" else "completed"
+        station = self.station
+        flown = station.membership.flown(station.mission.formation_completed)
+        return ended(station.mission, flown, error=bool(self.error),
+                     log_failed=self.guard is not None and bool(self.guard.failures), signals=self.signals)
 
     def _flusher(self, *writers):
         """Hand the logs to the OS about once a second: a crash or kill -9 then loses at most that."""

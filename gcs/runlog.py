@@ -7,7 +7,12 @@
 
 summary.json fields (names are stable; scripts read them):
     scenario, law, clock, seed, duration_s, n_vehicles,
-    vehicles: [{sysid, role, rms_error_m, final_error_m, max_tilt_deg, max_roll_deg, max_pitch_deg, rejoins}],
+    vehicles: [{sysid, role, rms_error_m, final_error_m, max_tilt_deg, max_roll_deg, max_pitch_deg, rejoins,
+               in_formation_s, left_formation: [{t_s, why}], rejoined_t_s, components: [{sysid, compid, type,
+               autopilot, address, first_heard_t_s, last_heard_t_s, heartbeats}]}],
+    formation {flown, verdict, phase_s, phase_completed, held_s, held_share, min_held_share,
+               fleet_in_formation_s}: whether the run flew its formation (gcs/membership.py; times are
+               formation-phase seconds), other_components: [...] (heard, of systems that are not vehicles),
     formation_rms_error_m, steady_window_s, convergence_time_s, min_separation_m, edge_breaks,
     edge_additions, max_components, links {uplink, downlink: {sent, received, lost, duplicated,
     mean_latency_ms}}, setpoint_rate_hz, cycle_timing {period_ms, runs, late, late_fraction,
@@ -15,7 +20,8 @@ summary.json fields (names are stable; scripts read them):
     wall_time_s, realtime_factor, mission {phase, abort_reason,
     events}, failover {enabled, rule, rejoin, leaders_now, events, reform_times_s}, warnings,
     duplicate_sysids {sysid: [addresses that claimed it]} (two systems with one id; empty if none),
-    ended: how the run ended: completed | aborted | sigint | sigterm | log_error | error,
+    ended: how the run ended (gcs/outcome.py): completed (the formation was flown) | not_flown | aborted |
+    refused (pre-flight check: nothing was armed) | sigint | sigterm | sighup | log_error | error,
     interrupted (signals received, real time), log_errors: [{log, errno, error, dropped_writes}] (a log
     that could not be written: it stopped, the fleet was landed; for the two tables a dropped write
     is a batch of up to 256 buffered rows), error (last line of an unexpected exception's traceback),
@@ -298,6 +304,8 @@ class RunRecorder:
             return float(np.sqrt(np.mean(values ** 2))) if len(values) else None
 
         last_errors = self._recent[-1][1] if self._recent else None
+        mission = station.mission
+        t0 = mission.started_s or 0.0
         vehicles = []
         for k, v in enumerate(s.vehicles):
             final = float(last_errors[k]) if last_errors is not None else math.nan
@@ -309,6 +317,8 @@ class RunRecorder:
                 "max_roll_deg": _round(float(self.max_roll_deg[k])),
                 "max_pitch_deg": _round(float(self.max_pitch_deg[k])),
                 "rejoins": station.mission.vehicles[v.sysid].rejoins,
+                **station.membership.vehicle_report(k),
+                "components": _components(station.fleet.vehicles.get(v.sysid), t0),
             })
         convergence = self._converged_at_s if self._cycles_in_formation else None
         sent = (self.setpoints_at_formation_end or 0) - (self.setpoints_at_formation_start or 0)
@@ -335,7 +345,10 @@ class RunRecorder:
             "cycle_timing": station.cycle_stats.as_dict(),
             "wall_time_s": _round(wall_time_s),
             "realtime_factor": _round(sim_s / wall_time_s if wall_time_s > 0 else None),
+            "formation": station.membership.report(mission.formation_completed, s.duration_s, mission.abort_reason),
+            "other_components": [c.as_dict(t0) for c in station.fleet.other_components()],
             "mission": {"phase": station.mission.phase, "abort_reason": station.mission.abort_reason,
+                        "refused": mission.refused,
                         "events": station.mission.events,
                         "vehicles": {str(k): vm.events for k, vm in station.mission.vehicles.items()}},
             "failover": station.failover.report(),
@@ -343,6 +356,13 @@ class RunRecorder:
             "warnings": list(s.warnings),
             "duplicate_sysids": {str(k): list(v) for k, v in getattr(station.fleet, "duplicate_sysids", {}).items()},
         }
+
+
+def _components(track, t0_s: float) -> list[dict]:
+    """A vehicle's other components (camera, gimbal, companion...), as the ground station heard them."""
+    if track is None:
+        return []
+    return [c.as_dict(t0_s) for _, c in sorted(track.components.items())]
 
 
 def _num(value: float, digits: int = 4):

@@ -17,11 +17,13 @@
     transition_s = 10
     biases_ne_m = [[0, 3], [-3, 0], [0, -3], [3, 0]]
     [rates]               # setpoint_hz (default 20, > 2), position_hz (50), attitude_hz (10)
-    [mission]             # autopilot, timeouts, yaw
+    [mission]             # autopilot, timeouts, yaw; components = ["camera", "companion"] on every
+                          # simulated vehicle (also "gimbal")
     [links.default]       # protocol.faults shorthand/chain, plus uplink/downlink overrides
     [links.vehicle.2]     # per vehicle (by sysid), on top of links.default
     [vehicle_params]      # autopilot parameters for the simulated vehicles, e.g. COM_OF_LOSS_T = 1.0
-    [metrics]             # steady_window_s (60), converged_m (0.5)
+    [metrics]             # steady_window_s (60), converged_m (0.5), min_held_share (0.5: the share of
+                          # the formation phase the formation must be held for the run to count as flown)
     [signing]             # MAVLink 2 signing: key_file = "fleet.key" (relative to this file),
                           # allow_unsigned = ["RADIO_STATUS"] (messages accepted unsigned)
     [gcs]                 # system_id (255) and component_id (190) of the ground station: set another
@@ -39,6 +41,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from protocol.components import parse_kinds
 from protocol.faults import build_link
 from protocol.geo import GeoOrigin
 from protocol.signing import DEFAULT_ALLOW_UNSIGNED, KeyFileError, load_key_file, message_ids
@@ -152,6 +155,9 @@ class MissionSpec:
     land_timeout_s: float = 60.0
     yaw_rad: float = 0.0
     """Heading every vehicle holds (NED yaw)."""
+    components: tuple[str, ...] = ()
+    """Other MAVLink components on every simulated vehicle ('camera', 'gimbal', 'companion'), each with
+    its own HEARTBEAT under the vehicle's sysid, as real vehicles carry them."""
 
 
 @dataclass(frozen=True)
@@ -160,6 +166,9 @@ class MetricsSpec:
     """Formation RMS error is reported over this last part of the formation phase."""
     converged_m: float = 0.5
     """Convergence time: when the formation RMS error first falls below this and stays below."""
+    min_held_share: float = 0.5
+    """A run flew its formation (exit status 0) only if, over its whole formation phase, the
+    formation was held (two or more vehicles in it) for at least this share of the time."""
 
 
 @dataclass(frozen=True)
@@ -332,11 +341,13 @@ def from_dict(data: Mapping[str, Any], default_name: str = "scenario", base_dir:
                           wait_timeout_s=mission_t.number("wait_timeout_s", 30.0, min_value=0.0, exclusive_min=True),
                           takeoff_timeout_s=mission_t.number("takeoff_timeout_s", 40.0, min_value=0.0, exclusive_min=True),
                           land_timeout_s=mission_t.number("land_timeout_s", 60.0, min_value=0.0, exclusive_min=True),
-                          yaw_rad=mission_t.number("yaw_rad", 0.0, min_value=-math.pi, max_value=math.pi))
+                          yaw_rad=mission_t.number("yaw_rad", 0.0, min_value=-math.pi, max_value=math.pi),
+                          components=_components(mission_t.get("components", []), mission_t.path("components")))
     mission_t.done()
     metrics_t = top.table("metrics")
     metrics = MetricsSpec(steady_window_s=metrics_t.number("steady_window_s", 60.0, min_value=0.0, exclusive_min=True),
-                          converged_m=metrics_t.number("converged_m", 0.5, min_value=0.0, exclusive_min=True))
+                          converged_m=metrics_t.number("converged_m", 0.5, min_value=0.0, exclusive_min=True),
+                          min_held_share=metrics_t.number("min_held_share", 0.5, min_value=0.0, max_value=1.0))
     metrics_t.done()
     links = _links(top.get("links", {}), {v.sysid for v in vehicles})
     failover = _failover(top.table("failover"), {v.sysid for v in vehicles})
@@ -421,6 +432,13 @@ def _bias_changes(raw: Any, n: int) -> tuple:
             raise ScenarioError(f"bias_changes[{k}].t_s: starts before the previous change has finished")
         out.append((t_s, arr, transition))
     return tuple(out)
+
+
+def _components(raw: Any, where: str) -> tuple[str, ...]:
+    try:
+        return parse_kinds(raw, where)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
 
 
 def _links(raw: Any, sysids: set[int]) -> dict:

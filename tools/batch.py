@@ -18,6 +18,7 @@ import numpy as np
 
 from gcs.fleet import Fleet
 from gcs.logguard import LogGuard, flush_all
+from gcs.outcome import ended
 from gcs.runlog import RunRecorder, write_json
 from gcs.rundir import check_free_space, make_run_dir, write_resolved_scenario
 from gcs.scenario import Scenario
@@ -93,7 +94,8 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
         host = VehicleHost(HostConfig(count=scenario.n, autopilot=scenario.mission.autopilot, spawn_ned=spawns,
                                       geo_origin=scenario.geo_origin, params=dict(scenario.vehicle_params),
                                       signing_key=key if vehicle_signing_key is SCENARIO_KEY else vehicle_signing_key,
-                                      allow_unsigned=allow, **(host_config or {})), sched, DEFAULT_EPOCH_S)
+                                      allow_unsigned=allow, components=scenario.mission.components,
+                                      **(host_config or {})), sched, DEFAULT_EPOCH_S)
         host.attach_virtual(net, HOST, HOST)
         offsets = {v.sysid: spawns[k] for k, v in enumerate(scenario.vehicles)} if spawn_offsets else None
         fleet = Fleet(sched, scenario.geo_origin, offsets)
@@ -126,8 +128,8 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
         summary = recorder.summary(station, wall_time_s=time.perf_counter() - wall0, clock="virtual",
                                    links=_link_stats(net, scenario))
         summary["signing"] = signing_summary(signing, host.signing)
-        summary["ended"] = ("log_error" if guard.failures else
-                            "aborted" if station.mission.phase == "aborted" else "completed")
+        summary["ended"] = ended(station.mission, station.membership.flown(station.mission.formation_completed),
+                                 log_failed=bool(guard.failures))
         recorder.close()
         for writer in (tlog, pcap_writer):
             if writer is not None:

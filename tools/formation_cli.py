@@ -13,8 +13,10 @@
 
 Common options: --out DIR (run directory, default runs/<scenario>-<UTC time>), --duration SECONDS
 (formation phase, overrides the scenario), --seed N, --signing-key FILE (sign everything, vehicles
-and ground station; overrides the scenario's [signing] key_file). Exit status: 0 when the mission completed,
-1 when it aborted, 2 on bad input.
+and ground station; overrides the scenario's [signing] key_file). Exit status (gcs/outcome.py): 0 only
+when the formation was flown, 1 when it was not (aborted, or not held: one line says why), 2 on bad
+input or a refused pre-flight check (nothing armed), 3 a log error, 4 an unexpected error, 128 + n
+after signal n.
 """
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ import sys
 from pathlib import Path
 
 from protocol import eventloop
+from gcs.outcome import exit_status, outcome_line
 from gcs.progress import ProgressPrinter, print_summary
 from gcs.realtime import RealtimeRun, default_connections
 from gcs.rundir import RunDirError, make_run_dir
@@ -70,6 +73,8 @@ def _vehicle_command(scenario: Scenario) -> list[str]:
            "--origin", f"{scenario.geo_origin.lat_deg},{scenario.geo_origin.lon_deg},{scenario.geo_origin.alt_amsl_m}"]
     for name, value in scenario.vehicle_params.items():
         cmd += ["--param", f"{name}={value}"]
+    if scenario.mission.components:
+        cmd += ["--components", ",".join(scenario.mission.components)]
     if scenario.signing.enabled:
         cmd += ["--signing-key", scenario.signing.key_file]
         for name in scenario.signing.allow_unsigned:
@@ -115,9 +120,7 @@ def cmd_run(args) -> int:
             _, err = vehicles.communicate()
         if vehicles.returncode not in (0, -signal.SIGINT) and err:
             print(f"formation: vehicle-sim: {err.strip()}", file=sys.stderr)
-    print_summary(summary, run_dir)
-    _plots(run_dir, not args.no_plots)
-    return 0 if summary.get("mission", {}).get("phase") == "done" else 1
+    return _finish(summary, run_dir, not args.no_plots)
 
 
 def cmd_batch(args) -> int:
@@ -145,9 +148,17 @@ def cmd_batch(args) -> int:
                 state["last"] = t
                 print(f"formation: batch t={t:6.0f} s  phase {phase}", flush=True)
         result = run_batch(scenario, run_dir, pcap=args.pcap, progress=progress)
-    print_summary(result.summary, run_dir)
-    _plots(run_dir, not args.no_plots)
-    return 0 if result.summary["mission"]["phase"] == "done" else 1
+    return _finish(result.summary, run_dir, not args.no_plots)
+
+
+def _finish(summary: dict, run_dir: Path, plots: bool) -> int:
+    """The summary, the figures, and one line saying why a run did not succeed; the exit status."""
+    print_summary(summary, run_dir)
+    _plots(run_dir, plots)
+    line = outcome_line(summary)
+    if line:
+        print(f"formation: {line}", file=sys.stderr)
+    return exit_status(summary)
 
 
 def cmd_plot(args) -> int:

@@ -1,0 +1,96 @@
+"""Who flew the formation, and for how long: each vehicle, the whole fleet, and why each one left.
+
+The station feeds `FormationMembership.update` once per formation cycle with the mask of vehicles
+flying the formation in that cycle (ready, armed, in OFFBOARD/GUIDED, telemetry fresh) and a
+function that says why a vehicle is out. Time is counted in cycle periods, so the figures are the
+same on the virtual clock and in real time.
+
+A run flew its formation when its formation phase ran to the end and the formation was held (at
+least two vehicles in it, or the one vehicle of a fleet of one) for at least `min_held_share` of
+that phase. Everything else is reported as not flown, with the reason (`verdict`).
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable, Sequence
+
+import numpy as np
+
+
+class FormationMembership:
+    def __init__(self, sysids: Sequence[int], min_held_share: float) -> None:
+        self.sysids = list(sysids)
+        self.min_held_share = min_held_share
+        n = len(self.sysids)
+        self.in_formation_s = np.zeros(n)  # per vehicle
+        self.fleet_s = 0.0  # every vehicle in it
+        self.held_s = 0.0  # the formation existed: at least two in it (one for a fleet of one)
+        self.phase_s = 0.0  # formation cycles counted
+        self.left: list[list[tuple[float, str]]] = [[] for _ in range(n)]  # (formation t, why)
+        self.rejoined: list[list[float]] = [[] for _ in range(n)]
+        self._was = np.zeros(n, bool)
+        self._started = False
+        self._need = min(2, n)
+
+    def update(self, t_formation_s: float, period_s: float, flying: np.ndarray,
+               why_out: Callable[[int], str]) -> None:
+        """One formation cycle of `period_s` at formation time `t_formation_s`; why_out(k) explains
+        vehicle k's absence (called only when it has just left)."""
+        flying = np.asarray(flying, bool)
+        self.phase_s += period_s
+        self.in_formation_s[flying] += period_s
+        count = int(flying.sum())
+        if count == len(flying):
+            self.fleet_s += period_s
+        if count >= self._need:
+            self.held_s += period_s
+        if self._started:
+            for k in np.flatnonzero(self._was != flying).tolist():
+                if flying[k]:
+                    self.rejoined[k].append(round(t_formation_s, 3))
+                else:
+                    self.left[k].append((round(t_formation_s, 3), why_out(k)))
+        else:
+            self._started = True
+            for k in np.flatnonzero(~flying).tolist():  # out from the first cycle
+                self.left[k].append((round(t_formation_s, 3), why_out(k)))
+        self._was = flying
+
+    @property
+    def in_formation_now(self) -> np.ndarray:
+        """The mask of the latest formation cycle (all False before the first)."""
+        return self._was
+
+    def flown(self, completed: bool) -> bool:
+        return completed and self.phase_s > 0 and self.held_s >= self.min_held_share * self.phase_s
+
+    def verdict(self, completed: bool, duration_s: float, no_phase_reason: str | None = None) -> str:
+        """One line: what happened to the formation."""
+        if self.phase_s == 0:
+            return f"no formation phase ({no_phase_reason or 'the mission never reached it'})"
+        held = f"held {self.held_s:.1f} s of {self.phase_s:.1f} s ({100 * self.held_s / self.phase_s:.0f} %)"
+        if self.flown(completed):
+            return f"flown: {held}, the whole fleet {self.fleet_s:.1f} s"
+        if not completed:
+            return f"formation phase cut short after {self.phase_s:.1f} of {duration_s:g} s; {held}"
+        by_why: dict[str, list[tuple[float, int]]] = {}  # the vehicles out at the end, by why they left
+        for k, events in enumerate(self.left):
+            if events and not self._was[k]:
+                t, why = events[-1]
+                by_why.setdefault(why, []).append((t, self.sysids[k]))
+        out = [f"{'vehicle' if len(v) == 1 else 'vehicles'} {', '.join(str(s) for _, s in v)} from "
+               f"{min(t for t, _ in v):.2f} s: {why}" for why, v in by_why.items()]
+        what = "never held" if self.held_s == 0 else f"{held}, below the {100 * self.min_held_share:.0f} % required"
+        return f"formation not flown: {what}" + (f"; out: {'; '.join(out)}" if out else "")
+
+    def vehicle_report(self, k: int) -> dict:
+        return {"in_formation_s": round(float(self.in_formation_s[k]), 3),
+                "left_formation": [{"t_s": t, "why": why} for t, why in self.left[k]],
+                "rejoined_t_s": list(self.rejoined[k])}
+
+    def report(self, completed: bool, duration_s: float, no_phase_reason: str | None = None) -> dict:
+        share = self.held_s / self.phase_s if self.phase_s > 0 else math.nan
+        return {"flown": self.flown(completed), "verdict": self.verdict(completed, duration_s, no_phase_reason),
+                "phase_s": round(self.phase_s, 3), "phase_completed": completed,
+                "held_s": round(self.held_s, 3), "held_share": round(share, 4) if math.isfinite(share) else None,
+                "min_held_share": self.min_held_share, "fleet_in_formation_s": round(self.fleet_s, 3)}
