@@ -3,6 +3,7 @@ loop over the in-memory network, flying the paper's scenarios."""
 import csv
 import json
 import math
+from dataclasses import replace
 
 import pytest
 
@@ -13,13 +14,18 @@ from tools.batch import run_batch
 
 @pytest.fixture(scope="module")
 def circle(tmp_path_factory):
+    # As real vehicles are: each carries a camera and a companion computer with their own heartbeats.
     out = tmp_path_factory.mktemp("circle")
-    return run_batch(load("scenarios/paper_4_circle.toml"), out)
+    scenario = load("scenarios/paper_4_circle.toml")
+    return run_batch(scenario.with_overrides(mission=replace(scenario.mission, components=("camera", "companion"))),
+                     out)
 
 
 def test_paper_4_circle_converges_with_the_default_law(circle):
     s = circle.summary
     assert s["mission"]["phase"] == "done" and s["mission"]["abort_reason"] is None
+    assert s["ended"] == "completed" and s["formation"]["fleet_in_formation_s"] == pytest.approx(180.0, abs=0.1)
+    assert all(len(v["components"]) == 2 and not v["left_formation"] for v in s["vehicles"])
     assert s["duration_s"] == pytest.approx(180.0, abs=0.1)
     assert s["steady_window_s"] == 60.0
     assert s["formation_rms_error_m"] <= 0.3

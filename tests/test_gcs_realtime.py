@@ -18,12 +18,17 @@ pytestmark = pytest.mark.realtime
 ROOT = Path(__file__).resolve().parent.parent
 
 
+# Real vehicles carry more than the autopilot: these fly with a camera and a companion computer
+# (PX4) or a gimbal (ArduPilot, which forwards its heartbeat) under each vehicle's sysid.
+COMPONENTS = {"px4": "camera,companion", "ardupilot": "gimbal"}
+
+
 def start_vehicles(scenario, autopilot, gcs_port, vehicle_port):
     spawn = ";".join(f"{v.spawn_ne_m[0]},{v.spawn_ne_m[1]}" for v in scenario.vehicles)
     return subprocess.Popen([sys.executable, "-m", "vehicle_sim", "--count", str(scenario.n), "--autopilot", autopilot,
                              "--spawn", spawn, "--gcs-port", str(gcs_port), "--vehicle-port", str(vehicle_port),
-                             "--duration", "120", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                             "--components", COMPONENTS[autopilot], "--duration", "120", "--quiet"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def test_ardupilot_formation_over_udp(tmp_path):
@@ -38,6 +43,8 @@ def test_ardupilot_formation_over_udp(tmp_path):
         vehicles.terminate()
         vehicles.communicate(timeout=10)
     assert summary["mission"]["phase"] == "done", summary["mission"]
+    assert summary["ended"] == "completed" and summary["formation"]["flown"], summary["formation"]
+    assert all([c["type"] for c in v["components"]] == ["GIMBAL"] for v in summary["vehicles"])
     events = summary["mission"]["vehicles"]["1"]
     assert any("GUIDED" in text for _, text in events)
     assert summary["duration_s"] == pytest.approx(25.0, abs=0.2)

@@ -260,7 +260,9 @@ def test_ground_station_flies_the_fleet_through_mavproxy(tmp_path):
         lambda port: [port + 1], tmp_path, "--non-interactive", "--no-state", "--streamrate", "-1",
         "--default-modules", "", free_ports=2)
     gcs_port = master_port + 1
-    vehicles = start_vehicles(4, "px4", master_port, "0,2;-2,0;0,-2;2,0", tmp_path / "vehicles.log")
+    # Each vehicle also carries a camera and a companion computer, whose heartbeats MAVProxy forwards.
+    vehicles = start_vehicles(4, "px4", master_port, "0,2;-2,0;0,-2;2,0", tmp_path / "vehicles.log",
+                              "--components", "camera,companion")
     try:
         gcs = subprocess.run([sys.executable, "-m", "gcs", "scenarios/paper_4_circle.toml", "--connect",
                               f"udpin:127.0.0.1:{gcs_port}", "--duration", "8", "--out", str(run_dir),
@@ -274,6 +276,8 @@ def test_ground_station_flies_the_fleet_through_mavproxy(tmp_path):
 
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["mission"]["phase"] == "done", summary["mission"]
+    assert summary["ended"] == "completed", summary["formation"]
+    assert all({c["compid"] for c in v["components"]} == {100, 191} for v in summary["vehicles"])
     assert summary["n_vehicles"] == 4 and summary["clock"] == "real-time"
     for sysid, events in summary["mission"]["vehicles"].items():
         names = [name for _, name in events]

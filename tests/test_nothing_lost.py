@@ -51,7 +51,7 @@ class Flight:
         params = [a for k, v in FAST.items() for a in ("--param", f"{k}={v}")]
         self.vehicles = subprocess.Popen(
             [sys.executable, "-m", "vehicle_sim", "--count", "4", "--spawn", spawn, "--gcs-port", str(gcs_port),
-             "--vehicle-port", str(gcs_port + 4), "--duration", "120", *params],
+             "--vehicle-port", str(gcs_port + 4), "--components", "camera,companion", "--duration", "120", *params],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert "vehicle-sim: 4 px4 vehicles" in self.vehicles.stdout.readline()  # up and bound
         conns = [a for k in range(4) for a in ("--connect", f"udpin:127.0.0.1:{gcs_port + k}")]
