@@ -1,9 +1,9 @@
 """Who flew the formation, and for how long: each vehicle, the whole fleet, and why each one left.
 
-The station feeds `FormationMembership.update` once per formation cycle with the mask of vehicles
-flying the formation in that cycle (ready, armed, in OFFBOARD/GUIDED, telemetry fresh) and a
-function that says why a vehicle is out. Time is counted in cycle periods, so the figures are the
-same on the virtual clock and in real time.
+The station feeds `FormationMembership.update` once per formation cycle with the formation time,
+the mask of vehicles flying the formation in that cycle (ready, armed, in OFFBOARD/GUIDED, telemetry
+fresh) and a function that says why a vehicle is out. Each cycle's mask holds from that cycle to the
+next, so the times add up to the formation phase's length.
 
 A run flew its formation when its formation phase ran to the end and the formation was held (at
 least two vehicles in it, or the one vehicle of a fleet of one) for at least `min_held_share` of
@@ -29,21 +29,25 @@ class FormationMembership:
         self.left: list[list[tuple[float, str]]] = [[] for _ in range(n)]  # (formation t, why)
         self.rejoined: list[list[float]] = [[] for _ in range(n)]
         self._was = np.zeros(n, bool)
+        self._last_t = 0.0
         self._started = False
         self._need = min(2, n)
 
-    def update(self, t_formation_s: float, period_s: float, flying: np.ndarray,
-               why_out: Callable[[int], str]) -> None:
-        """One formation cycle of `period_s` at formation time `t_formation_s`; why_out(k) explains
-        vehicle k's absence (called only when it has just left)."""
+    def update(self, t_formation_s: float, flying: np.ndarray, why_out: Callable[[int], str]) -> None:
+        """The formation cycle at formation time `t_formation_s`; the previous cycle's mask counts up
+        to it. why_out(k) explains vehicle k's absence (called only when it has just left)."""
         flying = np.asarray(flying, bool)
-        self.phase_s += period_s
-        self.in_formation_s[flying] += period_s
-        count = int(flying.sum())
-        if count == len(flying):
-            self.fleet_s += period_s
-        if count >= self._need:
-            self.held_s += period_s
+        if self._started:
+            dt = max(0.0, t_formation_s - self._last_t)
+            was = self._was
+            self.phase_s += dt
+            self.in_formation_s[was] += dt
+            count = int(was.sum())
+            if count == len(was):
+                self.fleet_s += dt
+            if count >= self._need:
+                self.held_s += dt
+        self._last_t = t_formation_s
         if self._started:
             for k in np.flatnonzero(self._was != flying).tolist():
                 if flying[k]:

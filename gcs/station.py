@@ -147,7 +147,7 @@ class GroundStation:
         for k in np.flatnonzero(in_formation).tolist():
             if now - vehicles[sysids[k]].last_heartbeat_s > HEARTBEAT_STALE_S:
                 in_formation[k] = False  # its mode is not known now (after an outage, say)
-        self.membership.update(t_formation_s, self.period_s, in_formation,
+        self.membership.update(t_formation_s, in_formation,
                                lambda k: mission.why_out(sysids[k], vehicles.get(sysids[k]), now, stale_s))
 
     def _send_timesync(self, now: float) -> None:

@@ -22,26 +22,25 @@ ROOT = Path(__file__).resolve().parent.parent
 PERIOD_S = 0.05
 
 
-def _fly(membership, masks, start_t=0.0, why=lambda k: f"why {k}"):
-    t = start_t
-    for mask in masks:
-        t += PERIOD_S
-        membership.update(t, PERIOD_S, np.array(mask, bool), why)
-    return t
+def _fly(membership, masks, why=lambda k: f"why {k}"):
+    """Formation cycles every PERIOD_S from t = 0, one per mask."""
+    for k, mask in enumerate(masks):
+        membership.update(k * PERIOD_S, np.array(mask, bool), why)
 
 
 def test_membership_counts_vehicle_fleet_and_held_time_and_why_each_left():
     m = FormationMembership([1, 2, 3], min_held_share=0.5)
     _fly(m, [[1, 1, 1]] * 100 + [[1, 0, 1]] * 60 + [[1, 1, 1]] * 40, why=lambda k: f"vehicle index {k} out")
-    assert m.phase_s == pytest.approx(10.0) and m.fleet_s == pytest.approx(7.0) and m.held_s == pytest.approx(10.0)
-    assert m.in_formation_s.tolist() == pytest.approx([10.0, 7.0, 10.0])
-    assert m.left == [[], [(5.05, "vehicle index 1 out")], []] and m.rejoined == [[], [8.05], []]
+    # 200 cycles from t = 0 to 9.95 s: each cycle's mask holds until the next one.
+    assert m.phase_s == pytest.approx(9.95) and m.fleet_s == pytest.approx(6.95) and m.held_s == pytest.approx(9.95)
+    assert m.in_formation_s.tolist() == pytest.approx([9.95, 6.95, 9.95])
+    assert m.left == [[], [(5.0, "vehicle index 1 out")], []] and m.rejoined == [[], [8.0], []]
     assert m.flown(completed=True) and not m.flown(completed=False)
     r = m.report(True, 10.0)
-    assert r["flown"] and r["fleet_in_formation_s"] == pytest.approx(7.0) and r["held_share"] == pytest.approx(1.0)
-    assert m.vehicle_report(1) == {"in_formation_s": pytest.approx(7.0),
-                                   "left_formation": [{"t_s": 5.05, "why": "vehicle index 1 out"}],
-                                   "rejoined_t_s": [8.05]}
+    assert r["flown"] and r["fleet_in_formation_s"] == pytest.approx(6.95) and r["held_share"] == pytest.approx(1.0)
+    assert m.vehicle_report(1) == {"in_formation_s": pytest.approx(6.95),
+                                   "left_formation": [{"t_s": 5.0, "why": "vehicle index 1 out"}],
+                                   "rejoined_t_s": [8.0]}
 
 
 def test_a_formation_everyone_left_at_once_is_not_flown_and_says_why():
@@ -50,11 +49,11 @@ def test_a_formation_everyone_left_at_once_is_not_flown_and_says_why():
     assert not m.flown(completed=True)
     verdict = m.verdict(True, 10.0)
     assert verdict.startswith("formation not flown: held 0.5 s of 10.0 s (5 %), below the 50 % required")
-    assert verdict.endswith("; out: vehicles 1, 2, 3, 4 from 0.55 s: left OFFBOARD (now MODE(0), disarmed)")
+    assert verdict.endswith("; out: vehicles 1, 2, 3, 4 from 0.50 s: left OFFBOARD (now MODE(0), disarmed)")
     never = FormationMembership([1, 2], 0.5)
     _fly(never, [[0, 0]] * 20, why=lambda k: "disarmed")
     assert never.verdict(True, 1.0).startswith("formation not flown: never held")
-    assert never.left == [[(0.05, "disarmed")], [(0.05, "disarmed")]]  # out from the first cycle
+    assert never.left == [[(0.0, "disarmed")], [(0.0, "disarmed")]]  # out from the first cycle
     assert FormationMembership([1], 0.5).verdict(False, 5.0, "takeoff failed").startswith("no formation phase")
 
 
@@ -63,7 +62,7 @@ def test_one_vehicle_is_a_formation_of_one_and_share_is_configurable():
     _fly(solo, [[1]] * 10)
     assert solo.flown(True)
     strict = FormationMembership([1, 2], min_held_share=1.0)
-    _fly(strict, [[1, 1]] * 99 + [[0, 1]])
+    _fly(strict, [[1, 1]] * 98 + [[0, 1], [1, 1]])  # one interval of 99 with only one vehicle in it
     assert not strict.flown(True) and FormationMembership([1, 2], 0.0).flown(True) is False  # no phase: never
 
 
