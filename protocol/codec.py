@@ -16,6 +16,8 @@ is not a valid MAVLink 2 message into a counted drop reason:
 * truncated frames at the end of a datagram;
 * with a `verifier` (protocol.signing.SignatureVerifier): frames whose signature, timestamp or
   lack of signature it refuses, checked on the frame's exact bytes before the message is handed on.
+  An unsigned frame it accepts (its message is on the allow-list) is handed on marked as such
+  (`protocol.signing.accepted_unsigned`): it is not authenticated.
 
 After a frame fails to decode, the parser moves to the byte after that frame's magic, so an
 inflated length byte cannot swallow the valid packets that follow it in the same datagram.
@@ -207,9 +209,15 @@ class FrameParser:
             self.drops["empty_payload"] += 1
         elif m._msgbuf[0] == MAGIC_V1 and not self.accept_mavlink1:
             self.drops["mavlink1"] += 1
-        elif self.verifier is not None and (reason := self.verifier.check(m._msgbuf, self._now)) is not None:
+        elif self.verifier is None:
+            out.append(m)
+        elif (reason := self.verifier.check(m._msgbuf, self._now)) is not None:
             self.drops[reason] += 1  # a whole, well-formed frame: the scan goes on after it
         else:
+            if not m._header.incompat_flags & 1:
+                # Accepted only because the allow-list names it: the mark protocol.signing.accepted_unsigned
+                # reads, set in this rare case only, so verified frames and unsigned links pay nothing.
+                m._accepted_unsigned = True
             out.append(m)
 
     def _parse(self, data: bytes, out: list) -> None:

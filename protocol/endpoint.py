@@ -12,7 +12,9 @@ and a command tracker.
 
 Addresses are opaque hashable values ((host, port) for UDP). Where a message goes: to the address a
 target system was last heard from, otherwise to every known address (the configured remotes plus
-every address a valid packet came from), as a MAVLink router would.
+every address a valid packet came from), as a MAVLink router would. With signing on, only frames
+that verified count as heard: one accepted unsigned (the allow-list) is handed to the application
+and changes nothing here (protocol.signing.accepted_unsigned tells the application which it is).
 """
 from __future__ import annotations
 
@@ -24,6 +26,7 @@ from . import fastcodec
 from .codec import FrameParser, mavlink, new_mav
 from .commands import CommandTracker, PendingCommand
 from .peers import MAX_SOURCES, AddressStats, PeerStats, forget_oldest_source
+from .signing import accepted_unsigned
 from .streams import MessageProvider, StreamTable
 
 Address = Hashable
@@ -123,6 +126,7 @@ class Endpoint:
         parses each datagram once and hands each endpoint its messages)."""
         out = []
         log, peers, routes = self.on_valid_packet, self.peers, self._routes
+        verifying = self._verifier is not None
         for m in msgs:
             header = m._header
             src_sys, src_comp, msg_id = header.srcSystem, header.srcComponent, header.msgId
@@ -135,7 +139,11 @@ class Endpoint:
             if log is not None:
                 log(m._msgbuf, now)
             peer = peers.get((src_sys, src_comp))
-            if peer is not None and routes.get(src_sys) == source:
+            if verifying and accepted_unsigned(m):
+                # Signing is on and this frame was accepted unsigned (the allow-list): anyone's claim.
+                # Handed to the application; it moves no route, peer record, broadcast set or command.
+                pass
+            elif peer is not None and routes.get(src_sys) == source:
                 # The usual packet: a known peer on its live route (what _observe_peer does, inline).
                 peer.observe(header.seq, now)
                 peer.address = source
@@ -152,7 +160,7 @@ class Endpoint:
                 if has_tc and ts != 0 and m.target_component not in (0, self.component_id):
                     self.drops["not_for_us"] += 1
                     continue
-            if msg_id == _ID_COMMAND_ACK:
+            if msg_id == _ID_COMMAND_ACK and not (verifying and accepted_unsigned(m)):
                 if self._routes.get(src_sys) == source:
                     self.commands.on_ack(m, src_sys, src_comp, now)
                 else:

@@ -31,7 +31,10 @@ stream state and the local timestamp change only for frames that verified. Other
 frame carrying a far-future timestamp would make every genuine frame of that stream look replayed.
 
 The allow-list names messages accepted *unsigned* (RADIO_STATUS by default: telemetry radios inject
-it and cannot sign). A signed frame must verify whatever its message id.
+it and cannot sign). A signed frame must verify whatever its message id. Such a message is delivered
+to the application marked (`accepted_unsigned(msg)` is True) and nothing else believes it: an
+endpoint takes no route, peer record, broadcast destination or liveness from it, since anyone can
+send it under any sysid.
 """
 from __future__ import annotations
 
@@ -210,6 +213,13 @@ def sign_frame(frame: bytes, key: bytes, link_id: int, timestamp: int) -> bytes:
 def signature_fields(frame: bytes) -> tuple[int, int]:
     """(link id, timestamp) of a signed frame."""
     return frame[-13], int.from_bytes(frame[-12:-6], "little")
+
+
+def accepted_unsigned(msg) -> bool:
+    """True if signing is on and `msg` was accepted without a signature, only because the allow-list
+    names its type (protocol.codec.FrameParser marks it): it is not authenticated, so its sender and
+    content are claims. False for verified frames and whenever signing is off."""
+    return getattr(msg, "_accepted_unsigned", False)
 
 
 class SignatureVerifier:

@@ -20,11 +20,11 @@ from gcs.progress import print_summary
 from gcs.scenario import ScenarioError, SigningSpec, load
 from protocol.clock import VirtualScheduler
 from protocol.codec import DROP_REASONS, mavlink, new_mav
-from protocol.endpoint import Endpoint, EndpointConfig
+from protocol.endpoint import ROUTE_HOLD_S, Endpoint, EndpointConfig
 from protocol.netsim import DEFAULT_EPOCH_S, VirtualNetwork
 from protocol.signing import (MAVLINK_EPOCH_UNIX_S, NEW_STREAM_WINDOW_TICKS, KeyFileError, Signing,
-                              SignatureVerifier, SigningTimestamp, create_key_file, load_key_file, sign_frame,
-                              signature_fields)
+                              SignatureVerifier, SigningTimestamp, accepted_unsigned, create_key_file,
+                              load_key_file, sign_frame, signature_fields)
 from tests.helpers import Sender, command_long_msg, free_consecutive_ports, heartbeat_msg
 from tests.simrig import SimRig
 from tools.batch import run_batch
@@ -342,6 +342,117 @@ def test_allow_list_radio_status_unsigned_but_not_heartbeat():
     strict = Pair(allow_unsigned=())
     assert strict.deliver(radio.pack(radio_status_msg())) == []
     assert strict.rx.malformed == {"unsigned": 1}
+
+
+ATTACKER = ("10.6.6.6", 14540)
+
+
+def test_unsigned_allow_listed_frames_reach_the_application_and_move_no_route():
+    """The ground station goes quiet for longer than ROUTE_HOLD_S (an outage); an attacker without
+    the key sends unsigned RADIO_STATUS (allow-listed) as sysid 255 from another address. The
+    vehicle hands the message to its application, marked, and believes nothing else of it: the
+    reply route, the broadcast set and the peer table stay the genuine station's."""
+    pair = Pair()
+    tapped = []
+    pair.rx.on_valid_packet = lambda frame, now: tapped.append(frame)
+    pair.accepts_genuine()
+    genuine = pair.rx.peers[(255, 190)]
+    received, last_heard = genuine.received, genuine.last_heard_s
+    pair.sched.run_for(ROUTE_HOLD_S + 1.0)
+    for compid in (190, 191, 190):  # the genuine station's component, and one the vehicle never heard
+        frame = Sender(255, compid).pack(radio_status_msg())
+        msgs = pair.rx.receive_datagram(frame, ATTACKER, pair.sched.time())
+        assert [m.get_type() for m in msgs] == ["RADIO_STATUS"] and accepted_unsigned(msgs[0])
+        assert tapped[-1] == frame  # the tlog tap records what was received, as before
+        pair.sched.run_for(0.5)
+    assert pair.rx.address_of(255) == GCS
+    assert pair.rx.destinations() == (GCS,)
+    assert list(pair.rx.peers) == [(255, 190)]
+    assert (genuine.address, genuine.received, genuine.last_heard_s) == (GCS, received, last_heard)
+    assert pair.rx.drops == {}  # not refused: handed on
+    # What the vehicle sends (telemetry to everyone, an ACK to 255) goes to the genuine station only.
+    pair.rx.send(radio_status_msg())
+    pair.rx.send(mavlink.MAVLink_command_ack_message(512, 0, 0, 0, 255, 190), 255)
+    assert [dst for _, dst in pair.rx.datagrams_to_send()] == [GCS, GCS]
+    # Verified frames are not marked, and the genuine station is followed as before.
+    msgs = pair.deliver(pair.genuine())
+    assert len(msgs) == 1 and not accepted_unsigned(msgs[0])
+    assert genuine.received == received + 1
+
+
+def test_an_unsigned_allow_listed_frame_does_not_keep_a_route_alive():
+    """Liveness: unsigned frames from the route's own address do not hold the route for a sysid
+    whose verified sender went quiet; a verified sender elsewhere takes it after ROUTE_HOLD_S."""
+    pair = Pair()
+    pair.accepts_genuine()
+    for _ in range(int(ROUTE_HOLD_S / 0.5) + 2):
+        pair.sched.run_for(0.5)
+        pair.deliver(Sender(255, 190).pack(radio_status_msg()))  # from GCS's address, unsigned
+    moved = pair.rx.receive_datagram(pair.genuine(), ("127.0.0.1", 14541), pair.sched.time())
+    assert len(moved) == 1 and pair.rx.address_of(255) == ("127.0.0.1", 14541)
+    assert pair.rx.drops["route_kept"] == 0
+
+
+def test_an_unsigned_allow_listed_command_ack_completes_no_command():
+    sched = VirtualScheduler(100.0)
+    gcs = Endpoint(EndpointConfig(255, 190, heartbeat_interval_s=None,
+                                  signing=Signing(KEY, sched, DEFAULT_EPOCH_S, ("COMMAND_ACK",)).link()))
+    vehicle = Signing(KEY, sched, DEFAULT_EPOCH_S).link()
+    assert len(gcs.receive_datagram(vehicle.sign(Sender(1, 1).heartbeat()), VEHICLE, sched.time())) == 1
+    pending = gcs.command_long(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1.0], sched.time())
+    ack = mavlink.MAVLink_command_ack_message(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 255, 190)
+    (msg,) = gcs.receive_datagram(Sender(1, 1).pack(ack), VEHICLE, sched.time())  # from the vehicle's address
+    assert accepted_unsigned(msg) and pending.result is None
+    (msg,) = gcs.receive_datagram(vehicle.sign(Sender(1, 1).pack(ack)), VEHICLE, sched.time())
+    assert not accepted_unsigned(msg) and pending.result.outcome == "accepted"
+
+
+def adsb_vehicle_msg():
+    return mavlink.MAVLink_adsb_vehicle_message(0xABCDEF, 473977420, 85455940, 0, 500000, 0, 0, 0,
+                                                b"TEST1234", 0, 1, 0x0003, 0)
+
+
+def test_accepted_unsigned_on_every_parse_path():
+    pair = Pair(allow_unsigned=("RADIO_STATUS", "ADSB_VEHICLE"))
+    # Datagrams of more than one frame take the general scan; ADSB_VEHICLE (a string field) is
+    # decoded by pymavlink there, the others by fastcodec.
+    data = pair.genuine() + Sender(255, 190).pack(radio_status_msg()) + Sender(255, 190).pack(adsb_vehicle_msg())
+    msgs = pair.rx.receive_datagram(data, GCS, pair.sched.time())
+    assert [(m.get_type(), accepted_unsigned(m)) for m in msgs] == [
+        ("COMMAND_LONG", False), ("RADIO_STATUS", True), ("ADSB_VEHICLE", True)]
+    (msg,) = pair.rx.receive_datagram(Sender(255, 190).pack(adsb_vehicle_msg()), GCS, pair.sched.time())
+    assert accepted_unsigned(msg) and msg.callsign == "TEST1234"
+    # Byte streams (TCP), through pymavlink's stream parser.
+    pair = Pair()
+    data = pair.genuine() + Sender(255, 190).pack(radio_status_msg())
+    msgs = pair.rx.receive_bytes(data[:30], GCS, pair.sched.time()) + pair.rx.receive_bytes(data[30:], GCS,
+                                                                                            pair.sched.time())
+    assert [(m.get_type(), accepted_unsigned(m)) for m in msgs] == [("COMMAND_LONG", False), ("RADIO_STATUS", True)]
+    # A stream takes a route at once (a new TCP connection): an unsigned frame on one must not.
+    pair.rx.receive_bytes(Sender(255, 190).pack(radio_status_msg()), ATTACKER, pair.sched.time())
+    assert pair.rx.address_of(255) == GCS and list(pair.rx.peers) == [(255, 190)]
+
+    sched = VirtualScheduler(50.0)
+    net = VirtualNetwork(sched)
+    vehicles = Signing(KEY, sched, DEFAULT_EPOCH_S)
+    shared = net.attach_shared(("127.0.0.1", 14550))
+    got, endpoints = [], []
+    for sysid in (1, 2):
+        endpoints.append(Endpoint(EndpointConfig(sysid, 1, heartbeat_interval_s=None, signing=vehicles.link())))
+        shared.add(endpoints[-1], lambda msgs, src: got.extend(msgs))
+    net.inject(Sender(255, 190).pack(radio_status_msg()), ATTACKER, ("127.0.0.1", 14550))
+    sched.run_for(0.1)
+    assert [(m.get_type(), accepted_unsigned(m)) for m in got] == [("RADIO_STATUS", True)] * 2
+    assert all(ep.peers == {} and ep.destinations() == () for ep in endpoints)
+
+
+def test_accepted_unsigned_is_false_without_signing():
+    rx = Endpoint(EndpointConfig(1, 1, heartbeat_interval_s=None))
+    msgs = rx.receive_datagram(Sender(255, 190).pack(radio_status_msg()), GCS, 0.0)
+    msgs += rx.receive_datagram(Sender(255, 190).pack(mavlink.MAVLink_param_value_message(b"X", 1.0, 9, 1, 0)),
+                                GCS, 0.0)  # pymavlink's decode path, not fastcodec's
+    assert [accepted_unsigned(m) for m in msgs] == [False, False]
+    assert rx.address_of(255) == GCS  # and unsigned traffic moves routes as it always did
 
 
 def test_endpoint_without_signing_still_accepts_unsigned():
