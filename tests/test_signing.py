@@ -455,6 +455,22 @@ def test_accepted_unsigned_is_false_without_signing():
     assert rx.address_of(255) == GCS  # and unsigned traffic moves routes as it always did
 
 
+def test_an_unsigned_gcs_heartbeat_is_not_datalink_liveness_even_if_allow_listed():
+    """The datalink-loss failsafes watch the ground station's HEARTBEAT; a user may allow HEARTBEAT
+    unsigned, but one that did not verify must not keep a vehicle from failing safe."""
+    rig = SimRig(count=1, signing_key=KEY, gcs_signing_key=KEY, gcs_heartbeat=False,
+                 allow_unsigned=("RADIO_STATUS", "HEARTBEAT"))
+    rig.run(0.5)
+    gcs_heartbeat = heartbeat_msg(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID)
+    rig.net.inject(Sender(255, 190).pack(gcs_heartbeat), ATTACKER, ("127.0.0.1", 14580))
+    rig.run(0.1)
+    assert rig.host.signing.verifier.accepted_unsigned == 1  # delivered, not refused ...
+    assert rig.autopilot(1).last_gcs_heartbeat_s is None  # ... but not liveness
+    rig.send(gcs_heartbeat)
+    rig.run(0.1)
+    assert rig.autopilot(1).last_gcs_heartbeat_s is not None
+
+
 def test_endpoint_without_signing_still_accepts_unsigned():
     rx = Endpoint(EndpointConfig(1, 1, heartbeat_interval_s=None))
     assert len(rx.receive_datagram(Sender(255, 190).heartbeat(), GCS, 0.0)) == 1

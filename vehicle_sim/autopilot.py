@@ -25,6 +25,7 @@ from protocol.codec import mavlink
 from protocol.endpoint import Endpoint
 from protocol.geo import GeoOrigin
 from protocol.params import ParamServer
+from protocol.signing import accepted_unsigned
 
 from .setpoints import Setpoint, parse_local_ned
 
@@ -270,7 +271,7 @@ class Autopilot:
                 handler(m)
 
     def _on_heartbeat(self, m) -> None:
-        if m.type == mavlink.MAV_TYPE_GCS:
+        if m.type == mavlink.MAV_TYPE_GCS and not accepted_unsigned(m):  # datalink liveness: verified only
             self.last_gcs_heartbeat_s = self.now()
 
     def _on_command(self, cmd) -> None:
