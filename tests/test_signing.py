@@ -1,11 +1,13 @@
 """MAVLink 2 signing: the spec's frame format against pymavlink's own implementation, key files,
 the process timestamp, every rejected input at an endpoint (with genuine traffic still flowing),
-the allow-list, a signed formation flight on the virtual clock, a ground station with the wrong
-key, and vehicle-sim over real UDP against a client signing with pymavlink."""
+the allow-list (what a frame accepted unsigned may and may not change), a signed formation flight
+on the virtual clock, a ground station with the wrong key, and vehicle-sim over real UDP against a
+client signing with pymavlink and an impostor without the key."""
 import dataclasses
 import hashlib
 import io
 import os
+import select
 import socket
 import stat
 import struct
@@ -677,6 +679,94 @@ def test_vehicle_sim_signed_over_udp_with_a_pymavlink_client(tmp_path):
         assert signed.signing.goodsig_count == len(frames)
     finally:
         sock.close()
+        vehicle.terminate()
+        _, err = vehicle.communicate(timeout=10)
+    assert vehicle.returncode in (0, -15), err
+
+
+@pytest.mark.realtime
+def test_vehicle_sim_gives_no_telemetry_or_acks_to_an_unsigned_impostor_over_udp(tmp_path):
+    """Over real UDP: a signed vehicle-sim vehicle, a genuine signed client (pymavlink) that goes
+    silent for more than ROUTE_HOLD_S (an outage), and an attacker without the key that keeps
+    sending unsigned RADIO_STATUS (allow-listed) as sysid 255 from another port. The attacker gets
+    nothing from the vehicle; when the genuine client speaks again, its ACK comes back to it."""
+    key_path = tmp_path / "fleet.key"
+    key = create_key_file(key_path)
+    base = free_consecutive_ports(2)
+    vport, gport = base, base + 1
+    vehicle = subprocess.Popen([sys.executable, "-m", "vehicle_sim", "--count", "1", "--vehicle-port", str(vport),
+                                "--gcs-port", str(gport), "--duration", "30", "--quiet",
+                                "--signing-key", str(key_path)], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    genuine_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    attacker_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        genuine_sock.bind(("127.0.0.1", gport))
+        attacker_sock.bind(("127.0.0.1", 0))
+        signed = _pymavlink_mav(key)
+        attacker = _pymavlink_mav(None)
+        to_attacker: list[bytes] = []
+        to_genuine: list[str] = []  # message types, in order
+        acks: list[tuple[int, int]] = []
+
+        def poll(timeout_s: float) -> None:
+            """Wait up to timeout_s for datagrams; take what our vehicle sent to either socket (other
+            test runs on this machine may use nearby ports: their strays are not our vehicle's)."""
+            ready, _, _ = select.select([genuine_sock, attacker_sock], [], [], max(timeout_s, 0.0))
+            for sock in ready:
+                data, source = sock.recvfrom(4096)
+                if source != ("127.0.0.1", vport):
+                    continue
+                if sock is attacker_sock:
+                    to_attacker.append(data)
+                    continue
+                msg = signed.decode(bytearray(data))  # raises on a bad or missing signature
+                to_genuine.append(msg.get_type())
+                if msg.get_type() == "COMMAND_ACK":
+                    acks.append((msg.command, msg.result))
+
+        def send_genuine(command: int, *params: float) -> None:
+            genuine_sock.sendto(command_long_msg(1, command, *params, target_component=1).pack(signed),
+                                ("127.0.0.1", vport))
+
+        def wait_for(condition, timeout_s: float, impostor_every_s: float | None = None) -> bool:
+            """Poll until condition() holds (True) or timeout_s passes (False); with impostor_every_s
+            the attacker sends an unsigned RADIO_STATUS as sysid 255 that often meanwhile."""
+            now = time.monotonic()
+            deadline, next_impostor = now + timeout_s, now
+            while not condition():
+                now = time.monotonic()
+                if now >= deadline:
+                    return False
+                wake = deadline
+                if impostor_every_s is not None:
+                    if now >= next_impostor:
+                        attacker_sock.sendto(radio_status_msg().pack(attacker), ("127.0.0.1", vport))
+                        attacker.seq = (attacker.seq + 1) & 0xFF
+                        next_impostor = now + impostor_every_s
+                    wake = min(wake, next_impostor)
+                poll(wake - now)
+            return True
+
+        assert wait_for(lambda: "HEARTBEAT" in to_genuine, 15.0), "no HEARTBEAT from the vehicle"
+        first = (mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_RESULT_ACCEPTED)
+        send_genuine(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        assert wait_for(lambda: first in acks, 5.0), f"no ACK to the genuine client's first command: {acks}"
+        # The genuine client is silent from here on; the impostor talks, past the route's hold time.
+        silent_since, heard_before = time.monotonic(), len(to_genuine)
+        wait_for(lambda: time.monotonic() - silent_since > ROUTE_HOLD_S + 1.5, 10.0, impostor_every_s=0.2)
+        heard_while_silent = len(to_genuine) - heard_before  # its telemetry goes on (udpout to its port)
+        # The genuine client speaks again (the impostor goes on): the vehicle's socket is FIFO, so
+        # its ACK comes after the vehicle handled every impostor frame sent before the command.
+        second = (mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAV_RESULT_ACCEPTED)
+        send_genuine(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_HEARTBEAT, 1e6)
+        answered = wait_for(lambda: second in acks, 5.0, impostor_every_s=0.2)
+        poll(0.0)  # whatever loopback already holds for the impostor
+        assert to_attacker == [], f"the impostor received {len(to_attacker)} datagrams from the vehicle"
+        assert answered, f"the genuine client's ACK did not come back to it: {acks}"
+        assert heard_while_silent > 0 and signed.signing.badsig_count == 0
+    finally:
+        genuine_sock.close()
+        attacker_sock.close()
         vehicle.terminate()
         _, err = vehicle.communicate(timeout=10)
     assert vehicle.returncode in (0, -15), err
