@@ -40,7 +40,9 @@ _UNTARGETED = (False, False)
 _ID_COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 ROUTE_HOLD_S = 3.0
 """A sysid's route moves to a new datagram source only after the old one was silent this long (a new
-byte-stream connection, TCP, takes the route at once)."""
+byte-stream connection, TCP, takes the route at once; so does the system's autopilot, compid 1, from
+a route another of its components took)."""
+_AUTOPILOT = mavlink.MAV_COMP_ID_AUTOPILOT1
 _ID_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 
 
@@ -90,6 +92,7 @@ class Endpoint:
         self._forgotten: Counter[str] = Counter()  # drops of source addresses no longer kept
         self._routes: dict[int, Address] = {}
         self._route_heard_s: dict[int, float] = {}
+        self._route_by_other: set[int] = set()  # sysids whose route a component other than the autopilot took
         self._remotes: tuple[Address, ...] = tuple(config.remotes)
         self._broadcast: tuple[Address, ...] = ()
         self._rebuild_broadcast()
@@ -180,11 +183,20 @@ class Endpoint:
         route = self._routes.get(sysid)
         if route == source:
             self._route_heard_s[sysid] = now
-        elif route is None or stream or now - self._route_heard_s[sysid] > ROUTE_HOLD_S:
-            # First heard, the old address went quiet (a restart), or a new byte-stream connection
-            # (TCP: a handshake, not a spoofable datagram; the newest connection is the live one).
+            if compid == _AUTOPILOT:
+                self._route_by_other.discard(sysid)  # the autopilot lives there too
+        elif (route is None or stream or now - self._route_heard_s[sysid] > ROUTE_HOLD_S
+              or (compid == _AUTOPILOT and sysid in self._route_by_other)):
+            # First heard, the old address went quiet (a restart), a new byte-stream connection
+            # (TCP: a handshake, not a spoofable datagram; the newest connection is the live one), or
+            # the autopilot, whose address a camera or companion computer heard first had taken:
+            # commands and setpoints are for the autopilot.
             self._routes[sysid] = source
             self._route_heard_s[sysid] = now
+            if compid == _AUTOPILOT:
+                self._route_by_other.discard(sysid)
+            else:
+                self._route_by_other.add(sysid)
             self._rebuild_broadcast()
         else:
             # Another address claims a sysid whose route is alive: a second system with the same id

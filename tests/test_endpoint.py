@@ -294,6 +294,49 @@ def test_one_forged_packet_does_not_redirect_a_live_route():
     assert ep.address_of(1) == OTHER
 
 
+def test_the_autopilot_takes_its_systems_route_from_another_component_at_once():
+    """A companion computer (compid 191) heard first from its own address took sysid 1's route.
+    The autopilot (compid 1), heard from another address, takes it at once; the companion does not
+    take it back while the autopilot talks, and its messages are still delivered."""
+    from protocol.endpoint import ROUTE_HOLD_S
+    companion_address = ("127.0.0.1", 14591)
+    ep = gcs()
+    autopilot, companion = Sender(1, 1), Sender(1, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
+
+    def companion_heartbeat() -> bytes:
+        return companion.heartbeat(mav_type=mavlink.MAV_TYPE_ONBOARD_CONTROLLER, autopilot=mavlink.MAV_AUTOPILOT_INVALID)
+
+    assert len(ep.receive_datagram(companion_heartbeat(), companion_address, 0.0)) == 1
+    assert ep.address_of(1) == companion_address
+    assert len(ep.receive_datagram(autopilot.heartbeat(), VEHICLE, 0.05)) == 1
+    assert ep.address_of(1) == VEHICLE
+    ep.send(command_long_msg(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, target_component=1), target_system=1)
+    assert [dst for _, dst in ep.datagrams_to_send()] == [VEHICLE]
+    for k in range(1, 61):  # 6 s: the companion at 10 Hz, the autopilot at 1 Hz (alive all along)
+        t = 0.05 + 0.1 * k
+        assert len(ep.receive_datagram(companion_heartbeat(), companion_address, t)) == 1
+        if k % 10 == 0:
+            ep.receive_datagram(autopilot.heartbeat(), VEHICLE, t)
+        assert ep.address_of(1) == VEHICLE
+    assert ep.drops == {"route_kept": 60}  # what it was for any other address: nothing new
+    assert ep.peers[(1, 191)].received == 61 and ep.peers[(1, 1)].received == 7
+    # The autopilot silent past the hold time: the companion's address is the one alive; the
+    # autopilot heard again takes the route back at once.
+    t += ROUTE_HOLD_S + 0.1
+    ep.receive_datagram(companion_heartbeat(), companion_address, t)
+    assert ep.address_of(1) == companion_address
+    ep.receive_datagram(autopilot.heartbeat(), VEHICLE, t + 0.05)
+    assert ep.address_of(1) == VEHICLE
+
+    # An autopilot behind the companion's address (one router for both): the route is the
+    # autopilot's there, and another address claiming compid 1 does not take it at once.
+    ep = gcs()
+    ep.receive_datagram(companion_heartbeat(), companion_address, 0.0)
+    ep.receive_datagram(Sender(1, 1).heartbeat(), companion_address, 0.05)
+    ep.receive_datagram(Sender(1, 1).heartbeat(), OTHER, 0.1)
+    assert ep.address_of(1) == companion_address and ep.drops == {"route_kept": 1}
+
+
 def test_a_command_ack_counts_only_from_where_the_system_lives():
     ep = gcs()
     vehicle = Sender(1, 1)
