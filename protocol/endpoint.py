@@ -40,8 +40,8 @@ _UNTARGETED = (False, False)
 _ID_COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 ROUTE_HOLD_S = 3.0
 """A sysid's route moves to a new datagram source only after the old one was silent this long (a new
-byte-stream connection, TCP, takes the route at once; so does the system's autopilot, compid 1, from
-a route another of its components took)."""
+byte-stream connection, TCP, takes the route at once; at a ground station so does a system's
+autopilot, compid 1, from a route another of that system's components took)."""
 _AUTOPILOT = mavlink.MAV_COMP_ID_AUTOPILOT1
 _ID_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 
@@ -57,6 +57,10 @@ class EndpointConfig:
     heartbeat_interval_s: float | None = 1.0
     """HEARTBEAT period; None sends none. Applications replace the content with their own provider."""
     mav_type: int = mavlink.MAV_TYPE_GCS
+    """Our HEARTBEAT type. A ground station (MAV_TYPE_GCS) commands vehicles' autopilots, so there a
+    vehicle's autopilot (compid 1) takes the vehicle's route at once from a camera, gimbal or
+    companion computer heard first from another address. Anywhere else the peers are ground stations,
+    which have no autopilot: a frame claiming compid 1 from another address must not take their route."""
     autopilot: int = mavlink.MAV_AUTOPILOT_INVALID
     command_timeout_s: float = 1.0
     command_retries: int = 3
@@ -93,6 +97,7 @@ class Endpoint:
         self._routes: dict[int, Address] = {}
         self._route_heard_s: dict[int, float] = {}
         self._route_by_other: set[int] = set()  # sysids whose route a component other than the autopilot took
+        self._autopilot_takes_route = config.mav_type == mavlink.MAV_TYPE_GCS
         self._remotes: tuple[Address, ...] = tuple(config.remotes)
         self._broadcast: tuple[Address, ...] = ()
         self._rebuild_broadcast()
@@ -189,13 +194,13 @@ class Endpoint:
               or (compid == _AUTOPILOT and sysid in self._route_by_other)):
             # First heard, the old address went quiet (a restart), a new byte-stream connection
             # (TCP: a handshake, not a spoofable datagram; the newest connection is the live one), or
-            # the autopilot, whose address a camera or companion computer heard first had taken:
-            # commands and setpoints are for the autopilot.
+            # (at a ground station) the autopilot, whose route a camera or companion computer heard
+            # first had taken: commands and setpoints are for the autopilot.
             self._routes[sysid] = source
             self._route_heard_s[sysid] = now
             if compid == _AUTOPILOT:
                 self._route_by_other.discard(sysid)
-            else:
+            elif self._autopilot_takes_route:
                 self._route_by_other.add(sysid)
             self._rebuild_broadcast()
         else:

@@ -337,6 +337,16 @@ def test_the_autopilot_takes_its_systems_route_from_another_component_at_once():
     assert ep.address_of(1) == companion_address and ep.drops == {"route_kept": 1}
 
 
+def test_at_a_vehicle_a_frame_claiming_compid_1_does_not_take_a_ground_stations_route():
+    """A vehicle hears ground stations (compid 190), which have no autopilot: one forged frame
+    claiming (255, 1) from another address must not redirect the vehicle's replies."""
+    vehicle = Endpoint(EndpointConfig(1, 1, mav_type=mavlink.MAV_TYPE_QUADROTOR, heartbeat_interval_s=None))
+    ground_station = ("127.0.0.1", 14540)
+    vehicle.receive_datagram(Sender(255, 190).heartbeat(mav_type=mavlink.MAV_TYPE_GCS), ground_station, 0.0)
+    vehicle.receive_datagram(Sender(255, 1).heartbeat(), OTHER, 0.1)
+    assert vehicle.address_of(255) == ground_station and vehicle.drops == {"route_kept": 1}
+
+
 def test_a_command_ack_counts_only_from_where_the_system_lives():
     ep = gcs()
     vehicle = Sender(1, 1)
