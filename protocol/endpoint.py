@@ -12,7 +12,9 @@ and a command tracker.
 
 Addresses are opaque hashable values ((host, port) for UDP). Where a message goes: to the address a
 target system was last heard from, otherwise to every known address (the configured remotes plus
-every address a valid packet came from), as a MAVLink router would.
+every address a valid packet came from), as a MAVLink router would. With signing on, only frames
+that verified count as heard: one accepted unsigned (the allow-list) is handed to the application
+and changes nothing here (protocol.signing.accepted_unsigned tells the application which it is).
 """
 from __future__ import annotations
 
@@ -24,6 +26,7 @@ from . import fastcodec
 from .codec import FrameParser, mavlink, new_mav
 from .commands import CommandTracker, PendingCommand
 from .peers import MAX_SOURCES, AddressStats, PeerStats, forget_oldest_source
+from .signing import accepted_unsigned
 from .streams import MessageProvider, StreamTable
 
 Address = Hashable
@@ -37,7 +40,9 @@ _UNTARGETED = (False, False)
 _ID_COMMAND_ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 ROUTE_HOLD_S = 3.0
 """A sysid's route moves to a new datagram source only after the old one was silent this long (a new
-byte-stream connection, TCP, takes the route at once)."""
+byte-stream connection, TCP, takes the route at once; at a ground station so does a system's
+autopilot, compid 1, from a route another of that system's components took)."""
+_AUTOPILOT = mavlink.MAV_COMP_ID_AUTOPILOT1
 _ID_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 
 
@@ -52,6 +57,10 @@ class EndpointConfig:
     heartbeat_interval_s: float | None = 1.0
     """HEARTBEAT period; None sends none. Applications replace the content with their own provider."""
     mav_type: int = mavlink.MAV_TYPE_GCS
+    """Our HEARTBEAT type. A ground station (MAV_TYPE_GCS) commands vehicles' autopilots, so there a
+    vehicle's autopilot (compid 1) takes the vehicle's route at once from a camera, gimbal or
+    companion computer heard first from another address. Anywhere else the peers are ground stations,
+    which have no autopilot: a frame claiming compid 1 from another address must not take their route."""
     autopilot: int = mavlink.MAV_AUTOPILOT_INVALID
     command_timeout_s: float = 1.0
     command_retries: int = 3
@@ -88,6 +97,8 @@ class Endpoint:
         self._forgotten: Counter[str] = Counter()  # drops of source addresses no longer kept
         self._routes: dict[int, Address] = {}
         self._route_heard_s: dict[int, float] = {}
+        self._route_by_other: set[int] = set()  # sysids whose route a component other than the autopilot took
+        self._autopilot_takes_route = config.mav_type == mavlink.MAV_TYPE_GCS
         self._remotes: tuple[Address, ...] = tuple(config.remotes)
         self._broadcast: tuple[Address, ...] = ()
         self._rebuild_broadcast()
@@ -124,6 +135,7 @@ class Endpoint:
         parses each datagram once and hands each endpoint its messages)."""
         out = []
         log, peers, routes = self.on_valid_packet, self.peers, self._routes
+        verifying = self._verifier is not None
         for m in msgs:
             header = m._header
             src_sys, src_comp, msg_id = header.srcSystem, header.srcComponent, header.msgId
@@ -136,7 +148,11 @@ class Endpoint:
             if log is not None:
                 log(m._msgbuf, now)
             peer = peers.get((src_sys, src_comp))
-            if peer is not None and routes.get(src_sys) == source:
+            if verifying and accepted_unsigned(m):
+                # Signing is on and this frame was accepted unsigned (the allow-list): anyone's claim.
+                # Handed to the application; it moves no route, peer record, broadcast set or command.
+                pass
+            elif peer is not None and routes.get(src_sys) == source:
                 # The usual packet: a known peer on its live route (what _observe_peer does, inline).
                 peer.observe(header.seq, now)
                 peer.address = source
@@ -153,7 +169,7 @@ class Endpoint:
                 if has_tc and ts != 0 and m.target_component not in (0, self.component_id):
                     self.drops["not_for_us"] += 1
                     continue
-            if msg_id == _ID_COMMAND_ACK:
+            if msg_id == _ID_COMMAND_ACK and not (verifying and accepted_unsigned(m)):
                 if self._routes.get(src_sys) == source:
                     self.commands.on_ack(m, src_sys, src_comp, now)
                 else:
@@ -173,11 +189,20 @@ class Endpoint:
         route = self._routes.get(sysid)
         if route == source:
             self._route_heard_s[sysid] = now
-        elif route is None or stream or now - self._route_heard_s[sysid] > ROUTE_HOLD_S:
-            # First heard, the old address went quiet (a restart), or a new byte-stream connection
-            # (TCP: a handshake, not a spoofable datagram; the newest connection is the live one).
+            if compid == _AUTOPILOT:
+                self._route_by_other.discard(sysid)  # the autopilot lives there too
+        elif (route is None or stream or now - self._route_heard_s[sysid] > ROUTE_HOLD_S
+              or (compid == _AUTOPILOT and sysid in self._route_by_other)):
+            # First heard, the old address went quiet (a restart), a new byte-stream connection
+            # (TCP: a handshake, not a spoofable datagram; the newest connection is the live one), or
+            # (at a ground station) the autopilot, whose route a camera or companion computer heard
+            # first had taken: commands and setpoints are for the autopilot.
             self._routes[sysid] = source
             self._route_heard_s[sysid] = now
+            if compid == _AUTOPILOT:
+                self._route_by_other.discard(sysid)
+            elif self._autopilot_takes_route:
+                self._route_by_other.add(sysid)
             self._rebuild_broadcast()
         else:
             # Another address claims a sysid whose route is alive: a second system with the same id
