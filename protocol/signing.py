@@ -335,10 +335,3 @@ class Signing:
 
     def report(self) -> dict:
         return {"enabled": True, "allow_unsigned": list(self.allow_unsigned), **self.verifier.report()}
-
-
-def accepted_unsigned(msg) -> bool:
-    """Whether `msg` was accepted without a signature because its message is on the allow-list
-    (False for verified frames and whenever signing is off). Such a message may reach its handler
-    but must change nothing else: no route, no peer, no liveness."""
-    return msg.__dict__.get("_accepted_unsigned", False)

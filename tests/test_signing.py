@@ -770,3 +770,40 @@ def test_vehicle_sim_gives_no_telemetry_or_acks_to_an_unsigned_impostor_over_udp
         vehicle.terminate()
         _, err = vehicle.communicate(timeout=10)
     assert vehicle.returncode in (0, -15), err
+
+
+def test_the_ground_station_believes_no_vehicle_state_from_frames_accepted_unsigned():
+    """The ground station's side: with HEARTBEAT allow-listed (a user's choice), an unsigned
+    heartbeat claiming a vehicle's autopilot discovers nothing, and after the genuine vehicle went
+    quiet (longer than the fleet's rebind time) unsigned frames from elsewhere neither take the
+    vehicle's address nor keep it alive."""
+    from gcs.fleet import REBIND_AFTER_S, Fleet
+    sched = VirtualScheduler(100.0)
+    gcs_signing = Signing(KEY, sched, DEFAULT_EPOCH_S, ("RADIO_STATUS", "HEARTBEAT"))
+    gcs = Endpoint(EndpointConfig(255, 190, heartbeat_interval_s=None, signing=gcs_signing.link()))
+    fleet = Fleet(sched)
+    vehicle_signing = Signing(KEY, sched, DEFAULT_EPOCH_S)
+    vehicle = Endpoint(EndpointConfig(1, 1, remotes=(GCS,), heartbeat_interval_s=None,
+                                      mav_type=mavlink.MAV_TYPE_QUADROTOR, autopilot=mavlink.MAV_AUTOPILOT_PX4,
+                                      signing=vehicle_signing.link()))
+
+    def receive(data, source):
+        fleet.handle(gcs.receive_datagram(data, source, sched.time()), source, None)
+
+    armed_hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                                                 mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 0, 4, 3)
+    receive(Sender(2, 1).pack(armed_hb), ATTACKER)  # unsigned, sysid 2: no such vehicle appears
+    assert 2 not in fleet.vehicles and fleet.components == {}
+    vehicle.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 3, 3))
+    (data, _), = vehicle.datagrams_to_send()
+    receive(data, VEHICLE)
+    track = fleet.vehicles[1]
+    heard = track.last_heard_s
+    sched.run_for(REBIND_AFTER_S + 1.0)
+    forger = Sender(1, 1)
+    for _ in range(3):
+        receive(forger.pack(armed_hb), ATTACKER)
+        receive(forger.pack(radio_status_msg()), VEHICLE)
+        sched.run_for(0.5)
+    assert track.address == VEHICLE and track.last_heard_s == heard and not track.armed
+    assert fleet.duplicate_sysids == {}
