@@ -49,3 +49,16 @@ def test_run_flies_in_real_time_and_lands(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["clock"] == "real-time" and summary["realtime_factor"] == pytest.approx(1.0, abs=0.05)
     assert (tmp_path / "flight.tlog").stat().st_size > 10000
+
+
+def test_an_aborted_run_says_there_is_nothing_to_plot(tmp_path):
+    # Takeoff to 5 m cannot complete in 1 s: the batch aborts before any formation cycle.
+    scenario = tmp_path / "no_takeoff.toml"
+    scenario.write_text((ROOT / "scenarios" / "paper_4_circle.toml").read_text()
+                        + "\n[mission]\ntakeoff_timeout_s = 1.0\n")
+    out = formation("batch", str(scenario), "--duration", "5", "--out", str(tmp_path / "run"))
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "aborted (takeoff did not complete" in out.stdout
+    assert "Traceback" not in out.stderr, out.stderr
+    assert "formation: nothing to plot: " in out.stdout and "has no formation phase" in out.stdout
+    assert not (tmp_path / "run" / "plots").exists()

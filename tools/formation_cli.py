@@ -55,11 +55,15 @@ def _plots(run_dir: Path, enabled: bool) -> None:
     if not enabled:
         return
     try:
-        from tools.plots import plot_run
+        from tools.plots import PlotError, plot_run
     except ImportError as exc:  # matplotlib missing: the run itself is complete
         print(f"formation: no plots ({exc})", file=sys.stderr)
         return
-    written = plot_run(run_dir)
+    try:
+        written = plot_run(run_dir)
+    except PlotError as exc:  # e.g. an aborted run never flew the formation: an outcome, not a crash
+        print(f"formation: nothing to plot: {exc}")
+        return
     print(f"formation: {len(written)} plots in {run_dir / 'plots'}")
 
 
