@@ -83,15 +83,19 @@ def _vehicle_command(scenario: Scenario) -> list[str]:
 
 def cmd_run(args) -> int:
     scenario = _scenario(args)
+    connections = ([f"udpin:127.0.0.1:{args.gcs_port + i}" for i in range(scenario.n)] if args.gcs_port
+                   else default_connections(scenario, "127.0.0.1"))
     run_dir = make_run_dir(args.out, scenario.name)
     for warning in scenario.warnings:
         print(f"formation: warning: {warning}", file=sys.stderr)
     loop_args = ["--event-loop", args.event_loop] if args.event_loop else []
-    vehicles = subprocess.Popen(_vehicle_command(scenario) + loop_args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    port_args = ["--vehicle-port", str(args.vehicle_port)] if args.vehicle_port else []
+    port_args += ["--gcs-port", str(args.gcs_port)] if args.gcs_port else []
+    vehicles = subprocess.Popen(_vehicle_command(scenario) + loop_args + port_args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                 text=True, start_new_session=True)  # our Ctrl-C must not reach it directly
     print(f"formation: {scenario.n} simulated {scenario.mission.autopilot} vehicles started (pid {vehicles.pid}); "
           f"run directory {run_dir}", flush=True)
-    run = RealtimeRun(scenario, default_connections(scenario, "127.0.0.1"), run_dir, pcap=args.pcap)
+    run = RealtimeRun(scenario, connections, run_dir, pcap=args.pcap)
 
     def watch_vehicles(station, now):
         if vehicles.poll() is not None and not station.mission.finished:
@@ -191,6 +195,11 @@ def build_parser() -> argparse.ArgumentParser:
                        help="MAVLink 2 signing for vehicles and ground station with this key file")
         if name == "run":
             p.add_argument("--no-dashboard", action="store_true", help="plain progress lines instead")
+            p.add_argument("--vehicle-port", type=int, metavar="BASE",
+                           help="UDP port of vehicle 1, consecutive for the others (default: PX4 layout, 14580+i)")
+            p.add_argument("--gcs-port", type=int, metavar="BASE",
+                           help="ground-station UDP port of vehicle 1, consecutive for the others "
+                                "(default: PX4 layout, 14540+i)")
         p.set_defaults(fn=fn)
     from tools.sweep import add_arguments as add_sweep_arguments
     p = sub.add_parser("sweep", help="fly a grid of parameter values x seeds on the virtual clock, in parallel",
