@@ -25,7 +25,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from protocol import eventloop
+from protocol import eventloop, layout
+from protocol.connstr import parse_connection
+from protocol.portcheck import describe_holder, udp_port_free
 from gcs.progress import ProgressPrinter, print_summary
 from gcs.realtime import RealtimeRun, default_connections
 from gcs.rundir import RunDirError, make_run_dir
@@ -81,10 +83,40 @@ def _vehicle_command(scenario: Scenario) -> list[str]:
     return cmd
 
 
+def _busy_port(vehicle_ports: list[int], connections: list[str]) -> str | None:
+    """The first port of the run that it cannot bind, as one line for the user; None when all are free.
+
+    Vehicles of another run still on these ports would answer our ground station and be armed by it
+    (our own vehicle-sim could not bind): so check before anything is started."""
+    wanted = [("127.0.0.1", port, f"vehicle {i + 1}", "another run's vehicles? stop them first")
+              for i, port in enumerate(vehicle_ports)]  # vehicle-sim's default --bind-host
+    for i, conn in enumerate(connections):
+        spec = parse_connection(conn)
+        local = spec.address if spec.kind == "udpin" else spec.bind  # tcp, plain udpout: nothing to bind
+        if local is not None:
+            wanted.append((*local, f"ground station, vehicle {i + 1}", "another ground station? stop it first"))
+    seen: dict[int, str] = {}
+    for host, port, what, hint in wanted:
+        if not 0 < port <= 65535:
+            return f"port {port} ({what}) is outside 1..65535: choose a lower --vehicle-port/--gcs-port"
+        if port in seen:
+            return (f"port {port} would serve both {seen[port]} and {what}: choose --vehicle-port and --gcs-port "
+                    f"ranges that do not overlap")
+        seen[port] = what
+        if not udp_port_free(host, port):
+            return f"port {port} ({what}) is in use{describe_holder(port)}: {hint}"
+    return None
+
+
 def cmd_run(args) -> int:
     scenario = _scenario(args)
+    vehicle_ports = [args.vehicle_port + i if args.vehicle_port else layout.vehicle_port(i) for i in range(scenario.n)]
     connections = ([f"udpin:127.0.0.1:{args.gcs_port + i}" for i in range(scenario.n)] if args.gcs_port
                    else default_connections(scenario, "127.0.0.1"))
+    busy = _busy_port(vehicle_ports, connections)
+    if busy:
+        print(f"formation: {busy}", file=sys.stderr)
+        return 2
     run_dir = make_run_dir(args.out, scenario.name)
     for warning in scenario.warnings:
         print(f"formation: warning: {warning}", file=sys.stderr)
