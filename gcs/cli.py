@@ -7,12 +7,13 @@
     gcs scenarios/paper_4_circle.toml --signing-key fleet.key   # MAVLink 2 signing (vehicles need the key too)
 
 Start the vehicles first (e.g. `vehicle-sim --count 4`, PX4 SITL, ArduPilot SITL, real ones).
-Ctrl-C or SIGTERM lands the fleet; a second one stops at once. Logs are closed either way, also on
-an error; summary.json's "ended" says how the run ended.
+Ctrl-C, SIGTERM or SIGHUP (its terminal closed) lands the fleet; a second one stops at once. Logs
+are closed either way, also on an error; summary.json's "ended" says how the run ended.
 
 Exit status: 0 mission completed, 1 mission aborted, 2 bad input or a pre-flight check failed (run
 directory not writable, too little free space), 3 a log could not be written during the flight
-(the fleet was landed), 4 an unexpected error, 130 / 143 interrupted by SIGINT / SIGTERM.
+(the fleet was landed), 4 an unexpected error, 130 / 143 / 129 interrupted by SIGINT / SIGTERM /
+SIGHUP.
 """
 from __future__ import annotations
 
@@ -96,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 EXIT_LOG_ERROR, EXIT_ERROR = 3, 4
-EXIT_SIGNAL = {"sigint": 128 + signal.SIGINT, "sigterm": 128 + signal.SIGTERM}
+EXIT_SIGNAL = {"sigint": 128 + signal.SIGINT, "sigterm": 128 + signal.SIGTERM, "sighup": 128 + signal.SIGHUP}
 
 
 def exit_status(summary: dict) -> int:

@@ -64,6 +64,10 @@ def use_dashboard(stream) -> bool:
     """True when `stream` is a terminal (and TERM is not "dumb"): show the dashboard, not progress lines."""
     if os.environ.get("TERM", "") == "dumb":
         return False
+    return _isatty(stream)
+
+
+def _isatty(stream) -> bool:
     try:
         return bool(stream.isatty())
     except (AttributeError, ValueError, OSError):  # no isatty, or a closed file
@@ -780,6 +784,8 @@ class Dashboard:
         exit and, with keep_last_frame, the final frame is printed once to the normal screen.
     capture_output: while open, sys.stdout/sys.stderr writes become events in the frame; captured
         stderr lines are written to the real stderr on exit so no warning is lost.
+    A terminal that goes away (hang-up: writes fail with EIO) ends the drawing, not the flight:
+    `terminal_gone` is then True and nothing more is written to it.
     """
 
     def __init__(self, console: Console | None = None, *, refresh_s: float = 0.2, screen: bool = True,
@@ -801,6 +807,8 @@ class Dashboard:
         self._saved: tuple[Any, Any] | None = None
         self._captures: list[_Capture] = []
         self._last_draw = -math.inf
+        self._on_terminal = False
+        self.terminal_gone = False
 
     # -- context manager
     def __enter__(self) -> "Dashboard":
@@ -809,6 +817,7 @@ class Dashboard:
             self.console = Console(file=out)
         elif getattr(self.console, "_file", out) is None:
             self.console.file = out  # pin it to the real stream before sys.stdout is swapped
+        self._on_terminal = _isatty(self.console.file)
         self._live = Live(Text("dashboard: waiting for the first ground-station cycle…", style="dim"),
                           console=self.console, screen=self.screen, auto_refresh=False, transient=True,
                           redirect_stdout=False, redirect_stderr=False, vertical_overflow="crop")
@@ -825,13 +834,18 @@ class Dashboard:
         try:
             if self._live is not None:
                 self._live.update(Text(""), refresh=False)  # stop() redraws once before erasing
-                self._live.stop()
+                try:
+                    self._live.stop()
+                except OSError:  # the terminal hung up since the last frame
+                    self.terminal_gone = True
                 self._live = None
         finally:
             if self._saved is not None:
                 sys.stdout, sys.stderr = self._saved
                 self._saved = None
             self._captures = []
+        if self.terminal_gone:
+            return  # no last frame, and the captured stderr lines have nowhere to go
         if self.keep_last_frame and self.station is not None:
             w, h = self.console.size
             try:
@@ -856,6 +870,9 @@ class Dashboard:
         """Redraw now (from the hook's thread)."""
         if self._live is None or self.station is None:
             return
+        if self._on_terminal and not _isatty(self.console.file):  # a hung-up terminal is no terminal
+            self._stop_drawing()
+            return
         t0 = time.perf_counter()
         w, h = self.console.size
         if not self.screen:
@@ -867,10 +884,22 @@ class Dashboard:
             frame = Group(Text(f"dashboard error #{self.errors}: {exc!r}", style="bold red"),
                           Text("".join(traceback.format_exc(limit=4)), style="red", no_wrap=True, overflow="crop"))
         t1 = time.perf_counter()
-        self._live.update(frame, refresh=True)
+        try:
+            self._live.update(frame, refresh=True)
+        except OSError:  # the terminal hung up after the check above (EIO)
+            self._stop_drawing()
+            return
         self.frames += 1
         self.render_s.append(t1 - t0)
         self.draw_s.append(time.perf_counter() - t1)
+
+    def _stop_drawing(self) -> None:
+        self.terminal_gone = True
+        live, self._live = self._live, None
+        try:
+            live.stop()  # leaves rich's state tidy; its last writes fail or go to /dev/null
+        except OSError:
+            pass
 
     def note(self, text: str, style: str = "", source: str = "note") -> None:
         """Add a line to the event pane (what captured stdout/stderr writes become)."""

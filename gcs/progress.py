@@ -15,12 +15,13 @@ class ProgressPrinter:
         self.prefix = prefix
         self._last_s = -math.inf
         self._events_seen = 0
+        self._silenced = False
 
     def __call__(self, station, now: float) -> None:
         mission = station.mission
         if len(mission.events) > self._events_seen:  # most cycles: nothing new, no copy of the list
             for t, text in mission.events[self._events_seen:]:
-                print(f"{self.prefix}: t={t - (mission.started_s or 0):7.1f} s  {text}", file=self.stream, flush=True)
+                self._print(f"{self.prefix}: t={t - (mission.started_s or 0):7.1f} s  {text}")
             self._events_seen = len(mission.events)
         if now - self._last_s < self.every_s:
             return
@@ -35,7 +36,15 @@ class ProgressPrinter:
             m = cyc.metrics
             extra = (f"  t_f={station.formation_time_s:6.1f} s  rms {m.rms_error_m:.2f} m  "
                      f"components {m.n_components}  min sep {m.min_separation_m:.2f} m")
-        print(f"{self.prefix}: [{mission.phase}] {text}{extra}", file=self.stream, flush=True)
+        self._print(f"{self.prefix}: [{mission.phase}] {text}{extra}")
+
+    def _print(self, line: str) -> None:
+        if self._silenced:
+            return
+        try:
+            print(line, file=self.stream, flush=True)
+        except OSError:  # the terminal hung up (EIO) or our reader went away: stop printing, not flying
+            self._silenced = True
 
 
 def print_summary(summary: dict, run_dir, stream=None) -> None:

@@ -33,9 +33,12 @@ from .rundir import check_free_space, write_resolved_scenario
 from .scenario import Scenario
 from .signing_report import SigningMonitor, signing_summary
 from .station import GroundStation
+from .terminal import TerminalStreams
 
 GCS_SYSID, GCS_COMPID = 255, 190  # the defaults (scenario [gcs] system_id / component_id)
 FLUSH_EVERY_S = 1.0
+# The first of these lands the fleet, a second stops at once. SIGHUP: the terminal was closed.
+LANDING_SIGNALS = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM", signal.SIGHUP: "hang-up, SIGHUP"}
 
 
 def default_connections(scenario: Scenario, host: str = "0.0.0.0") -> list[str]:
@@ -62,7 +65,8 @@ class RealtimeRun:
         self.signing: Signing | None = None
         self.station: GroundStation | None = None
         self.interrupts = 0
-        self.signals: list[str] = []  # "sigint"/"sigterm", in the order received
+        self.signals: list[str] = []  # "sigint"/"sigterm"/"sighup", in the order received
+        self.terminals: TerminalStreams | None = None
         self.error: str | None = None  # traceback of an unexpected exception
         self.guard: LogGuard | None = None
         self._finished: asyncio.Event | None = None
@@ -70,11 +74,12 @@ class RealtimeRun:
 
     async def run(self) -> dict:
         """Fly; returns the summary (also written as summary.json), whose "ended" says how the run
-        ended: completed, aborted, sigint, sigterm, log_error (a log could not be written: the fleet
-        was landed) or error (an unexpected exception; `self.error` holds its traceback)."""
+        ended: completed, aborted, sigint, sigterm, sighup, log_error (a log could not be written: the
+        fleet was landed) or error (an unexpected exception; `self.error` holds its traceback)."""
         loop = asyncio.get_running_loop()
         s = self.scenario
         wall0 = time.perf_counter()
+        self.terminals = TerminalStreams()  # which of stdout/stderr a hang-up could take away
         if self.run_dir:
             check_free_space(self.run_dir, s, self.pcap)  # before any link opens, so before any arming
         guard = self.guard = LogGuard(self._log_failed)
@@ -117,7 +122,7 @@ class RealtimeRun:
             station.on_cycle.extend(self.on_cycle)
             station.on_cycle.append(self._flusher(recorder, tlog, pcap))
             station.on_cycle.append(lambda st, now: st.mission.finished and finished.set())
-            for sig in (signal.SIGINT, signal.SIGTERM):
+            for sig in LANDING_SIGNALS:
                 loop.add_signal_handler(sig, self._interrupt, sig)
             eventloop.freeze_heap()
             station.start()
@@ -126,7 +131,7 @@ class RealtimeRun:
             self.error = traceback.format_exc()
             raise
         finally:
-            for sig in (signal.SIGINT, signal.SIGTERM):
+            for sig in LANDING_SIGNALS:
                 try:
                     loop.remove_signal_handler(sig)
                 except (ValueError, RuntimeError):
@@ -204,14 +209,16 @@ class RealtimeRun:
         self._finished.set()
 
     def _interrupt(self, sig: int) -> None:
-        """First SIGINT/SIGTERM: land the fleet. Second: stop now (logs are still closed properly)."""
+        """First SIGINT/SIGTERM/SIGHUP: land the fleet. Second: stop now (logs are still closed properly)."""
+        if sig == signal.SIGHUP and self.terminals is not None:
+            self.terminals.release_hung_up()  # before anything more is printed to a terminal that is gone
         self.interrupts += 1
         name = signal.Signals(sig).name.lower()
         self.signals.append(name)
         now = asyncio.get_running_loop().time()
         if self.interrupts == 1 and self.station is not None and not self.station.mission.finished:
-            what = "Ctrl-C" if sig == signal.SIGINT else "SIGTERM"
-            self.station.mission.request_land(now, f"interrupted ({what}): landing; again to stop at once")
+            self.station.mission.request_land(now, f"interrupted ({LANDING_SIGNALS[sig]}): landing; "
+                                                   f"again to stop at once")
         else:
             self._finished.set()
 

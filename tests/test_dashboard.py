@@ -1,5 +1,6 @@
 """The terminal dashboard: render() on stub stations (4, 60, 250 vehicles) without a terminal, the
 hook's rate limit and output capture, and one frame of a real (virtual-clock) station."""
+import errno
 import io
 import math
 import sys
@@ -304,6 +305,39 @@ def test_dashboard_without_the_alternate_screen():
     assert "\x1b[?1049h" not in text
     assert text.count("map: x → right") == 2  # the live frame (erased on exit) and the final frame, once
     assert dash.frames == 1 and dash.errors == 0
+
+
+def test_dashboard_stops_drawing_when_its_terminal_hangs_up(capsys):
+    class Terminal(io.StringIO):
+        """A terminal that hangs up: after that it is no terminal (TCGETS fails) and writes fail with EIO."""
+        hung_up = False
+
+        def isatty(self):
+            return not self.hung_up
+
+        def write(self, s):
+            if self.hung_up:
+                raise OSError(errno.EIO, "Input/output error")
+            return super().write(s)
+
+    term = Terminal()
+    console = Console(file=term, width=100, height=30, force_terminal=True)
+    st = fake_station(4)
+    with Dashboard(console, refresh_s=0.0) as dash:
+        dash(st, NOW)
+        term.hung_up = True
+        print("a warning after the hang-up", file=sys.stderr)
+        for k in range(1, 5):
+            dash(st, NOW + k * 0.05)  # nothing raises
+        assert dash.terminal_gone and dash.frames == 1
+    assert dash.terminal_gone and sys.stdout is not None and not isinstance(sys.stdout, dashboard._Capture)
+    # Hung up between the check and the write: the same.
+    term = Terminal()
+    with Dashboard(Console(file=term, width=100, height=30, force_terminal=True), refresh_s=0.0) as dash:
+        term.isatty = lambda: True
+        term.hung_up = True
+        dash(st, NOW)
+        assert dash.terminal_gone and dash.frames == 0
 
 
 def test_real_station_frame():

@@ -1,20 +1,26 @@
 """`formation run` as operators end it: ports another run still holds, a closed terminal (SIGHUP),
 kill -9. Real processes over real UDP on loopback, each on ports of its own (--vehicle-port,
 --gcs-port), every wait a poll of a real event with a deadline."""
+import fcntl
 import json
 import os
+import re
 import select
 import signal
 import socket
+import struct
 import subprocess
 import sys
+import termios
 import time
 from pathlib import Path
 
 import pytest
 
 from protocol.codec import mavlink, new_mav
+from protocol.recording import read_tlog
 from tests.helpers import free_consecutive_ports
+from tests.test_nothing_lost import read_logs
 
 pytestmark = pytest.mark.realtime
 ROOT = Path(__file__).resolve().parent.parent
@@ -101,3 +107,118 @@ def test_a_ground_station_port_in_use_is_named_too(tmp_path):
     assert out.stderr.startswith(f"formation: port {gcs_port + 2} (ground station, vehicle 3) is in use by pid "
                                  f"{os.getpid()} (")
     assert out.stderr.rstrip().endswith("another ground station? stop it first")
+
+
+def wait_gone(pid: int, timeout_s: float) -> bool:
+    """Whether process `pid` (ours or not) has ended within timeout_s: a pidfd turns readable then."""
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        return True
+    try:
+        return bool(select.select([fd], [], [], timeout_s)[0])
+    finally:
+        os.close(fd)
+
+
+def _take_terminal() -> None:
+    """In the child, after setsid: the pty slave (its stdin) becomes its controlling terminal."""
+    fcntl.ioctl(0, termios.TIOCSCTTY, 0)
+
+
+class Terminal:
+    """A command in a pseudo-terminal as a login shell would run it: its own session, the pty its
+    controlling terminal, so that closing the master side hangs it up (the kernel sends SIGHUP)."""
+
+    def __init__(self, argv: list[str]) -> None:
+        self.master, slave = os.openpty()
+        fcntl.ioctl(self.master, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 130, 0, 0))  # rows, columns
+        self.proc = subprocess.Popen(argv, cwd=ROOT, stdin=slave, stdout=slave, stderr=slave, start_new_session=True,
+                                     preexec_fn=_take_terminal, env={**os.environ, "TERM": "xterm-256color"})
+        os.close(slave)
+        self.output = bytearray()
+
+    def read_until(self, pattern: bytes, timeout_s: float = LIMIT_S) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while pattern not in self.output:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            if select.select([self.master], [], [], min(remaining, 1.0))[0]:
+                try:
+                    self.output += os.read(self.master, 1 << 16)
+                except OSError:  # EIO: the command and everything it started closed the terminal
+                    return False
+        return True
+
+    def hang_up(self) -> None:
+        os.close(self.master)
+        self.master = None
+
+    def close(self) -> None:
+        if self.master is not None:
+            self.hang_up()
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def test_closing_the_terminal_lands_the_fleet_like_ctrl_c(tmp_path):
+    gcs_port, vehicle_port = ports()
+    run_dir = tmp_path / "run"
+    term = Terminal([sys.executable, "-m", "tools", "run", str(fast_scenario(tmp_path)), "--duration", "10",
+                     "--out", str(run_dir), "--gcs-port", str(gcs_port), "--vehicle-port", str(vehicle_port)])
+    sim_pid = None
+    try:
+        assert term.read_until(b"vehicles started (pid "), bytes(term.output)
+        assert term.read_until(b")"), bytes(term.output)
+        sim_pid = int(re.search(rb"vehicles started \(pid (\d+)\)", term.output).group(1))
+        assert term.read_until(b" FORMATION "), bytes(term.output[-3000:])  # the dashboard's phase badge
+        hung_up_at = time.time()
+        term.hang_up()
+        term.proc.wait(timeout=LIMIT_S)
+        sim_gone = wait_gone(sim_pid, 5.0)
+    finally:
+        term.close()
+        if sim_pid is not None and not wait_gone(sim_pid, 0):
+            os.kill(sim_pid, signal.SIGKILL)
+    # It ended by itself, as a landed run does (nothing it printed after the hang-up raised).
+    assert term.proc.returncode in (0, 128 + signal.SIGHUP), term.proc.returncode
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["ended"] == "sighup" and summary["interrupted"] == 1
+    assert summary["mission"]["phase"] == "done", summary["mission"]
+    packets = read_tlog(run_dir / "flight.tlog")  # whole to the last record
+    assert packets[-1][0] > hung_up_at + 1.0  # recorded through the landing
+    assert sim_gone, f"vehicle-sim (pid {sim_pid}) outlived its run"
+    assert list((run_dir / "plots").glob("*.png"))  # the plots were drawn after the hang-up too
+
+
+def test_gcs_lands_on_sighup_and_exits_129(tmp_path, read_with_mavutil):
+    gcs_port, vehicle_port = ports()
+    scenario = fast_scenario(tmp_path)
+    vehicles = subprocess.Popen([sys.executable, "-m", "vehicle_sim", "--count", "4", f"--spawn={SPAWN}",
+                                 "--gcs-port", str(gcs_port), "--vehicle-port", str(vehicle_port), "--duration", "120"],
+                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    gcs = None
+    try:
+        assert "vehicle-sim: 4 px4 vehicles" in vehicles.stdout.readline()  # up and bound
+        conns = [a for k in range(4) for a in ("--connect", f"udpin:127.0.0.1:{gcs_port + k}")]
+        gcs = subprocess.Popen([sys.executable, "-m", "gcs", str(scenario), "--out", str(tmp_path / "run"),
+                                "--no-dashboard", *conns], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True)
+        for line in gcs.stdout:  # until the formation flies
+            if "phase formation" in line:
+                break
+        gcs.send_signal(signal.SIGHUP)
+        out, err = gcs.communicate(timeout=LIMIT_S)
+    finally:
+        if gcs is not None and gcs.poll() is None:
+            gcs.kill()
+            gcs.communicate()
+        vehicles.send_signal(signal.SIGTERM)
+        vehicles.communicate(timeout=10)
+    assert gcs.returncode == 128 + signal.SIGHUP, err
+    assert "interrupted (hang-up, SIGHUP): landing" in out and "Traceback" not in err
+    logs = read_logs(tmp_path / "run", read_with_mavutil)
+    assert logs.summary["ended"] == "sighup" and logs.summary["mission"]["phase"] == "done"
+    assert logs.metrics_rows[-1][1] == "done"
