@@ -222,3 +222,31 @@ def test_gcs_lands_on_sighup_and_exits_129(tmp_path, read_with_mavutil):
     logs = read_logs(tmp_path / "run", read_with_mavutil)
     assert logs.summary["ended"] == "sighup" and logs.summary["mission"]["phase"] == "done"
     assert logs.metrics_rows[-1][1] == "done"
+
+
+def test_kill_9_of_formation_run_takes_its_vehicle_sim_along(tmp_path):
+    gcs_port, vehicle_port = ports()
+    run = subprocess.Popen([sys.executable, "-m", "tools", "run", str(fast_scenario(tmp_path)), "--duration", "30",
+                            "--no-dashboard", "--no-plots", "--out", str(tmp_path / "run"),
+                            "--gcs-port", str(gcs_port), "--vehicle-port", str(vehicle_port)],
+                           cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sim_pid = None
+    try:
+        for line in run.stdout:
+            if sim_pid is None and (m := re.search(r"vehicles started \(pid (\d+)\)", line)):
+                sim_pid = int(m.group(1))
+            if "phase formation" in line:
+                break
+        assert sim_pid is not None and run.poll() is None, run.communicate()
+        assert not wait_gone(sim_pid, 0)  # flying
+        run.kill()
+        run.communicate(timeout=10)
+        # Its vehicles' own failsafes get the 5 s grace (they are in the air), then vehicle-sim exits.
+        sim_gone = wait_gone(sim_pid, 10.0)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.communicate()
+        if sim_pid is not None and not wait_gone(sim_pid, 0):
+            os.kill(sim_pid, signal.SIGKILL)
+    assert sim_gone, f"vehicle-sim (pid {sim_pid}) outlived its formation run by more than 10 s"

@@ -41,6 +41,7 @@ from collections import Counter
 from pathlib import Path
 
 from protocol.codec import mavlink
+from protocol.lifeline import Lifeline
 from protocol.recording import read_tlog
 from tools.fleet_scenario import grid_scenario, to_toml
 
@@ -171,18 +172,20 @@ def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | No
     scenario_path = tmp / "scenario.toml"
     scenario_path.write_text(to_toml(table))
     bounds = [round(k * n / shards) for k in range(shards + 1)]
-    sims = []
+    sims, lines = [], []
     for k in range(shards):
         first, count = bounds[k], bounds[k + 1] - bounds[k]
         spawn = ";".join(f"{v['spawn_ne_m'][0]:g},{v['spawn_ne_m'][1]:g}" for v in table["vehicles"][first:first + count])
         ports = (["--shared", f"udpout:127.0.0.1:{GCS_PORT_BASE}"] if shared else
                  ["--vehicle-port", str(VEHICLE_PORT_BASE + first), "--gcs-port", str(GCS_PORT_BASE + first)])
+        lines.append(Lifeline())  # the vehicles stop when the benchmark does, kill -9 included
         sims.append(subprocess.Popen(
             [sys.executable, "-m", "vehicle_sim", "--count", str(count), "--first-index", str(first), *ports,
              f"--spawn={spawn}", "--rate", "LOCAL_POSITION_NED=50", "--rate", "ATTITUDE=10", "--quiet",
              "--duration", str(formation_s + 150), "--stats-json", str(tmp / f"host{k}.json"),
-             "--event-loop", event_loop],
-            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+             "--event-loop", event_loop, "--lifeline-fd", str(lines[-1].child_fd)],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, pass_fds=[lines[-1].child_fd]))
+        lines[-1].started()
     run_dir = tmp / "run"
     gcs_links = ["--connect", f"udpin:127.0.0.1:{GCS_PORT_BASE}"] if shared else []
     gcs = subprocess.Popen([sys.executable, "-m", "gcs", str(scenario_path), "--out", str(run_dir), "--no-dashboard",
@@ -205,6 +208,7 @@ def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | No
         except subprocess.TimeoutExpired:
             p.kill()
             _, err = p.communicate()
+        lines[k].cut()
         if p.returncode not in (0, -subprocess.signal.SIGINT) and err.strip():
             sim_errors.append(err.strip()[-400:])
         path = tmp / f"host{k}.json"

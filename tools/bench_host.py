@@ -19,6 +19,8 @@ import sys
 import time
 from collections import Counter
 
+from protocol.lifeline import Lifeline
+
 MSG_LOCAL_POSITION_NED, MSG_ATTITUDE, MSG_HEARTBEAT = 32, 30, 0
 
 
@@ -57,11 +59,13 @@ def main(argv: list[str] | None = None) -> int:
         sel.register(s, selectors.EVENT_READ)
         socks.append(s)
     warmup_s = 3.0
+    line = Lifeline()  # the vehicles stop when the benchmark does, kill -9 included
     host = subprocess.Popen(
         [sys.executable, "-m", "vehicle_sim", "--count", str(args.count), "--gcs-port", str(args.gcs_port),
          "--vehicle-port", str(args.vehicle_port), "--rate", "LOCAL_POSITION_NED=50", "--rate", "ATTITUDE=10",
-         "--duration", str(args.duration + warmup_s + 2.0)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+         "--duration", str(args.duration + warmup_s + 2.0), "--lifeline-fd", str(line.child_fd)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, pass_fds=[line.child_fd])
+    line.started()
     counts: Counter = Counter()
     t_start = time.monotonic()
     measuring = False
@@ -79,6 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.monotonic() - t0
     cpu = cpu_seconds(host.pid) - cpu0
     out, err = host.communicate(timeout=30)
+    line.cut()
     late = next((line for line in out.splitlines() if "late ticks" in line and "stopped" in line), "")
     result = {
         "count": args.count, "duration_s": wall,

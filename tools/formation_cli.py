@@ -27,6 +27,7 @@ from pathlib import Path
 
 from protocol import eventloop, layout
 from protocol.connstr import parse_connection
+from protocol.lifeline import Lifeline
 from protocol.portcheck import describe_holder, udp_port_free
 from gcs.progress import ProgressPrinter, print_summary
 from gcs.realtime import RealtimeRun, default_connections
@@ -121,10 +122,14 @@ def cmd_run(args) -> int:
     for warning in scenario.warnings:
         print(f"formation: warning: {warning}", file=sys.stderr)
     loop_args = ["--event-loop", args.event_loop] if args.event_loop else []
-    port_args = ["--vehicle-port", str(args.vehicle_port)] if args.vehicle_port else []
-    port_args += ["--gcs-port", str(args.gcs_port)] if args.gcs_port else []
-    vehicles = subprocess.Popen(_vehicle_command(scenario) + loop_args + port_args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    sim_args = ["--vehicle-port", str(args.vehicle_port)] if args.vehicle_port else []
+    sim_args += ["--gcs-port", str(args.gcs_port)] if args.gcs_port else []
+    line = Lifeline()  # vehicle-sim stops when we are gone, kill -9 included
+    sim_args += ["--lifeline-fd", str(line.child_fd)]
+    vehicles = subprocess.Popen(_vehicle_command(scenario) + loop_args + sim_args, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE, pass_fds=[line.child_fd],
                                 text=True, start_new_session=True)  # our Ctrl-C must not reach it directly
+    line.started()
     print(f"formation: {scenario.n} simulated {scenario.mission.autopilot} vehicles started (pid {vehicles.pid}); "
           f"run directory {run_dir}", flush=True)
     run = RealtimeRun(scenario, connections, run_dir, pcap=args.pcap)
@@ -153,6 +158,7 @@ def cmd_run(args) -> int:
         except subprocess.TimeoutExpired:
             vehicles.kill()
             _, err = vehicles.communicate()
+        line.cut()
         if vehicles.returncode not in (0, -signal.SIGINT) and err:
             print(f"formation: vehicle-sim: {err.strip()}", file=sys.stderr)
     print_summary(summary, run_dir)

@@ -8,6 +8,9 @@
     vehicle-sim --count 4 --signing-key fleet.key  # MAVLink 2 signing (key: `formation keygen fleet.key`)
 
 Ctrl-C or SIGTERM stops cleanly (exit 0); an unexpected error stops the host with a message (exit 4).
+With --lifeline-fd (how `formation run` starts it) it also stops, with one line on stderr, once the
+process that started it is gone, even by kill -9: after --lifeline-grace seconds of the vehicles'
+own failsafes, or as soon as every vehicle is disarmed on the ground.
 It writes no logs (the ground station records the traffic). Port layout for more than 40 vehicles:
 see protocol/layout.py.
 """
@@ -21,11 +24,12 @@ import sys
 import time
 import traceback
 
-from protocol import eventloop, layout
+from protocol import eventloop, layout, lifeline
 from protocol.geo import GeoOrigin
 from protocol.signing import DEFAULT_ALLOW_UNSIGNED, load_key_file
 from protocol.udp import open_link, open_shared_link
 
+from . import orphaned
 from .host import HostConfig, VehicleHost, grid_spawn
 
 
@@ -100,6 +104,13 @@ def build_parser() -> argparse.ArgumentParser:
                          f"{', '.join(DEFAULT_ALLOW_UNSIGNED)})")
     ap.add_argument("--duration", type=float, help="stop after this many seconds (default: run until Ctrl-C)")
     eventloop.add_argument(ap)
+    ap.add_argument("--lifeline-fd", type=int, metavar="FD",
+                    help="read end of a pipe whose write end only the starting process holds: when it closes "
+                         "(that process is gone, even by kill -9) leave the vehicles to their own failsafes for "
+                         "--lifeline-grace, then exit")
+    ap.add_argument("--lifeline-grace", type=float, default=orphaned.DEFAULT_GRACE_S, metavar="S",
+                    help=f"seconds to keep simulating once the lifeline closes (default {orphaned.DEFAULT_GRACE_S:g}; "
+                         f"less once every vehicle is disarmed on the ground)")
     ap.add_argument("--stats-json", metavar="PATH", help="write tick timing and CPU use here at exit (benchmarks)")
     ap.add_argument("--quiet", action="store_true", help="no status lines")
     return ap
@@ -114,6 +125,8 @@ def ports(args, index: int) -> tuple[int, int]:
 
 async def run(args) -> int:
     loop = asyncio.get_running_loop()
+    if args.lifeline_fd is not None:
+        lifeline.check_fd(args.lifeline_fd)  # before any port is bound
     config = HostConfig(count=args.count, first_index=args.first_index, autopilot=args.autopilot,
                         spawn_ned=args.spawn or grid_spawn(args.count), physics_rate_hz=args.physics_rate,
                         control_rate_hz=args.control_rate, geo_origin=args.origin, params=dict(args.param),
@@ -151,6 +164,13 @@ async def run(args) -> int:
         loop.add_signal_handler(sig, stop.set)
     if args.duration:
         loop.call_later(args.duration, stop.set)
+    orphan_why: list[str] = []
+    if args.lifeline_fd is not None:
+        def stop_orphaned(why: str) -> None:
+            orphan_why.append(why)
+            stop.set()
+        lifeline.watch(loop, args.lifeline_fd,
+                       lambda: orphaned.wind_down(loop, host.autopilots, args.lifeline_grace, stop_orphaned))
     eventloop.freeze_heap()
     host.start()
 
@@ -188,6 +208,12 @@ async def run(args) -> int:
     if failure:
         print(f"vehicle-sim: unexpected error, stopped\n{failure[0]}", file=sys.stderr, flush=True)
         return 4
+    if orphan_why:
+        try:
+            print(f"vehicle-sim: the process that started it is gone (lifeline fd {args.lifeline_fd} closed); "
+                  f"{orphan_why[0]}", file=sys.stderr, flush=True)
+        except OSError:  # stderr was a pipe to that process
+            pass
     if not args.quiet:
         print(f"vehicle-sim: stopped after {host.sim_time_s:.1f} s simulated, {host.late_ticks} late ticks",
               flush=True)
@@ -209,6 +235,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if not 1 <= args.count <= layout.MAX_VEHICLES:
         print(f"vehicle-sim: --count must be 1..{layout.MAX_VEHICLES}", file=sys.stderr)
+        return 2
+    if args.lifeline_grace < 0:
+        print("vehicle-sim: --lifeline-grace must be >= 0 s", file=sys.stderr)
         return 2
     try:
         return eventloop.run(run(args), args.event_loop)
