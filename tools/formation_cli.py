@@ -1,7 +1,9 @@
 """`formation`: the main command.
 
     formation run SCENARIO      simulated vehicles in their own process + the ground station here,
-                                real UDP on loopback, live dashboard; Ctrl-C lands (twice: stop now)
+                                real UDP on loopback, live dashboard; Ctrl-C, SIGTERM or a closed
+                                terminal lands (twice: stop now); refuses ports already in use
+                                (--vehicle-port/--gcs-port move them); its vehicles stop with it
     formation batch SCENARIO    the same components in one process on the virtual clock, as fast
                                 as the machine allows, progress bar; same run directory
     formation plot RUN_DIR      the paper's figures for a run
