@@ -33,11 +33,12 @@ from .rundir import check_free_space, write_resolved_scenario
 from .scenario import Scenario
 from .signing_report import SigningMonitor, signing_summary
 from .station import GroundStation
-from .terminal import TerminalStreams
+from .terminal import Terminal
 
 GCS_SYSID, GCS_COMPID = 255, 190  # the defaults (scenario [gcs] system_id / component_id)
 FLUSH_EVERY_S = 1.0
-# The first of these lands the fleet, a second stops at once. SIGHUP: the terminal was closed.
+# The first of these lands the fleet, a second stops at once. SIGHUP: the terminal was closed (one
+# hang-up may arrive as several SIGHUPs: gcs/terminal.py).
 LANDING_SIGNALS = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM", signal.SIGHUP: "hang-up, SIGHUP"}
 
 
@@ -66,7 +67,7 @@ class RealtimeRun:
         self.station: GroundStation | None = None
         self.interrupts = 0
         self.signals: list[str] = []  # "sigint"/"sigterm"/"sighup", in the order received
-        self.terminals: TerminalStreams | None = None
+        self.terminal: Terminal | None = None
         self.error: str | None = None  # traceback of an unexpected exception
         self.guard: LogGuard | None = None
         self._finished: asyncio.Event | None = None
@@ -79,7 +80,7 @@ class RealtimeRun:
         loop = asyncio.get_running_loop()
         s = self.scenario
         wall0 = time.perf_counter()
-        self.terminals = TerminalStreams()  # which of stdout/stderr a hang-up could take away
+        self.terminal = Terminal()  # what a hang-up could take away
         if self.run_dir:
             check_free_space(self.run_dir, s, self.pcap)  # before any link opens, so before any arming
         guard = self.guard = LogGuard(self._log_failed)
@@ -210,8 +211,8 @@ class RealtimeRun:
 
     def _interrupt(self, sig: int) -> None:
         """First SIGINT/SIGTERM/SIGHUP: land the fleet. Second: stop now (logs are still closed properly)."""
-        if sig == signal.SIGHUP and self.terminals is not None:
-            self.terminals.release_hung_up()  # before anything more is printed to a terminal that is gone
+        if sig == signal.SIGHUP and self.terminal is not None and not self.terminal.on_sighup():
+            return  # an echo of the hang-up already landing the fleet (from the shell, then the kernel)
         self.interrupts += 1
         name = signal.Signals(sig).name.lower()
         self.signals.append(name)

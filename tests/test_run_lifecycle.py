@@ -6,6 +6,8 @@ import json
 import os
 import re
 import select
+import shlex
+import shutil
 import signal
 import socket
 import struct
@@ -126,17 +128,21 @@ def _take_terminal() -> None:
     fcntl.ioctl(0, termios.TIOCSCTTY, 0)
 
 
-class Terminal:
-    """A command in a pseudo-terminal as a login shell would run it: its own session, the pty its
-    controlling terminal, so that closing the master side hangs it up (the kernel sends SIGHUP)."""
+class Pty:
+    """A command in a pseudo-terminal as a terminal emulator runs its shell: its own session, the pty
+    its controlling terminal, so that closing the master side hangs it up (the kernel sends SIGHUP)."""
 
     def __init__(self, argv: list[str]) -> None:
         self.master, slave = os.openpty()
         fcntl.ioctl(self.master, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 130, 0, 0))  # rows, columns
         self.proc = subprocess.Popen(argv, cwd=ROOT, stdin=slave, stdout=slave, stderr=slave, start_new_session=True,
-                                     preexec_fn=_take_terminal, env={**os.environ, "TERM": "xterm-256color"})
+                                     preexec_fn=_take_terminal,
+                                     env={**os.environ, "TERM": "xterm-256color", "HISTFILE": "/dev/null"})
         os.close(slave)
         self.output = bytearray()
+
+    def type(self, line: str) -> None:
+        os.write(self.master, line.encode() + b"\n")
 
     def read_until(self, pattern: bytes, timeout_s: float = LIMIT_S) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -163,34 +169,52 @@ class Terminal:
             self.proc.wait()
 
 
-def test_closing_the_terminal_lands_the_fleet_like_ctrl_c(tmp_path):
+def parent_of(pid: int) -> int:
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+
+
+@pytest.mark.parametrize("shell", [None, "bash"])
+def test_closing_the_terminal_lands_the_fleet_like_ctrl_c(tmp_path, shell):
+    """`formation run` as the terminal's session leader (one SIGHUP), or as a job of an interactive
+    shell, as in tmux or over SSH: the shell passes its SIGHUP on, and when it exits the kernel sends
+    another; one hang-up all the same."""
+    if shell is not None and shutil.which(shell) is None:
+        pytest.skip(f"no {shell}")
     gcs_port, vehicle_port = ports()
     run_dir = tmp_path / "run"
-    term = Terminal([sys.executable, "-m", "tools", "run", str(fast_scenario(tmp_path)), "--duration", "10",
-                     "--out", str(run_dir), "--gcs-port", str(gcs_port), "--vehicle-port", str(vehicle_port)])
-    sim_pid = None
+    command = [sys.executable, "-m", "tools", "run", str(fast_scenario(tmp_path)), "--duration", "10",
+               "--out", str(run_dir), "--gcs-port", str(gcs_port), "--vehicle-port", str(vehicle_port)]
+    if shell is None:
+        pty = Pty(command)
+    else:
+        pty = Pty([shell, "--norc", "--noprofile", "-i"])
+        pty.type(shlex.join(command))
+    sim_pid = run_pid = None
     try:
-        assert term.read_until(b"vehicles started (pid "), bytes(term.output)
-        assert term.read_until(b")"), bytes(term.output)
-        sim_pid = int(re.search(rb"vehicles started \(pid (\d+)\)", term.output).group(1))
-        assert term.read_until(b" FORMATION "), bytes(term.output[-3000:])  # the dashboard's phase badge
+        assert pty.read_until(b"vehicles started (pid "), bytes(pty.output)
+        assert pty.read_until(b")"), bytes(pty.output)
+        sim_pid = int(re.search(rb"vehicles started \(pid (\d+)\)", pty.output).group(1))
+        run_pid = parent_of(sim_pid)
+        assert run_pid == pty.proc.pid or shell is not None
+        assert pty.read_until(b" FORMATION "), bytes(pty.output[-3000:])  # the dashboard's phase badge
         hung_up_at = time.time()
-        term.hang_up()
-        term.proc.wait(timeout=LIMIT_S)
+        pty.hang_up()
+        assert wait_gone(run_pid, LIMIT_S), "formation run did not end after the hang-up"
         sim_gone = wait_gone(sim_pid, 5.0)
     finally:
-        term.close()
-        if sim_pid is not None and not wait_gone(sim_pid, 0):
-            os.kill(sim_pid, signal.SIGKILL)
-    # It ended by itself, as a landed run does (nothing it printed after the hang-up raised).
-    assert term.proc.returncode in (0, 128 + signal.SIGHUP), term.proc.returncode
+        pty.close()
+        for pid in (run_pid, sim_pid):
+            if pid is not None and not wait_gone(pid, 0):
+                os.kill(pid, signal.SIGKILL)
+    if shell is None:  # ended by itself, as a landed run does (nothing it printed after the hang-up raised)
+        assert pty.proc.returncode in (0, 128 + signal.SIGHUP), pty.proc.returncode
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["ended"] == "sighup" and summary["interrupted"] == 1
+    assert summary["ended"] == "sighup" and summary["interrupted"] == 1 and "error" not in summary
     assert summary["mission"]["phase"] == "done", summary["mission"]
     packets = read_tlog(run_dir / "flight.tlog")  # whole to the last record
     assert packets[-1][0] > hung_up_at + 1.0  # recorded through the landing
     assert sim_gone, f"vehicle-sim (pid {sim_pid}) outlived its run"
-    assert list((run_dir / "plots").glob("*.png"))  # the plots were drawn after the hang-up too
+    assert list((run_dir / "plots").glob("*.png"))  # drawn and announced after the hang-up
 
 
 def test_gcs_lands_on_sighup_and_exits_129(tmp_path, read_with_mavutil):
