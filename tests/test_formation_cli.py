@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.helpers import free_consecutive_ports
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -43,7 +45,9 @@ def test_bad_input_exits_2_with_a_message(tmp_path):
 
 @pytest.mark.realtime
 def test_run_flies_in_real_time_and_lands(tmp_path):
-    out = formation("run", "--duration", "8", "--no-dashboard", "--no-plots", "--out", str(tmp_path), timeout=120)
+    base = free_consecutive_ports(8)  # not the PX4 layout's ports: other runs on this machine may hold them
+    out = formation("run", "--duration", "8", "--no-dashboard", "--no-plots", "--out", str(tmp_path),
+                    "--gcs-port", str(base), "--vehicle-port", str(base + 4), timeout=120)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "phase formation" in out.stdout and "phase done: all landed" in out.stdout
     summary = json.loads((tmp_path / "summary.json").read_text())
