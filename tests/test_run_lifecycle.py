@@ -144,18 +144,19 @@ class Pty:
     def type(self, line: str) -> None:
         os.write(self.master, line.encode() + b"\n")
 
-    def read_until(self, pattern: bytes, timeout_s: float = LIMIT_S) -> bool:
+    def read_until(self, pattern: bytes, timeout_s: float = LIMIT_S) -> re.Match | None:
+        """Read what the terminal shows until the regular expression `pattern` matches in it."""
         deadline = time.monotonic() + timeout_s
-        while pattern not in self.output:
+        while (match := re.search(pattern, self.output)) is None:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                return False
+                return None
             if select.select([self.master], [], [], min(remaining, 1.0))[0]:
                 try:
                     self.output += os.read(self.master, 1 << 16)
                 except OSError:  # EIO: the command and everything it started closed the terminal
-                    return False
-        return True
+                    return None
+        return match
 
     def hang_up(self) -> None:
         os.close(self.master)
@@ -191,9 +192,9 @@ def test_closing_the_terminal_lands_the_fleet_like_ctrl_c(tmp_path, shell):
         pty.type(shlex.join(command))
     sim_pid = run_pid = None
     try:
-        assert pty.read_until(b"vehicles started (pid "), bytes(pty.output)
-        assert pty.read_until(b")"), bytes(pty.output)
-        sim_pid = int(re.search(rb"vehicles started \(pid (\d+)\)", pty.output).group(1))
+        started = pty.read_until(rb"vehicles started \(pid (\d+)\)")
+        assert started, bytes(pty.output)
+        sim_pid = int(started.group(1))
         run_pid = parent_of(sim_pid)
         assert run_pid == pty.proc.pid or shell is not None
         assert pty.read_until(b" FORMATION "), bytes(pty.output[-3000:])  # the dashboard's phase badge
