@@ -7,8 +7,8 @@
     gcs scenarios/paper_4_circle.toml --signing-key fleet.key   # MAVLink 2 signing (vehicles need the key too)
 
 Start the vehicles first (e.g. `vehicle-sim --count 4`, PX4 SITL, ArduPilot SITL, real ones).
-Ctrl-C or SIGTERM lands the fleet; a second one stops at once. Logs are closed either way, also on
-an error; summary.json's "ended" says how the run ended.
+Ctrl-C, SIGTERM or SIGHUP (its terminal closed) lands the fleet; a second one stops at once. Logs
+are closed either way, also on an error; summary.json's "ended" says how the run ended.
 
 Exit status (gcs/outcome.py): 0 the formation was flown, 1 it was not (the mission aborted, or the
 formation was not held: one line says why), 2 bad input or a pre-flight check failed (run directory

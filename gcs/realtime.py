@@ -34,9 +34,13 @@ from .rundir import check_free_space, write_resolved_scenario
 from .scenario import Scenario
 from .signing_report import SigningMonitor, signing_summary
 from .station import GroundStation
+from .terminal import Terminal
 
 GCS_SYSID, GCS_COMPID = 255, 190  # the defaults (scenario [gcs] system_id / component_id)
 FLUSH_EVERY_S = 1.0
+# The first of these lands the fleet, a second stops at once. SIGHUP: the terminal was closed (one
+# hang-up may arrive as several SIGHUPs: gcs/terminal.py).
+LANDING_SIGNALS = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM", signal.SIGHUP: "hang-up, SIGHUP"}
 
 
 def default_connections(scenario: Scenario, host: str = "0.0.0.0") -> list[str]:
@@ -63,7 +67,8 @@ class RealtimeRun:
         self.signing: Signing | None = None
         self.station: GroundStation | None = None
         self.interrupts = 0
-        self.signals: list[str] = []  # "sigint"/"sigterm", in the order received
+        self.signals: list[str] = []  # "sigint"/"sigterm"/"sighup", in the order received
+        self.terminal: Terminal | None = None
         self.error: str | None = None  # traceback of an unexpected exception
         self.guard: LogGuard | None = None
         self._finished: asyncio.Event | None = None
@@ -76,6 +81,7 @@ class RealtimeRun:
         loop = asyncio.get_running_loop()
         s = self.scenario
         wall0 = time.perf_counter()
+        self.terminal = Terminal()  # what a hang-up could take away
         if self.run_dir:
             check_free_space(self.run_dir, s, self.pcap)  # before any link opens, so before any arming
         guard = self.guard = LogGuard(self._log_failed)
@@ -121,7 +127,7 @@ class RealtimeRun:
             station.on_cycle.extend(self.on_cycle)
             station.on_cycle.append(self._flusher(recorder, tlog, pcap))
             station.on_cycle.append(lambda st, now: st.mission.finished and finished.set())
-            for sig in (signal.SIGINT, signal.SIGTERM):
+            for sig in LANDING_SIGNALS:
                 loop.add_signal_handler(sig, self._interrupt, sig)
             eventloop.freeze_heap()
             station.start()
@@ -130,7 +136,7 @@ class RealtimeRun:
             self.error = traceback.format_exc()
             raise
         finally:
-            for sig in (signal.SIGINT, signal.SIGTERM):
+            for sig in LANDING_SIGNALS:
                 try:
                     loop.remove_signal_handler(sig)
                 except (ValueError, RuntimeError):
@@ -205,14 +211,16 @@ class RealtimeRun:
         self._finished.set()
 
     def _interrupt(self, sig: int) -> None:
-        """First SIGINT/SIGTERM: land the fleet. Second: stop now (logs are still closed properly)."""
+        """First SIGINT/SIGTERM/SIGHUP: land the fleet. Second: stop now (logs are still closed properly)."""
+        if sig == signal.SIGHUP and self.terminal is not None and not self.terminal.on_sighup():
+            return  # an echo of the hang-up already landing the fleet (from the shell, then the kernel)
         self.interrupts += 1
         name = signal.Signals(sig).name.lower()
         self.signals.append(name)
         now = asyncio.get_running_loop().time()
         if self.interrupts == 1 and self.station is not None and not self.station.mission.finished:
-            what = "Ctrl-C" if sig == signal.SIGINT else "SIGTERM"
-            self.station.mission.request_land(now, f"interrupted ({what}): landing; again to stop at once")
+            self.station.mission.request_land(now, f"interrupted ({LANDING_SIGNALS[sig]}): landing; "
+                                                   f"again to stop at once")
         else:
             self._finished.set()
 

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.helpers import free_consecutive_ports
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -43,9 +45,24 @@ def test_bad_input_exits_2_with_a_message(tmp_path):
 
 @pytest.mark.realtime
 def test_run_flies_in_real_time_and_lands(tmp_path):
-    out = formation("run", "--duration", "8", "--no-dashboard", "--no-plots", "--out", str(tmp_path), timeout=120)
+    base = free_consecutive_ports(8)  # not the PX4 layout's ports: other runs on this machine may hold them
+    out = formation("run", "--duration", "8", "--no-dashboard", "--no-plots", "--out", str(tmp_path),
+                    "--gcs-port", str(base), "--vehicle-port", str(base + 4), timeout=120)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "phase formation" in out.stdout and "phase done: all landed" in out.stdout
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["clock"] == "real-time" and summary["realtime_factor"] == pytest.approx(1.0, abs=0.05)
     assert (tmp_path / "flight.tlog").stat().st_size > 10000
+
+
+def test_an_aborted_run_says_there_is_nothing_to_plot(tmp_path):
+    # Takeoff to 5 m cannot complete in 1 s: the batch aborts before any formation cycle.
+    scenario = tmp_path / "no_takeoff.toml"
+    scenario.write_text((ROOT / "scenarios" / "paper_4_circle.toml").read_text()
+                        + "\n[mission]\ntakeoff_timeout_s = 1.0\n")
+    out = formation("batch", str(scenario), "--duration", "5", "--out", str(tmp_path / "run"))
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "aborted (takeoff did not complete" in out.stdout
+    assert "Traceback" not in out.stderr, out.stderr
+    assert "formation: nothing to plot: " in out.stdout and "has no formation phase" in out.stdout
+    assert not (tmp_path / "run" / "plots").exists()

@@ -1,7 +1,9 @@
 """`formation`: the main command.
 
     formation run SCENARIO      simulated vehicles in their own process + the ground station here,
-                                real UDP on loopback, live dashboard; Ctrl-C lands (twice: stop now)
+                                real UDP on loopback, live dashboard; Ctrl-C, SIGTERM or a closed
+                                terminal lands (twice: stop now); refuses ports already in use
+                                (--vehicle-port/--gcs-port move them); its vehicles stop with it
     formation batch SCENARIO    the same components in one process on the virtual clock, as fast
                                 as the machine allows, progress bar; same run directory
     formation plot RUN_DIR      the paper's figures for a run
@@ -27,7 +29,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-from protocol import eventloop
+from protocol import eventloop, layout
+from protocol.connstr import parse_connection
+from protocol.lifeline import Lifeline
+from protocol.portcheck import describe_holder, udp_port_free
 from gcs.outcome import exit_status, outcome_line
 from gcs.progress import ProgressPrinter, print_summary
 from gcs.realtime import RealtimeRun, default_connections
@@ -58,11 +63,15 @@ def _plots(run_dir: Path, enabled: bool) -> None:
     if not enabled:
         return
     try:
-        from tools.plots import plot_run
+        from tools.plots import PlotError, plot_run
     except ImportError as exc:  # matplotlib missing: the run itself is complete
         print(f"formation: no plots ({exc})", file=sys.stderr)
         return
-    written = plot_run(run_dir)
+    try:
+        written = plot_run(run_dir)
+    except PlotError as exc:  # e.g. an aborted run never flew the formation: an outcome, not a crash
+        print(f"formation: nothing to plot: {exc}")
+        return
     print(f"formation: {len(written)} plots in {run_dir / 'plots'}")
 
 
@@ -82,17 +91,55 @@ def _vehicle_command(scenario: Scenario) -> list[str]:
     return cmd
 
 
+def _busy_port(vehicle_ports: list[int], connections: list[str]) -> str | None:
+    """The first port of the run that it cannot bind, as one line for the user; None when all are free.
+
+    Vehicles of another run still on these ports would answer our ground station and be armed by it
+    (our own vehicle-sim could not bind): so check before anything is started."""
+    wanted = [("127.0.0.1", port, f"vehicle {i + 1}", "another run's vehicles? stop them first")
+              for i, port in enumerate(vehicle_ports)]  # vehicle-sim's default --bind-host
+    for i, conn in enumerate(connections):
+        spec = parse_connection(conn)
+        local = spec.address if spec.kind == "udpin" else spec.bind  # tcp, plain udpout: nothing to bind
+        if local is not None:
+            wanted.append((*local, f"ground station, vehicle {i + 1}", "another ground station? stop it first"))
+    seen: dict[int, str] = {}
+    for host, port, what, hint in wanted:
+        if not 0 < port <= 65535:
+            return f"port {port} ({what}) is outside 1..65535: choose a lower --vehicle-port/--gcs-port"
+        if port in seen:
+            return (f"port {port} would serve both {seen[port]} and {what}: choose --vehicle-port and --gcs-port "
+                    f"ranges that do not overlap")
+        seen[port] = what
+        if not udp_port_free(host, port):
+            return f"port {port} ({what}) is in use{describe_holder(port)}: {hint}"
+    return None
+
+
 def cmd_run(args) -> int:
     scenario = _scenario(args)
+    vehicle_ports = [args.vehicle_port + i if args.vehicle_port else layout.vehicle_port(i) for i in range(scenario.n)]
+    connections = ([f"udpin:127.0.0.1:{args.gcs_port + i}" for i in range(scenario.n)] if args.gcs_port
+                   else default_connections(scenario, "127.0.0.1"))
+    busy = _busy_port(vehicle_ports, connections)
+    if busy:
+        print(f"formation: {busy}", file=sys.stderr)
+        return 2
     run_dir = make_run_dir(args.out, scenario.name)
     for warning in scenario.warnings:
         print(f"formation: warning: {warning}", file=sys.stderr)
     loop_args = ["--event-loop", args.event_loop] if args.event_loop else []
-    vehicles = subprocess.Popen(_vehicle_command(scenario) + loop_args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    sim_args = ["--vehicle-port", str(args.vehicle_port)] if args.vehicle_port else []
+    sim_args += ["--gcs-port", str(args.gcs_port)] if args.gcs_port else []
+    line = Lifeline()  # vehicle-sim stops when we are gone, kill -9 included
+    sim_args += ["--lifeline-fd", str(line.child_fd)]
+    vehicles = subprocess.Popen(_vehicle_command(scenario) + loop_args + sim_args, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE, pass_fds=[line.child_fd],
                                 text=True, start_new_session=True)  # our Ctrl-C must not reach it directly
+    line.started()
     print(f"formation: {scenario.n} simulated {scenario.mission.autopilot} vehicles started (pid {vehicles.pid}); "
           f"run directory {run_dir}", flush=True)
-    run = RealtimeRun(scenario, default_connections(scenario, "127.0.0.1"), run_dir, pcap=args.pcap)
+    run = RealtimeRun(scenario, connections, run_dir, pcap=args.pcap)
 
     def watch_vehicles(station, now):
         if vehicles.poll() is not None and not station.mission.finished:
@@ -118,6 +165,7 @@ def cmd_run(args) -> int:
         except subprocess.TimeoutExpired:
             vehicles.kill()
             _, err = vehicles.communicate()
+        line.cut()
         if vehicles.returncode not in (0, -signal.SIGINT) and err:
             print(f"formation: vehicle-sim: {err.strip()}", file=sys.stderr)
     return _finish(summary, run_dir, not args.no_plots)
@@ -198,6 +246,11 @@ def build_parser() -> argparse.ArgumentParser:
                        help="MAVLink 2 signing for vehicles and ground station with this key file")
         if name == "run":
             p.add_argument("--no-dashboard", action="store_true", help="plain progress lines instead")
+            p.add_argument("--vehicle-port", type=int, metavar="BASE",
+                           help="UDP port of vehicle 1, consecutive for the others (default: PX4 layout, 14580+i)")
+            p.add_argument("--gcs-port", type=int, metavar="BASE",
+                           help="ground-station UDP port of vehicle 1, consecutive for the others "
+                                "(default: PX4 layout, 14540+i)")
         p.set_defaults(fn=fn)
     from tools.sweep import add_arguments as add_sweep_arguments
     p = sub.add_parser("sweep", help="fly a grid of parameter values x seeds on the virtual clock, in parallel",
