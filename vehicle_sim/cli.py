@@ -11,7 +11,7 @@
     vehicle-sim --count 4 --components camera,companion   # each vehicle also carries a camera (compid 100)
                                                # and a companion computer (191), heartbeats and all
 
-Ctrl-C or SIGTERM stops cleanly (exit 0); an unexpected error stops the host with a message (exit 4).
+Ctrl-C, SIGTERM or SIGHUP stops cleanly (exit 0); an unexpected error stops the host with a message (exit 4).
 With --lifeline-fd (how `formation run` starts it) it also stops, with one line on stderr, once the
 process that started it is gone, even by kill -9: after --lifeline-grace seconds of the vehicles'
 own failsafes, or as soon as every vehicle is disarmed on the ground.
@@ -188,7 +188,7 @@ async def run(args) -> int:
         print(f"vehicle-sim: {args.count} {args.autopilot} vehicles, sysids {args.first_index + 1}.."
               f"{args.first_index + args.count}, {where}{signed}", flush=True)
     stop = asyncio.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         loop.add_signal_handler(sig, stop.set)
     if args.duration:
         loop.call_later(args.duration, stop.set)
