@@ -55,7 +55,17 @@ class SimRig:
         return sum(1 for t, _ in self.received[(sysid, kind)] if t >= since)
 
     def statustexts(self, sysid: int = 1) -> list[str]:
-        return [m.text for _, m in self.received[(sysid, "STATUSTEXT")]]
+        """The texts received, chunked ones (STATUSTEXT.id != 0) joined as a ground station does."""
+        texts, chunks = [], {}
+        for _, m in self.received[(sysid, "STATUSTEXT")]:
+            if not m.id:
+                texts.append(m.text)
+                continue
+            parts = chunks.setdefault(m.id, [])
+            parts.append(m.text)
+            if len(m.text) < 50:  # the last chunk (NUL-terminated, so shorter)
+                texts.append("".join(chunks.pop(m.id)))
+        return texts
 
     def command(self, command: int, *params: float, sysid: int = 1, settle_s: float = 0.5):
         pending = self.gcs_runner.command_long(sysid, 1, command, list(params))

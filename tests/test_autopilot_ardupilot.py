@@ -15,18 +15,32 @@ CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 GUIDED, LOITER, LAND, RTL, AUTO = 4, 5, 9, 6, 3
 
 
-@pytest.fixture
-def rig():
-    r = SimRig(autopilot="ardupilot")
+def request_streams(rig, hz: int = 10) -> None:
+    """What a ground station does first with ArduCopter: every stream rate is 0 until asked."""
+    rig.send(mavlink.MAVLink_request_data_stream_message(1, 1, mavlink.MAV_DATA_STREAM_ALL, hz, 1))
+    for msg_id in (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink.MAVLINK_MSG_ID_HOME_POSITION):
+        rig.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz, settle_s=0.0)
+    rig.run(0.3)
+
+
+def ardupilot_rig(**kw) -> SimRig:
+    r = SimRig(autopilot="ardupilot", **kw)
     r.run(2.0)
+    request_streams(r)
     return r
 
 
+@pytest.fixture
+def rig():
+    return ardupilot_rig()
+
+
 def guided_takeoff(rig, altitude_m=5.0):
+    """ArduCopter's order: GUIDED, arm, NAV_TAKEOFF, the climb, and setpoints only after it."""
     assert rig.command(SET_MODE, CUSTOM, GUIDED).accepted
     assert rig.command(ARM, 1).accepted
     assert rig.command(TAKEOFF, 0, 0, 0, 0, 0, 0, altitude_m).accepted
-    rig.run(6.0)
+    rig.run(8.0)
 
 
 def test_heartbeat_is_arducopter(rig):
@@ -84,8 +98,12 @@ def test_velocity_target_stops_after_guid_timeout(rig):
 
 def test_arming_refused_in_land_mode(rig):
     assert rig.command(SET_MODE, CUSTOM, LAND).accepted
-    assert rig.command(ARM, 1).outcome == "denied"
-    assert rig.command(SET_MODE, CUSTOM, AUTO).outcome == "failed"  # no mission
+    assert rig.command(ARM, 1).outcome == "failed"  # ArduCopter: FAILED, never DENIED
+    assert "Arm: LAND mode not armable" in rig.statustexts()
+    assert rig.command(SET_MODE, CUSTOM, AUTO).accepted  # disarmed: init's checks are skipped
+    assert rig.command(ARM, 1).outcome == "failed" and "Arm: AUTO mode not armable" in rig.statustexts()
+    assert rig.command(SET_MODE, CUSTOM, 17).accepted  # BRAKE
+    assert rig.command(ARM, 1).outcome == "failed" and "Arm: BRAKE mode not armable" in rig.statustexts()
 
 
 def test_parameters_are_c_cast(rig):
@@ -99,7 +117,9 @@ def test_parameters_are_c_cast(rig):
     assert rig.autopilot().params["FS_GCS_ENABLE"] == 5
 
 
-def test_request_data_stream_sets_rates(rig):
+def test_request_data_stream_sets_rates():
+    rig = SimRig(autopilot="ardupilot")
+    rig.run(2.0)
     rig.send(mavlink.MAVLink_request_data_stream_message(1, 1, mavlink.MAV_DATA_STREAM_POSITION, 25, 1))
     rig.run(0.1)
     t0 = rig.now()
@@ -113,8 +133,7 @@ def test_request_data_stream_sets_rates(rig):
 
 
 def test_gcs_failsafe_lands():
-    rig = SimRig(autopilot="ardupilot", params={"FS_GCS_ENABLE": 5, "FS_GCS_TIMEOUT": 3.0})
-    rig.run(2.0)
+    rig = ardupilot_rig(params={"FS_GCS_ENABLE": 5, "FS_GCS_TIMEOUT": 3.0})
     guided_takeoff(rig)
     rig.gcs.streams.set_interval(mavlink.MAVLINK_MSG_ID_HEARTBEAT, -1, rig.now())
     last = rig.autopilot().last_gcs_heartbeat_s
@@ -129,8 +148,7 @@ def test_gcs_failsafe_lands():
 def test_gcs_failsafe_lands_within_its_timeout(timeout_s):
     """Issue 9: FS_GCS_ENABLE = 5 (land) within FS_GCS_TIMEOUT + 0.5 s of the last GCS heartbeat, for
     non-default timeouts; the vehicle then lands and disarms."""
-    rig = SimRig(autopilot="ardupilot", params={"FS_GCS_ENABLE": 5, "FS_GCS_TIMEOUT": timeout_s})
-    rig.run(2.0)
+    rig = ardupilot_rig(params={"FS_GCS_ENABLE": 5, "FS_GCS_TIMEOUT": timeout_s})
     guided_takeoff(rig)
     rig.gcs.streams.set_interval(mavlink.MAVLINK_MSG_ID_HEARTBEAT, -1, rig.now())
     ap = rig.autopilot()

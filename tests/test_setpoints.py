@@ -11,16 +11,19 @@ from hypothesis import given, settings, strategies as st
 from protocol.codec import FrameParser, mavlink, new_mav
 from vehicle_sim import setpoints
 from vehicle_sim.setpoints import (MASK_POSITION, MASK_POSITION_VELOCITY, MASK_VELOCITY, MAX_ACCEL_M_S2,
-                                   MAX_POSITION_M, MAX_SPEED_M_S, Setpoint, parse_local_ned)
+                                   MAX_POSITION_M, MAX_SPEED_M_S, Setpoint, in_local_frame, parse_local_ned,
+                                   parse_local_ned_ardupilot)
 
 
 def reference_parse(msg, supported_frames=(mavlink.MAV_FRAME_LOCAL_NED,)) -> Setpoint | str:
     """The per-field version kept as the oracle (one np.full array per group, fields in bit order)."""
     mask = int(msg.type_mask)
     if msg.coordinate_frame not in supported_frames:
-        return f"setpoint frame {msg.coordinate_frame} unsupported"
-    if mask & (1 << 9):
-        return "force setpoints unsupported"
+        return f"SET_POSITION_TARGET_LOCAL_NED coordinate frame {msg.coordinate_frame} unsupported"
+    if mask & (1 << 9) and (mask & 0x1C0) != 0x1C0:  # PX4: a force only with acceleration used
+        return "SET_POSITION_TARGET_LOCAL_NED force not supported"
+    if mask & 0x1FF == 0x1FF:
+        return "SET_POSITION_TARGET_LOCAL_NED invalid"
     groups = []
     for first_bit, fields, limit in ((0, ("x", "y", "z"), MAX_POSITION_M), (3, ("vx", "vy", "vz"), MAX_SPEED_M_S),
                                      (6, ("afx", "afy", "afz"), MAX_ACCEL_M_S2)):
@@ -35,8 +38,6 @@ def reference_parse(msg, supported_frames=(mavlink.MAV_FRAME_LOCAL_NED,)) -> Set
                 values[k] = value
         groups.append(values)
     pos, vel, acc = groups
-    if not (np.isfinite(pos).any() or np.isfinite(vel).any() or np.isfinite(acc).any()):
-        return "setpoint ignores every field"
     yaw = math.nan if mask & (1 << 10) else float(msg.yaw)
     yaw_rate = math.nan if mask & (1 << 11) else float(msg.yaw_rate)
     if not mask & (1 << 10) and not math.isfinite(yaw):
@@ -141,3 +142,32 @@ def test_values_are_the_three_vectors_for_parsed_and_constructed_setpoints():
     assert fresh.values == parsed.values and "pos_ned" not in vars(fresh)  # no arrays until read
     with pytest.raises(AttributeError):
         fresh.no_such_field
+
+
+def _msg(frame=mavlink.MAV_FRAME_LOCAL_NED, mask=MASK_POSITION, *fields):
+    values = list(fields) + [0.0] * (11 - len(fields))
+    return mavlink.MAVLink_set_position_target_local_ned_message(0, 1, 1, frame, mask, *values)
+
+
+def test_ardupilot_reads_a_partly_ignored_vector_as_ignored():
+    # velocity x used, y and z ignored: ArduCopter ignores the whole velocity (PX4 takes vx alone)
+    mask = 0x0DC0 | (1 << 4) | (1 << 5)
+    sp = parse_local_ned_ardupilot(_msg(mavlink.MAV_FRAME_LOCAL_NED, mask, 1.0, 2.0, -3.0, 4.0, 5.0, 6.0))
+    assert sp.kind == "position" and np.isnan(sp.vel_ned).all()
+    assert parse_local_ned(_msg(mavlink.MAV_FRAME_LOCAL_NED, mask, 1.0, 2.0, -3.0, 4.0)).vel_ned[0] == 4.0
+    assert parse_local_ned_ardupilot(_msg(mavlink.MAV_FRAME_LOCAL_NED, 0x0E38)) == \
+        "position and acceleration without velocity"
+    for frame in (mavlink.MAV_FRAME_LOCAL_OFFSET_NED, mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED):
+        assert isinstance(parse_local_ned_ardupilot(_msg(frame)), Setpoint)
+    assert parse_local_ned_ardupilot(_msg(mavlink.MAV_FRAME_GLOBAL)).endswith("unsupported")
+
+
+def test_body_and_offset_frames_into_the_local_frame():
+    sp = parse_local_ned_ardupilot(_msg(mavlink.MAV_FRAME_BODY_NED, MASK_POSITION_VELOCITY, 2.0, 0.0, -1.0, 1.0))
+    local = in_local_frame(sp, math.pi / 2, np.array([10.0, 20.0, -5.0]), rotate_position=True, add_position=True,
+                           relative_yaw=True)
+    assert local.pos_ned == pytest.approx([10.0, 22.0, -6.0]) and local.vel_ned == pytest.approx([0.0, 1.0, 0.0])
+    assert local.frame == mavlink.MAV_FRAME_LOCAL_NED and local.has_position
+    velocity_only = in_local_frame(parse_local_ned(_msg(mavlink.MAV_FRAME_LOCAL_NED, MASK_VELOCITY, 0, 0, 0, 1.0)),
+                                   math.pi, None, rotate_position=False, add_position=False, relative_yaw=False)
+    assert velocity_only.vel_ned == pytest.approx([-1.0, 0.0, 0.0]) and not velocity_only.has_position

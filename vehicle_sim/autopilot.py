@@ -8,6 +8,7 @@ what both share. Navigation is a small set of behaviours the profiles map their 
     idle      on the ground, motors stopped or at idle
     takeoff   climb to a target altitude above the takeoff point, then hold
     hold      hold a captured position
+    althold   hold the altitude, no position hold (centred sticks in an altitude mode)
     external  follow the ground station's setpoints (PX4 OFFBOARD, ArduPilot GUIDED)
     land      descend at the landing speed; disarm once landed
     rtl       fly to home at the current altitude, then land
@@ -26,11 +27,12 @@ from protocol.endpoint import Endpoint
 from protocol.geo import GeoOrigin
 from protocol.params import ParamServer
 
-from .setpoints import Setpoint, parse_local_ned
+from .setpoints import Setpoint
 
 NAV_IDLE, NAV_TAKEOFF, NAV_HOLD, NAV_EXTERNAL, NAV_LAND, NAV_RTL = "idle", "takeoff", "hold", "external", "land", "rtl"
+NAV_ALTHOLD = "althold"
 
-LANDED_CONFIRM_S = 0.3  # ground contact this long = landed (PX4's land detector waits similarly)
+LANDED_CONFIRM_S = 0.3  # ground contact this long = landed (PX4's land detector; profiles may differ)
 TAKEOFF_DONE_M = 0.2  # within this of the takeoff altitude = takeoff complete
 RTL_ARRIVED_M = 0.5
 FORCE_DISARM_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: disarm even in flight
@@ -63,7 +65,6 @@ class Autopilot:
         self.armed_since_s = 0.0
         self.setpoint: Setpoint | None = None
         self.last_setpoint_s = -math.inf
-        self.stream_start_s = -math.inf
         self.last_gcs_heartbeat_s: float | None = None
         self.failsafe: str | None = None  # why the vehicle is in a failsafe, for the heartbeat/statustext
         self.setpoint_dirty = True  # the fleet arrays need rewriting (behaviour or target changed)
@@ -71,6 +72,7 @@ class Autopilot:
         # The latest STATUSTEXTs (bounded: a flood of refused requests must not grow memory).
         self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=STATUSTEXTS_KEPT)
         self._said_at: dict[str, float] = {}
+        self._statustext_id = 0  # the id of the last chunked STATUSTEXT
         self.profile = profile_cls(self)
         self.params = ParamServer(self.profile.param_specs(), self.profile.param_encoding, self._send,
                                   self._param_changed)
@@ -115,9 +117,18 @@ class Autopilot:
         self.ep.send(msg, target_system)
 
     def say(self, severity: int, text: str) -> None:
-        """STATUSTEXT to everyone on the link (and kept for tests and logs)."""
+        """STATUSTEXT to everyone on the link (and kept for tests and logs). A text longer than the
+        50 characters a STATUSTEXT holds goes out in chunks with one id, as PX4 and ArduPilot send
+        theirs (a receiver that ignores id and chunk_seq sees several texts)."""
         self.statustexts.append((self.now(), severity, text))
-        self._send(mavlink.MAVLink_statustext_message(severity, text[:STATUSTEXT_MAX].encode("ascii", "replace")))
+        raw = text.encode("ascii", "replace")
+        if len(raw) <= STATUSTEXT_MAX:
+            self._send(mavlink.MAVLink_statustext_message(severity, raw))
+            return
+        self._statustext_id = self._statustext_id % 0xFFFF + 1
+        for seq, start in enumerate(range(0, len(raw) + 1, STATUSTEXT_MAX)):  # the last chunk ends in NUL
+            self._send(mavlink.MAVLink_statustext_message(severity, raw[start:start + STATUSTEXT_MAX],
+                                                          self._statustext_id, seq))
 
     def p_local(self) -> np.ndarray:
         """This vehicle's position in its own local frame (a fresh (3,) array)."""
@@ -128,11 +139,16 @@ class Autopilot:
         return bool(self.fleet.on_ground[self.i])
 
     def landed(self, now: float) -> bool:
-        return self.on_ground_since_s is not None and now - self.on_ground_since_s >= LANDED_CONFIRM_S
+        """The land detector's verdict: ground contact for the profile's confirmation time."""
+        return self.on_ground_since_s is not None and now - self.on_ground_since_s >= self.profile.landed_confirm_s
 
-    def setpoint_stream_ok(self, now: float) -> bool:
-        """Setpoints arriving above 2 Hz for at least a second (PX4's condition to enter offboard)."""
-        return now - self.last_setpoint_s <= 0.5 and now - self.stream_start_s >= 1.0
+    def say_once_a_second(self, severity: int, text: str, now: float) -> None:
+        """STATUSTEXT, each text at most once a second (a flood of refused requests stays a trickle)."""
+        if now - self._said_at.get(text, -math.inf) >= 1.0:
+            if len(self._said_at) > 64:
+                self._said_at.clear()
+            self._said_at[text] = now
+            self.say(severity, text)
 
     def _param_changed(self, name: str, value: float) -> None:
         self.profile.param_changed(name, value)
@@ -156,15 +172,19 @@ class Autopilot:
         if not self.armed:
             self.armed = True
             self.armed_since_s = now
-            self.took_off = False
-            self.say(mavlink.MAV_SEVERITY_INFO, "Armed")
+            self.took_off = not self.on_ground  # armed in the air counts as taken off (PX4 Commander)
+            self.say(mavlink.MAV_SEVERITY_INFO, self.profile.armed_text)
             self.profile.on_armed(now)
 
-    def disarm(self, now: float, reason: str = "") -> None:
+    def disarm(self, now: float, reason: str = "command") -> None:
+        """reason: command, landing, preflight, failsafe (the profile words it as its autopilot does)."""
         if self.armed:
             self.armed = False
-            self.say(mavlink.MAV_SEVERITY_INFO, f"Disarmed{': ' + reason if reason else ''}")
-        if self.on_ground:
+            self.say(mavlink.MAV_SEVERITY_INFO, self.profile.disarmed_text(reason))
+            if self.on_ground:
+                self.nav = NAV_IDLE
+            self.profile.on_disarmed(now)
+        elif self.on_ground:
             self.nav = NAV_IDLE
 
     def apply_failsafe(self, action: str, reason: str, now: float) -> None:
@@ -175,6 +195,7 @@ class Autopilot:
         if action == "terminate" or action == "disarm":
             self.armed = False
             self.nav = NAV_IDLE
+            self.profile.on_disarmed(now)
         else:
             self.profile.enter_failsafe_mode(action, now)
 
@@ -192,25 +213,12 @@ class Autopilot:
             if self.armed:
                 self.took_off = True
         self.profile.update(now)
-        if self.armed and self.on_ground_since_s is not None:  # every auto-disarm needs "landed"
-            self._auto_disarm(now)
+        if self.armed and self.on_ground_since_s is not None:  # every auto-disarm needs ground contact
+            self.profile.auto_disarm(now)
         nav = self.nav
         if nav == NAV_TAKEOFF or nav == NAV_RTL:  # the behaviours that progress by position
             self._progress_nav(now)
         self._write_fleet_setpoint(now, on_ground)  # the autopilot logic never moves the vehicle
-
-    def _auto_disarm(self, now: float) -> None:
-        landed = self.landed(now)
-        if self.nav == NAV_LAND and landed and self.took_off:
-            if now - self.on_ground_since_s >= self.profile.disarm_after_land_s():
-                self.disarm(now, "landed")
-            return
-        if landed and not self.took_off and self.nav != NAV_TAKEOFF and self.nav != NAV_EXTERNAL:
-            if now - self.armed_since_s >= self.profile.disarm_preflight_s():
-                self.disarm(now, "no takeoff")
-        if landed and self.took_off and self.nav in (NAV_HOLD, NAV_IDLE):
-            if now - self.on_ground_since_s >= self.profile.disarm_after_land_s():
-                self.disarm(now, "landed")
 
     def _progress_nav(self, now: float) -> None:
         if self.nav == NAV_TAKEOFF and self.armed:
@@ -244,12 +252,14 @@ class Autopilot:
         nan3 = _NAN3
         pos, vel, acc = nan3, nan3, nan3
         if self.nav == NAV_TAKEOFF:
-            speed = self.profile.takeoff_speed_m_s()
-            z_ramp = max(self.takeoff_z_local, self.hold_local[2] - speed * (now - self.takeoff_start_s))
+            climbed_m, speed = self.profile.takeoff_ramp(now - self.takeoff_start_s)
+            z_ramp = max(self.takeoff_z_local, self.hold_local[2] - climbed_m)
             pos = np.array([self.hold_local[0], self.hold_local[1], z_ramp])
             vel = np.array([0.0, 0.0, -speed if z_ramp > self.takeoff_z_local else 0.0])
         elif self.nav == NAV_HOLD or self.nav == NAV_IDLE:
             pos = self.hold_local
+        elif self.nav == NAV_ALTHOLD:  # altitude held, no position hold: horizontal velocity 0
+            pos = np.array([np.nan, np.nan, self.hold_local[2]])
         elif self.nav == NAV_LAND:
             pos = np.array([self.hold_local[0], self.hold_local[1], np.nan])
             vel = np.array([0.0, 0.0, self.profile.land_speed_m_s()])
@@ -270,37 +280,31 @@ class Autopilot:
                 handler(m)
 
     def _on_heartbeat(self, m) -> None:
-        if m.type == mavlink.MAV_TYPE_GCS:
+        if self.profile.is_gcs_heartbeat(m):
             self.last_gcs_heartbeat_s = self.now()
 
     def _on_command(self, cmd) -> None:
         now = self.now()
         if cmd.get_type() == "COMMAND_INT":
             cmd = _CommandIntParams(cmd)  # the handlers read param1..param7
-        handler = self._commands.get(cmd.command)
-        if handler is not None:
-            result = handler(cmd, now)
-        else:
-            result = self.ep.handle_stream_command(cmd, now)
-            if result is None:
-                result = mavlink.MAV_RESULT_UNSUPPORTED
-                self.counters["unsupported_command"] += 1
-        self.ep.ack(cmd, result)
+        result = self.profile.command_target_refusal(cmd)
+        if result is None:
+            handler = self._commands.get(cmd.command)
+            if handler is not None:
+                result = handler(cmd, now)
+            else:
+                result = self.profile.stream_command(cmd, now)
+                if result is None:
+                    result = mavlink.MAV_RESULT_UNSUPPORTED
+                    self.counters["unsupported_command"] += 1
+        if result is not NO_ACK:
+            self.ep.ack(cmd, result)
 
     def _on_setpoint(self, m) -> None:
-        if m.target_system != self.ep.system_id:
-            self.counters["setpoint_not_for_us"] += 1  # PX4 takes setpoints addressed to it only
-            return
         now = self.clock.time()
-        parsed = parse_local_ned(m, self.profile.setpoint_frames)
-        if parsed.__class__ is str:
-            self.counters["setpoint_refused"] += 1
-            if now - self._said_at.get(parsed, -math.inf) >= 1.0:  # each reason at most once a second
-                self._said_at[parsed] = now
-                self.say(mavlink.MAV_SEVERITY_WARNING, parsed)
+        parsed = self.profile.parse_setpoint(m, now)  # the profile refuses (and says so) or ignores: None
+        if parsed is None:
             return
-        if now - self.last_setpoint_s > 0.5:
-            self.stream_start_s = now  # the stream (re)starts: PX4 needs > 2 Hz
         self.last_setpoint_s = now
         self.setpoint = parsed
         self.setpoint_dirty = True
@@ -309,10 +313,19 @@ class Autopilot:
         if self.nav == NAV_EXTERNAL:
             self._write_fleet_setpoint(now)  # act on it now, not at the next control tick
 
+    def refuse_setpoint(self, reason: str, now: float, say: bool = True) -> None:
+        self.counters["setpoint_refused"] += 1
+        if say:
+            self.say_once_a_second(mavlink.MAV_SEVERITY_CRITICAL, reason, now)
+
     def _on_set_mode(self, m) -> None:
-        if m.target_system != self.system_id:
+        if m.target_system not in (0, self.system_id):
             return
-        self.profile.set_mode_message(m.base_mode, m.custom_mode, self.now())
+        result = self.profile.set_mode_message(m.base_mode, m.custom_mode, self.now(), m.get_srcComponent())
+        if result is not None:  # PX4 answers SET_MODE as the DO_SET_MODE it turns it into
+            src = m.get_srcSystem()
+            self._send(mavlink.MAVLink_command_ack_message(mavlink.MAV_CMD_DO_SET_MODE, result, 0, 0, src,
+                                                           m.get_srcComponent()), src)
 
     def _on_timesync(self, m) -> None:
         if m.tc1 == 0:  # a request: answer with our clock, echoing theirs
@@ -320,7 +333,7 @@ class Autopilot:
             self._send(mavlink.MAVLink_timesync_message(now_ns, m.ts1), m.get_srcSystem())
 
     def _on_request_data_stream(self, m) -> None:
-        if m.target_system != self.system_id:
+        if m.target_system not in (0, self.system_id):
             return
         self.profile.request_data_stream(m.req_stream_id, m.req_message_rate, m.start_stop, self.now())
 
@@ -333,34 +346,17 @@ class Autopilot:
             self.say(mavlink.MAV_SEVERITY_WARNING, text)
 
     # ------------------------------------------------------------------ commands
-    def _cmd_arm_disarm(self, cmd, now: float) -> int:
-        if not math.isfinite(cmd.param1):
-            return mavlink.MAV_RESULT_DENIED
-        if cmd.param1 >= 0.5:
-            if self.armed:
-                return mavlink.MAV_RESULT_ACCEPTED
-            problem = self.profile.prearm_problem(now)
-            if problem:
-                self.say(mavlink.MAV_SEVERITY_CRITICAL, f"Arming denied: {problem}")
-                return mavlink.MAV_RESULT_DENIED
-            self.arm(now)
-            return mavlink.MAV_RESULT_ACCEPTED
-        forced = math.isfinite(cmd.param2) and int(cmd.param2) == FORCE_DISARM_MAGIC
-        if self.armed and not self.landed(now) and not forced:
-            self.say(mavlink.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
-            return mavlink.MAV_RESULT_DENIED
-        self.disarm(now, "command")
-        return mavlink.MAV_RESULT_ACCEPTED
+    def _cmd_arm_disarm(self, cmd, now: float):
+        return self.profile.cmd_arm_disarm(cmd, now)
 
     def _cmd_land(self, cmd, now: float) -> int:
-        return self.profile.enter_mode_named("land", now)
+        return self.profile.cmd_land(cmd, now)
 
     def _cmd_rtl(self, cmd, now: float) -> int:
-        return self.profile.enter_mode_named("rtl", now)
+        return self.profile.cmd_rtl(cmd, now)
 
-    def _cmd_capabilities(self, cmd, now: float) -> int:
-        self._send(self.autopilot_version(now), cmd.get_srcSystem())
-        return mavlink.MAV_RESULT_ACCEPTED
+    def _cmd_capabilities(self, cmd, now: float):
+        return self.profile.cmd_capabilities(cmd, now)
 
     # ------------------------------------------------------------------ telemetry
     def _register_streams(self) -> None:
@@ -381,6 +377,7 @@ class Autopilot:
         for msg_id, provider in providers.items():
             hz = rates.get(msg_id)
             self.ep.register_stream(msg_id, provider, None if not hz else 1.0 / hz, now)
+        self.profile.register_streams(now)
 
     def heartbeat(self, now: float):
         mav_type, base_mode, custom_mode, status = self.profile.heartbeat_fields(now)
@@ -430,9 +427,11 @@ class Autopilot:
                                                          int((now - self.boot_s) * 1e6))
 
     def extended_sys_state(self, now: float):
-        return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, self.landed_state(now))
+        return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED,
+                                                          self.profile.landed_state(now))
 
     def landed_state(self, now: float) -> int:
+        """EXTENDED_SYS_STATE.landed_state from ground contact and the behaviour (PX4's view)."""
         if self.on_ground:
             return mavlink.MAV_LANDED_STATE_ON_GROUND
         if self.nav == NAV_TAKEOFF:
@@ -442,6 +441,8 @@ class Autopilot:
         return mavlink.MAV_LANDED_STATE_IN_AIR
 
     def position_target_local_ned(self, now: float):
+        if not self.profile.sends_position_target(now):
+            return None
         f, i = self.fleet, self.i
         values = f.sp_pos_ned[i].tolist() + f.sp_vel_ned[i].tolist() + f.sp_acc_ned[i].tolist()
         mask = 1 << 11  # yaw rate not part of the active setpoint
@@ -479,6 +480,9 @@ class _CommandIntParams:
     def __getattr__(self, name: str):
         return getattr(self._msg, name)
 
+
+NO_ACK = object()
+"""A command handler's result when no COMMAND_ACK is to be sent (or the handler sent it itself)."""
 
 _NAN3 = np.full(3, np.nan)
 _NAN3.flags.writeable = False

@@ -1,8 +1,11 @@
-"""What the PX4 and ArduPilot profiles share: controller-gain parameters and telemetry defaults."""
+"""What the PX4 and ArduPilot profiles share: controller-gain parameters, telemetry defaults, and
+the hooks the autopilot core calls (each profile overrides what its autopilot does differently)."""
 from __future__ import annotations
 
 from protocol.codec import mavlink
 from protocol.params import REAL32, ParamSpec
+
+LANDED_CONFIRM_S = 0.3
 
 # Telemetry streamed without being asked, per message id (Hz).
 DEFAULT_RATES_HZ = {
@@ -21,6 +24,8 @@ ACTIONS = ("hold", "land", "rtl", "terminate", "disarm")
 
 class ProfileBase:
     update_period_s = 0.01  # the host's control tick (set by the host)
+    landed_confirm_s = LANDED_CONFIRM_S  # ground contact this long before the land detector says landed
+    armed_text = "Armed"
 
     def __init__(self, ap) -> None:
         self.ap = ap
@@ -63,3 +68,40 @@ class ProfileBase:
 
     def request_data_stream(self, stream_id: int, rate_hz: int, start: int, now: float) -> None:
         """Legacy REQUEST_DATA_STREAM; PX4 ignores it, ArduPilot overrides this."""
+
+    # ------------------------------------------------------------------ hooks with common defaults
+    def register_streams(self, now: float) -> None:
+        """Streams of the profile's own (the core registered the common telemetry already)."""
+
+    def disarmed_text(self, reason: str) -> str:
+        return "Disarmed"
+
+    def on_disarmed(self, now: float) -> None:
+        """After any disarm (command, auto-disarm, failsafe)."""
+
+    def is_gcs_heartbeat(self, m) -> bool:
+        return m.type == mavlink.MAV_TYPE_GCS
+
+    def command_target_refusal(self, cmd) -> int | None:
+        """The MAV_RESULT for a command not addressed to this autopilot, None if it is."""
+        return None
+
+    def stream_command(self, cmd, now: float):
+        """SET_MESSAGE_INTERVAL / GET_MESSAGE_INTERVAL / REQUEST_MESSAGE: the result (None: not one)."""
+        return self.ap.ep.handle_stream_command(cmd, now)
+
+    def takeoff_ramp(self, elapsed_s: float) -> tuple[float, float]:
+        """How far the takeoff target has risen `elapsed_s` after the climb started (m), and its
+        rate (m/s): the profile's climb speed from the start."""
+        speed = self.takeoff_speed_m_s()
+        return speed * elapsed_s, speed
+
+    def cmd_capabilities(self, cmd, now: float):
+        self.ap._send(self.ap.autopilot_version(now), cmd.get_srcSystem())
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def landed_state(self, now: float) -> int:
+        return self.ap.landed_state(now)
+
+    def sends_position_target(self, now: float) -> bool:
+        return True

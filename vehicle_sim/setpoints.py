@@ -3,6 +3,12 @@
 type_mask bits (1 = ignore): 0-2 position x y z, 3-5 velocity, 6-8 acceleration, 9 "acceleration
 is force", 10 yaw, 11 yaw rate. Common masks: position 0x0DF8, velocity 0x0DC7, position+velocity
 0x0DC0. Ignored components become NaN, PX4's convention for "not controlled at this level".
+
+`parse_local_ned` reads the message as PX4's mavlink_receiver.cpp does (per-component masks; the
+refusal texts are PX4's STATUSTEXTs), `parse_local_ned_ardupilot` as ArduCopter's
+GCS_MAVLINK_Copter::handle_message_set_position_target_local_ned (a vector counts as ignored if any
+of its three bits is set). Both also refuse non-finite and absurd values (our guard, stricter than
+either). `in_local_frame` turns a body or offset frame's setpoint into the vehicle's local NED frame.
 """
 from __future__ import annotations
 
@@ -20,6 +26,7 @@ MASK_POSITION = 0x0DF8
 MASK_VELOCITY = 0x0DC7
 MASK_POSITION_VELOCITY = 0x0DC0
 _FORCE_BIT = 1 << 9
+_ACCEL_BITS = 0x1C0
 _YAW_BIT = 1 << 10
 _YAW_RATE_BIT = 1 << 11
 
@@ -94,16 +101,18 @@ def _plan(mask: int):
     return plan
 
 
-def parse_local_ned(msg, supported_frames=(mavlink.MAV_FRAME_LOCAL_NED,)) -> Setpoint | str:
-    """The setpoint in `msg`, or a short reason (for STATUSTEXT) why it is refused."""
-    mask = int(msg.type_mask)
+def parse_local_ned(msg, supported_frames=(mavlink.MAV_FRAME_LOCAL_NED,), mask: int | None = None) -> Setpoint | str:
+    """The setpoint in `msg`, or a short reason (for STATUSTEXT) why it is refused. `mask`: read
+    the message with this type_mask instead of its own (ArduPilot's whole-vector masks)."""
+    if mask is None:
+        mask = int(msg.type_mask)
     if msg.coordinate_frame not in supported_frames:
-        return f"setpoint frame {msg.coordinate_frame} unsupported"
-    if mask & _FORCE_BIT:
-        return "force setpoints unsupported"
+        return f"SET_POSITION_TARGET_LOCAL_NED coordinate frame {msg.coordinate_frame} unsupported"
+    if mask & _FORCE_BIT and mask & _ACCEL_BITS != _ACCEL_BITS:  # PX4: only a force *with* acceleration
+        return "SET_POSITION_TARGET_LOCAL_NED force not supported"
     getter, used = _PLANS.get(mask & _VECTOR_BITS) or _plan(mask)
     if not used:
-        return "setpoint ignores every field"
+        return "SET_POSITION_TARGET_LOCAL_NED invalid"
     values = [_NAN] * 9
     for (bit, name, limit), raw in zip(used, getter(msg)):
         value = float(raw)
@@ -125,6 +134,54 @@ def parse_local_ned(msg, supported_frames=(mavlink.MAV_FRAME_LOCAL_NED,)) -> Set
     _set_dict(sp, {"_values": values, "yaw_rad": yaw, "yaw_rate_rad_s": yaw_rate, "type_mask": mask,
                    "frame": int(msg.coordinate_frame), "has_position": mask & 7 != 7})
     return sp
+
+
+ARDUPILOT_FRAMES = (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED, mavlink.MAV_FRAME_BODY_NED,
+                    mavlink.MAV_FRAME_BODY_OFFSET_NED)
+_WHOLE: dict[int, int] = {}  # type_mask -> the same mask with every partly ignored vector wholly ignored
+
+
+def whole_vectors(mask: int) -> int:
+    """type_mask with every partly ignored vector wholly ignored (ArduPilot; PX4 in BODY_NED)."""
+    whole = _WHOLE.get(mask)
+    if whole is None:
+        whole = mask
+        for bits in (0x007, 0x038, 0x1C0):
+            if mask & bits:
+                whole |= bits
+        if len(_WHOLE) < 4096:  # type_mask is 16 bits; a sender cycling them must not grow this much
+            _WHOLE[mask] = whole
+    return whole
+
+
+def parse_local_ned_ardupilot(msg) -> Setpoint | str:
+    """The setpoint in `msg` as ArduCopter reads it, or why it is refused (ArduCopter says nothing
+    and stops the vehicle; the reason is for our counters). Frames 1, 7, 8, 9 are taken (the caller
+    converts 7-9 with `in_local_frame`); position + acceleration without velocity is refused."""
+    mask = whole_vectors(int(msg.type_mask))
+    if mask & 0x1FF == 0x038:
+        return "position and acceleration without velocity"
+    return parse_local_ned(msg, ARDUPILOT_FRAMES, mask)
+
+
+def in_local_frame(sp: Setpoint, yaw_rad: float, p_local, rotate_position: bool,
+                   add_position: bool, relative_yaw: bool) -> Setpoint:
+    """`sp` given in a body frame (axes turned by the vehicle's yaw) and/or relative to the
+    vehicle's position (offset frames), as a setpoint in the local NED frame."""
+    v = list(sp.values)
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    for first in ((0, 3, 6) if rotate_position else (3, 6)):
+        x, y = v[first], v[first + 1]
+        if x == x and y == y:  # not NaN (whole vectors: both or neither)
+            v[first], v[first + 1] = c * x - s * y, s * x + c * y
+    if add_position:
+        for k in range(3):
+            v[k] += float(p_local[k])  # NaN stays NaN
+    yaw = sp.yaw_rad + yaw_rad if relative_yaw and math.isfinite(sp.yaw_rad) else sp.yaw_rad
+    out = _new(Setpoint)
+    _set_dict(out, {"_values": v, "yaw_rad": yaw, "yaw_rate_rad_s": sp.yaw_rate_rad_s, "type_mask": sp.type_mask,
+                    "frame": mavlink.MAV_FRAME_LOCAL_NED, "has_position": v[0] == v[0] or v[1] == v[1] or v[2] == v[2]})
+    return out
 
 
 _new = object.__new__
