@@ -30,6 +30,7 @@ class SimRig:
                                            signing=self.gcs_signing.link() if self.gcs_signing else None))
         self.last: dict[tuple[int, str], object] = {}
         self.received: dict[tuple[int, str], list] = defaultdict(list)
+        self.arrivals: list[tuple[int, str]] = []  # (sysid, type) of every message, in arrival order
         first = ("127.0.0.1", layout.gcs_port(0))
         self.gcs_runner = self.net.attach(self.gcs, first, self._on)
         for i in range(1, count):  # one GCS endpoint listens on every vehicle's GCS port
@@ -41,6 +42,7 @@ class SimRig:
             key = (m.get_srcSystem(), m.get_type())
             self.last[key] = m
             self.received[key].append((self.sched.time(), m))
+            self.arrivals.append(key)
 
     def now(self) -> float:
         return self.sched.time()

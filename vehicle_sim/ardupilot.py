@@ -20,7 +20,7 @@ RTL (6); AUTO (3) only while disarmed (no mission). Other Copter modes are refus
 * Takeoff: NAV_TAKEOFF (param7 = metres above home) needs armed, landed (land_complete), an
   altitude above the current one and GUIDED, LOITER or POSHOLD (ALT_HOLD with param3 != 0); refusals
   are FAILED without text. The motors spool up for MOT_SPOOL_TIME, then the throttle slews over
-  TKOFF_SLEW_TIME (the climb rate ramps up) before the climb at WPNAV_SPEED_UP.
+  TKOFF_SLEW_TIME (it lifts off once past MOT_THST_HOVER) into the climb at WPNAV_SPEED_UP.
 * land_complete: true on the ground until lift-off; set again after 1 s of ground contact. While
   disarmed or land_complete every mode only does ground handling (motors at idle on the ground).
 * Setpoints (GUIDED only; elsewhere silently dropped): frames LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED,
@@ -122,6 +122,7 @@ class ArduPilotProfile(ProfileBase):
             ParamSpec("DISARM_DELAY", INT32, 10, 0, 127, "auto-disarm on the ground at idle, s (0 off)"),
             ParamSpec("MOT_SPOOL_TIME", REAL32, 0.5, 0.05, 2.0, "motor spool-up before a takeoff, s"),
             ParamSpec("TKOFF_SLEW_TIME", REAL32, 2.0, 0.25, 5.0, "takeoff throttle slew time, s"),
+            ParamSpec("MOT_THST_HOVER", REAL32, 0.35, 0.125, 0.6875, "hover throttle (lift-off in the slew)"),
             ParamSpec("WPNAV_SPEED_UP", REAL32, 250.0, 10.0, 1000.0, "climb speed, cm/s"),
             ParamSpec("LAND_SPEED", REAL32, 50.0, 30.0, 200.0, "final landing descent speed, cm/s"),
             *self.gain_specs(),
@@ -134,11 +135,16 @@ class ArduPilotProfile(ProfileBase):
         return self.p("LAND_SPEED") / 100.0
 
     def takeoff_ramp(self, elapsed_s: float) -> tuple[float, float]:
-        """The throttle slew as a climb rate rising linearly over TKOFF_SLEW_TIME."""
+        """The throttle slew (0 to full over TKOFF_SLEW_TIME): nothing rises until the throttle
+        passes MOT_THST_HOVER, then the climb rate ramps up over the rest of the slew."""
         speed, slew_s = self.takeoff_speed_m_s(), self.p("TKOFF_SLEW_TIME")
-        if elapsed_s < slew_s:
-            return 0.5 * speed * elapsed_s * elapsed_s / slew_s, speed * elapsed_s / slew_s
-        return speed * (elapsed_s - 0.5 * slew_s), speed
+        hover = self.p("MOT_THST_HOVER")
+        climbing_s, ramp_s = elapsed_s - hover * slew_s, (1.0 - hover) * slew_s
+        if climbing_s <= 0:
+            return 0.0, 0.0
+        if climbing_s < ramp_s:
+            return 0.5 * speed * climbing_s * climbing_s / ramp_s, speed * climbing_s / ramp_s
+        return speed * (climbing_s - 0.5 * ramp_s), speed
 
     def disarmed_text(self, reason: str) -> str:
         return "Disarming motors"
