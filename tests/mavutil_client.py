@@ -109,6 +109,8 @@ def main() -> int:
     while time.monotonic() - t0 < 2.0:
         c.pump(0.02)
     report("interval", result=result, rate_hz=c.counts["LOCAL_POSITION_NED"] / (time.monotonic() - t0))
+    # EXTENDED_SYS_STATE (landed state): PX4 streams it; ArduCopter only when asked (it is in no stream group)
+    c.command(L.MAV_CMD_SET_MESSAGE_INTERVAL, L.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 200000)
 
     name = "MIS_TAKEOFF_ALT" if args.profile == "px4" else "WPNAV_SPEED_UP"
     c.mav.param_request_read_send(c.conn.target_system, 1, name.encode(), -1)

@@ -28,18 +28,22 @@ def test_outage_below_the_offboard_timeout_causes_no_failsafe():
 
 def test_outage_above_the_offboard_timeout_holds_then_rejoins():
     r = fly("outage_1p5s")
-    assert failsafes(r, 2) == {"failsafe_hold": 1}
-    assert vehicle(r, 2)["rejoins"] == 1
+    assert failsafes(r, 2) == {"failsafe_position": 1}  # PX4: COM_OBL_RC_ACT 0 -> Position (holds), no RC needed
+    # ... and back to OFFBOARD by itself as soon as setpoints arrive again (failsafe.cpp mode fallback)
+    assert r.host.autopilots[1].counters["offboard_regained"] == 1
     assert r.summary["formation_rms_error_m"] <= 0.3  # last 60 s, after the outage
 
 
-def test_outage_above_the_datalink_timeout_lands_that_vehicle_and_the_rest_fly_on():
+def test_outage_above_the_datalink_timeout_lands_that_vehicle_until_the_link_returns():
+    """PX4 v1.14: datalink loss (NAV_DLL_ACT = 3) lands at once (the preset's COM_FAIL_ACT_T = 0), and
+    a land failsafe ends when the link returns (failsafe.cpp fromNavDllOrRclActParam: only RTL waits
+    for a mode change or disarm): the link is back after 6 s, 1 s into the descent, so vehicle 2
+    returns to OFFBOARD and flies on with the others."""
     r = fly("outage_6s")
-    assert failsafes(r, 2).get("failsafe_land") == 1 and r.host.autopilots[1].failsafe == "datalink lost"
-    assert not r.host.autopilots[1].armed
-    events = r.summary["mission"]["vehicles"]["2"]
-    assert any("AUTO.LAND on its own" in text for _, text in events)
-    assert any("landed on its own" in text for _, text in events)
+    ap = r.host.autopilots[1]
+    assert failsafes(r, 2) == {"failsafe_position": 1, "failsafe_land": 1}  # offboard loss, then datalink loss
+    assert "Failsafe: datalink lost, land" in [text for _, _, text in ap.statustexts]
+    assert ap.failsafe is None and ap.counters["offboard_regained"] == 1
     for sysid in (1, 3, 4):
         assert vehicle(r, sysid)["rms_error_m"] <= 0.3
 

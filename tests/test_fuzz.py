@@ -14,6 +14,7 @@ from tests.helpers import Sender
 from tests.simrig import SimRig
 from tools.fuzz import HOLD_LOCAL_NED, GcsTarget, VehicleTarget, main, obeyable, run
 from tools.fuzz_gen import SETPOINT_FRAMES, VEHICLE_COMMANDS
+from vehicle_sim.px4 import lround
 
 SCENARIO = "scenarios/paper_4_circle.toml"
 OTHER = ("10.9.9.9", 7777)  # unguarded: everything the endpoint accepts reaches the autopilot
@@ -35,9 +36,13 @@ def test_seeded_fuzz_run_against_a_flying_vehicle(autopilot, datagrams):
     assert_clean(r)
     inv = r["invariants"]
     assert inv["during_run"]["probes"] >= 1 and inv["final"]["answers_command"]
-    # The datagrams got past the checksum and into the handlers, not just the parser.
-    assert inv["vehicle_counters"]["setpoint_refused"] > datagrams // 100
-    assert inv["vehicle_counters"]["unsupported_command"] > datagrams // 100
+    # The datagrams got past the checksum and into the handlers, not just the parser. (ArduCopter
+    # obeys every setpoint in GUIDED, a bad one by stopping: the hostile ones are all withheld.)
+    counters = inv["vehicle_counters"]
+    if autopilot == "px4":
+        assert counters["setpoint_refused"] > datagrams // 100
+    # PX4 answers commands for sysid 0 FAILED before looking at them
+    assert counters["unsupported_command"] + counters.get("command_not_for_us", 0) > datagrams // 100
     assert inv["obeyable_withheld"] > 0
     assert {"bad_crc", "truncated", "bad_incompat_flags", "empty_payload", "unknown_msgid", "mavlink1",
             "bad_prefix"} <= set(inv["hostile_address"]["drops"])
@@ -91,9 +96,12 @@ def test_a_setpoint_replaces_the_current_one_exactly_when_it_is_well_formed(flyi
     before, counters = ap.setpoint, ap.counters.copy()
     t.net.inject(data, OTHER, t.vehicle_address)
     if obeyable(decoded, t.sysid, ap.params.specs):
-        assert ap.setpoint is not before and ap.setpoint.frame == frame
+        assert ap.setpoint is not before and ap.setpoint.frame == mavlink.MAV_FRAME_LOCAL_NED  # BODY_NED: turned
         position = (decoded.x, decoded.y, decoded.z)
-        assert all(ap.setpoint.pos_ned[k] == position[k] for k in range(3) if not mask & (1 << k))
+        if frame == mavlink.MAV_FRAME_LOCAL_NED:
+            assert all(ap.setpoint.pos_ned[k] == position[k] for k in range(3) if not mask & (1 << k))
+        else:
+            assert np.isnan(ap.setpoint.pos_ned).all()  # PX4 ignores a position in BODY_NED
         t.net.inject(Sender(255, 190).pack(mavlink.MAVLink_set_position_target_local_ned_message(
             0, t.sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, 0x0DF8, *HOLD_LOCAL_NED, 0, 0, 0, 0, 0, 0, 0, 0)),
             OTHER, t.vehicle_address)  # back to the hold setpoint
@@ -123,6 +131,9 @@ def test_every_command_gets_exactly_one_ack_with_a_valid_result(grounded, comman
     else:
         msg = mavlink.MAVLink_command_long_message(1, 1, command, 0, *params)
     rig.send(msg)  # delivered and answered at once: there is no link delay
+    if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and lround(params[0]) not in (0, 1):
+        assert len(acks) == n  # PX4's Commander leaves an unsupported ARM_DISARM param1 unanswered
+        return
     assert len(acks) == n + 1
     ack = acks[-1][1]
     assert ack.command == command and ack.result in mavlink.enums["MAV_RESULT"]

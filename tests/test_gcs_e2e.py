@@ -99,7 +99,10 @@ def test_a_vehicle_that_drops_out_is_left_out_and_rejoins():
     s = result.summary
     assert s["mission"]["phase"] == "done"
     v3 = next(v for v in s["vehicles"] if v["sysid"] == 3)
-    assert v3["rejoins"] >= 1  # its offboard failsafe fired; the ground station asked it back
+    # Its offboard failsafe fired (Position); PX4 returns to OFFBOARD by itself once setpoints arrive
+    # again, unless the ground station noticed first and asked it back.
+    assert result.host.autopilots[2].counters["failsafe_position"] == 1
+    assert v3["rejoins"] >= 1 or result.host.autopilots[2].counters["offboard_regained"] >= 1
     assert s["edge_breaks"] >= 1  # it was dropped from its neighbours' sets while silent
     assert s["formation_rms_error_m"] <= 0.3  # and the formation re-formed (last 60 s, after the outage)
 

@@ -27,8 +27,9 @@ watchdog thread interrupts it and the datagram is saved). At the end the invaria
            position (within --tolerance-m, finite, fresh) and nothing non-finite is in any track.
 
 A valid, authentic-looking command is a command: unsigned MAVLink cannot tell a forged LAND from a
-real one. So hostile messages that a correct vehicle must obey (LAND, RTL, force-disarm, mode
-changes, in-range setpoints and parameter sets addressed to it) are parsed and validated by the
+real one. So hostile messages that a correct vehicle must obey (LAND, RTL, TAKEOFF, force-disarm,
+mode changes, in-range setpoints and parameter sets addressed to it; in ArduPilot's GUIDED every
+setpoint, as an invalid one stops the vehicle) are parsed and validated by the
 endpoint as every other datagram, then withheld from the autopilot and counted ("obeyable
 withheld"); everything it must refuse or may ignore reaches it. Exit status: 0 when there were no
 exceptions, no hangs and every invariant held; 1 otherwise; 2 on bad arguments.
@@ -67,34 +68,47 @@ def _finite(*values) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
-def obeyable(m, victim: int, param_names) -> bool:
+def obeyable(m, victim: int, param_names, autopilot: str = "px4") -> bool:
     """Whether `m` (already accepted by the victim's endpoint) is a well-formed request a correct
     vehicle must carry out and that would take it off its setpoint. Written independently of the
     autopilot's code, and narrowly: what it does not name reaches the autopilot."""
     kind = m.get_type()
     if kind in ("COMMAND_LONG", "COMMAND_INT"):
         c = m.command
-        if c in (mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH):
-            return True
-        if c == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
-            return _finite(m.param1, m.param2) and m.param1 < 0.5 and int(m.param2) == FORCE_DISARM
+        if c in (mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, mavlink.MAV_CMD_NAV_TAKEOFF):
+            return True  # PX4 switches to AUTO.TAKEOFF in flight too
+        if c == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:  # PX4 rounds both (lroundf), ArduPilot wants them exact
+            return _finite(m.param1, m.param2) and abs(m.param1) < 0.5 and abs(m.param2 - FORCE_DISARM) <= 0.5
         if c == mavlink.MAV_CMD_DO_SET_MODE:
             # param3 (PX4's sub mode) may be anything: ArduPilot ignores it
             return _finite(m.param1, m.param2) and (int(m.param1) & 1) == 1
         return False
     if kind == "SET_MODE":
-        return m.target_system == victim
+        return m.target_system in (0, victim)
     if kind == "PARAM_SET":
         name = m.param_id.split("\x00", 1)[0] if isinstance(m.param_id, str) else ""
         return m.target_system in (0, victim) and name in param_names
     if kind == "SET_POSITION_TARGET_LOCAL_NED":
-        if m.target_system != victim or m.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED or m.type_mask & (1 << 9):
+        if m.target_system not in (0, victim):
             return False
+        if autopilot == "ardupilot":
+            return True  # in GUIDED a valid one replaces the target and any other stops the vehicle
+        mask, frame = m.type_mask, m.coordinate_frame
+        if m.target_component not in (0, 1):
+            return False
+        if frame == mavlink.MAV_FRAME_BODY_NED:  # PX4: no position; a vector with any bit set is ignored
+            mask |= 0x7
+            for bits in (0x38, 0x1C0):
+                mask |= bits if mask & bits else 0
+        elif frame != mavlink.MAV_FRAME_LOCAL_NED:
+            return False
+        if mask & (1 << 9) and mask & 0x1C0 != 0x1C0:
+            return False  # a force with acceleration
         fields = ((m.x, 1e4), (m.y, 1e4), (m.z, 1e4), (m.vx, 50), (m.vy, 50), (m.vz, 50), (m.afx, 50),
                   (m.afy, 50), (m.afz, 50))
-        used = [(value, limit) for bit, (value, limit) in enumerate(fields) if not m.type_mask & (1 << bit)]
+        used = [(value, limit) for bit, (value, limit) in enumerate(fields) if not mask & (1 << bit)]
         controls_something = bool(used)  # yaw alone is not a setpoint
-        used += [(value, math.inf) for bit, value in ((10, m.yaw), (11, m.yaw_rate)) if not m.type_mask & (1 << bit)]
+        used += [(value, math.inf) for bit, value in ((10, m.yaw), (11, m.yaw_rate)) if not mask & (1 << bit)]
         return controls_something and all(math.isfinite(value) and abs(value) <= limit for value, limit in used)
     return False
 
@@ -131,13 +145,14 @@ class VehicleTarget:
 
         def guarded(msgs, source):
             if source == HOSTILE:
-                kept = [m for m in msgs if not obeyable(m, self.sysid, names)]
+                kept = [m for m in msgs if not obeyable(m, self.sysid, names, autopilot)]
                 self.withheld += len(msgs) - len(kept)
                 msgs = kept
             if msgs:
                 handle(msgs, source)
         runner.on_messages = guarded
         self.host.start()
+        self._streaming = autopilot != "ardupilot"  # ArduCopter: setpoints only after the takeoff climb
         self._stream()
         self.checks = {"samples": 0, "not_armed": 0, "not_external": 0, "off_setpoint": 0,
                        "setpoint_replaced": 0, "probes": 0, "probes_answered": 0}
@@ -147,9 +162,10 @@ class VehicleTarget:
 
     def _stream(self) -> None:
         x, y, z = HOLD_LOCAL_NED
-        self.gcs_runner.send(mavlink.MAVLink_set_position_target_local_ned_message(
-            int(self.sched.time() * 1000) & 0xFFFFFFFF, self.sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, 0x0DF8,
-            x, y, z, 0, 0, 0, 0, 0, 0, 0.0, 0), self.sysid)
+        if self._streaming:
+            self.gcs_runner.send(mavlink.MAVLink_set_position_target_local_ned_message(
+                int(self.sched.time() * 1000) & 0xFFFFFFFF, self.sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, 0x0DF8,
+                x, y, z, 0, 0, 0, 0, 0, 0, 0.0, 0), self.sysid)
         self.sched.call_later(1.0 / SETPOINT_HZ, self._stream)
 
     def _command(self, command: int, *params: float, settle_s: float = 0.5):
@@ -158,14 +174,19 @@ class VehicleTarget:
         return pending
 
     def _take_off(self) -> None:
-        self.sched.run_for(1.5)  # the setpoint stream must run > 2 Hz for a second before offboard
+        self.sched.run_for(1.5)  # a GCS heartbeat heard (PX4 arms only then with NAV_DLL_ACT > 0) and setpoints
         if self.autopilot == "px4":
             self._command(mavlink.MAV_CMD_DO_SET_MODE, 1, PX4_OFFBOARD, 0)
             self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        else:
+        else:  # GUIDED, arm, NAV_TAKEOFF, the climb, then setpoints (one during the spool-up cancels it)
             self._command(mavlink.MAV_CMD_DO_SET_MODE, 1, ARDUPILOT_GUIDED)
             self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
             self._command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, -HOLD_LOCAL_NED[2])
+            for _ in range(150):
+                self.sched.run_for(0.1)
+                if self.ap.p_local()[2] < HOLD_LOCAL_NED[2] + 0.2:
+                    break
+            self._streaming = True
         for _ in range(300):
             self.sched.run_for(0.1)
             if self.error_m() < 0.2 and self._external():

@@ -288,7 +288,9 @@ class Autopilot:
         if cmd.get_type() == "COMMAND_INT":
             cmd = _CommandIntParams(cmd)  # the handlers read param1..param7
         result = self.profile.command_target_refusal(cmd)
-        if result is None:
+        if result is not None:
+            self.counters["command_not_for_us"] += 1
+        else:
             handler = self._commands.get(cmd.command)
             if handler is not None:
                 result = handler(cmd, now)

@@ -79,6 +79,8 @@ _NAV_OF_MODE = {LOITER: NAV_HOLD, POSCTL: NAV_HOLD, ALTCTL: NAV_ALTHOLD, STAB: N
 
 # failsafe.cpp fromOffboardLossActParam / fromNavDllOrRclActParam
 OBL_FALLBACK = {0: POSCTL, 1: ALTCTL, 2: STAB, 3: RTL, 4: LAND, 5: LOITER, 6: "terminate", 7: "disarm"}
+_FALLBACK_COUNTERS = {POSCTL: "position", ALTCTL: "altitude", STAB: "stabilized", RTL: "rtl", LAND: "land",
+                      LOITER: "hold"}  # Autopilot.counters["failsafe_<this>"]
 DLL_ACTIONS = {1: "hold", 2: "rtl", 3: "land", 5: "terminate", 6: "disarm"}  # 4 is not a valid value
 _DLL_MODES = {"hold": LOITER, "rtl": RTL, "land": LAND}
 
@@ -356,13 +358,13 @@ class PX4Profile(ProfileBase):
 
     def stream_command(self, cmd, now: float):
         ep, command = self.ap.ep, cmd.command
+        msg_id = int(cmd.param1) if abs(cmd.param1) < 1 << 24 else -1  # NaN, inf, absurd -> invalid
         if command == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
-            msg_id = int(cmd.param1) if abs(cmd.param1) < 1 << 24 else -1
             if ep.streams.provider(msg_id) is None:  # PX4: interval 0, ACCEPTED
                 self.ap._send(mavlink.MAVLink_message_interval_message(max(0, min(msg_id, 0xFFFF)), 0),
                               cmd.get_srcSystem())
                 return mavlink.MAV_RESULT_ACCEPTED
-        if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and int(cmd.param1) == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+        if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             return mavlink.MAV_RESULT_FAILED
         result = ep.handle_stream_command(cmd, now)
         if result == mavlink.MAV_RESULT_UNSUPPORTED:
@@ -411,6 +413,7 @@ class PX4Profile(ProfileBase):
         if now >= self._dll_pending_at_s:
             self._dll_pending_at_s = math.inf
             if self._dll_action is not None:
+                ap.counters[f"failsafe_{self._dll_action}"] += 1
                 ap.say(mavlink.MAV_SEVERITY_CRITICAL, f"Failsafe: datalink lost, {self._dll_action}")
                 self._show(_DLL_MODES[self._dll_action], now)
 
@@ -423,16 +426,16 @@ class PX4Profile(ProfileBase):
             return  # the datalink failsafe flies the vehicle; the user mode stays OFFBOARD
         if lost:
             fallback = OBL_FALLBACK.get(int(self.p("COM_OBL_RC_ACT")), POSCTL)
-            ap.counters["failsafe_offboard"] += 1
             if fallback in ("terminate", "disarm"):
                 ap.apply_failsafe(fallback, "no offboard setpoints", now)
                 return
+            ap.counters[f"failsafe_{_FALLBACK_COUNTERS[fallback]}"] += 1
             ap.failsafe = "no offboard setpoints"
             ap.say(mavlink.MAV_SEVERITY_CRITICAL, f"Failsafe: no offboard setpoints, {NAV_STATE_NAMES[fallback]}")
             self._show(fallback, now)
         else:
             ap.failsafe = None
-            ap.say(mavlink.MAV_SEVERITY_INFO, "Offboard setpoints regained")
+            ap.counters["offboard_regained"] += 1  # back in OFFBOARD: the user's mode all along
             self._show(OFFBOARD, now)
 
     def _gcs_link_changed(self, lost: bool, now: float) -> None:
@@ -442,16 +445,17 @@ class PX4Profile(ProfileBase):
             action = DLL_ACTIONS.get(int(self.p("NAV_DLL_ACT")))
             if action is None or not ap.armed or self.user_mode in (LAND, PRECLAND):
                 return
-            ap.counters[f"failsafe_{action}"] += 1
             if action in ("terminate", "disarm"):
                 ap.apply_failsafe(action, "datalink lost", now)
                 return
             self._dll_action = action
             ap.failsafe = "datalink lost"
             if action == "hold" or self.p("COM_FAIL_ACT_T") <= 0:
+                ap.counters[f"failsafe_{action}"] += 1
                 ap.say(mavlink.MAV_SEVERITY_CRITICAL, f"Failsafe: datalink lost, {action}")
                 self._show(_DLL_MODES[action], now)
             else:  # RTL and land hold for COM_FAIL_ACT_T first
+                ap.counters["failsafe_hold"] += 1
                 ap.say(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: datalink lost, hold")
                 self._show(LOITER, now)
                 self._dll_pending_at_s = now + self.p("COM_FAIL_ACT_T")
@@ -469,6 +473,8 @@ class PX4Profile(ProfileBase):
             return
         ap.failsafe = None
         self._offboard_lost = False
+        if self.user_mode == OFFBOARD:
+            ap.counters["offboard_regained"] += 1
         self._show(self.user_mode, now)
 
     def _end_failsafes(self) -> None:
