@@ -401,7 +401,7 @@ class PX4Profile(ProfileBase):
     def update(self, now: float) -> None:
         ap = self.ap
         pv = ap.params.values  # read every tick: the live dict, not a call per parameter
-        if self.user_mode == OFFBOARD and ap.armed:
+        if self.user_mode is OFFBOARD and ap.armed:  # modes are this module's tuples: `is` is the cheap test
             lost = now >= ap.last_setpoint_s + pv["COM_OF_LOSS_T"]
             if lost != self._offboard_lost:
                 self._offboard_signal_changed(lost, now)
