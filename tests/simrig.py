@@ -30,6 +30,7 @@ class SimRig:
                                            signing=self.gcs_signing.link() if self.gcs_signing else None))
         self.last: dict[tuple[int, str], object] = {}
         self.received: dict[tuple[int, str], list] = defaultdict(list)
+        self.arrivals: list[tuple[int, str]] = []  # (sysid, type) of every message, in arrival order
         first = ("127.0.0.1", layout.gcs_port(0))
         self.gcs_runner = self.net.attach(self.gcs, first, self._on)
         for i in range(1, count):  # one GCS endpoint listens on every vehicle's GCS port
@@ -41,6 +42,7 @@ class SimRig:
             key = (m.get_srcSystem(), m.get_type())
             self.last[key] = m
             self.received[key].append((self.sched.time(), m))
+            self.arrivals.append(key)
 
     def now(self) -> float:
         return self.sched.time()
@@ -55,7 +57,17 @@ class SimRig:
         return sum(1 for t, _ in self.received[(sysid, kind)] if t >= since)
 
     def statustexts(self, sysid: int = 1) -> list[str]:
-        return [m.text for _, m in self.received[(sysid, "STATUSTEXT")]]
+        """The texts received, chunked ones (STATUSTEXT.id != 0) joined as a ground station does."""
+        texts, chunks = [], {}
+        for _, m in self.received[(sysid, "STATUSTEXT")]:
+            if not m.id:
+                texts.append(m.text)
+                continue
+            parts = chunks.setdefault(m.id, [])
+            parts.append(m.text)
+            if len(m.text) < 50:  # the last chunk (NUL-terminated, so shorter)
+                texts.append("".join(chunks.pop(m.id)))
+        return texts
 
     def command(self, command: int, *params: float, sysid: int = 1, settle_s: float = 0.5):
         pending = self.gcs_runner.command_long(sysid, 1, command, list(params))
