@@ -31,6 +31,7 @@ ALTITUDE_REACHED_M = 0.3
 MODE_RETRY_S = 2.0
 STREAM_RETRY_S = 2.0  # telemetry requested again this often until LOCAL_POSITION_NED arrives
 EXTENDED_SYS_STATE_HZ = 1.0  # landed state: the pre-flight check and landing
+ARM_RETRY_S = 1.0  # arming (or a takeoff) TEMPORARILY_REJECTED is asked again this often
 HEARTBEAT_STALE_S = 2.5  # a mode heard longer ago than this is not known now (PX4's heartbeat timeout)
 ARDU_GUIDED = 4
 
@@ -51,6 +52,8 @@ class VehicleMission:
     pending: list = field(default_factory=list)  # PendingCommands of the current step
     hold_local_ned: list | None = None  # where it holds before formation: takeoff x, y at altitude
     last_mode_request_s: float = -math.inf
+    last_step_send_s: float = -math.inf  # when the current step's commands were last sent
+    retried: bool = False  # a step was asked again after TEMPORARILY_REJECTED (noted once)
     events: list = field(default_factory=list)  # (t, text)
     rejoins: int = 0  # times it came back into the formation after leaving it
     away_since_s: float | None = None
@@ -58,6 +61,7 @@ class VehicleMission:
     last_stream_request_s: float = -math.inf
     stream_requests: int = 0
     was_external: bool = False  # last seen in OFFBOARD/GUIDED (leaving it uncommanded is a failsafe)
+    was_armed: bool = False  # last seen armed (disarming uncommanded is a failsafe too)
     statustexts_seen: int = 0
 
     def note(self, now: float, text: str) -> None:
@@ -179,6 +183,14 @@ class Mission:
         elif vm.was_external and vm.state not in (LANDING, LANDED):
             vm.was_external = False
             self._failsafe(vm, now, "mode_change", mode=t.mode, armed=t.armed)
+        if t.armed:
+            vm.was_armed = True
+        elif vm.was_armed:
+            vm.was_armed = False
+            # We disarm nobody: after our landing a disarm is the landing's end; before it, the
+            # vehicle's own doing (PX4 may even show OFFBOARD again once disarmed: onDisarm).
+            if vm.state not in (LANDING, LANDED, OUT):
+                self._failsafe(vm, now, "disarmed", mode=t.mode)
         if t.statustexts_received == vm.statustexts_seen:
             return  # nothing new (the common case: no copy of the deque)
         new = min(t.statustexts_received - vm.statustexts_seen, len(t.statustexts))
@@ -192,6 +204,8 @@ class Mission:
                                **what})
         if kind == "mode_change":
             text = f"failsafe: {what['mode']}{'' if what['armed'] else ', disarmed'} (not commanded)"
+        elif kind == "disarmed":
+            text = f"failsafe: disarmed ({what['mode']}, not commanded)"
         else:
             text = f"failsafe: says {what['text']!r}"
         vm.note(now, text)
@@ -211,6 +225,9 @@ class Mission:
         if vm.state == ABSENT:
             vm.state = CONFIGURING
             vm.note(now, f"heard ({t.profile}, compid {t.component_id}): requesting telemetry")
+            # Our heartbeat first: a listening link knows no address before a vehicle speaks, and PX4
+            # refuses to arm (NAV_DLL_ACT > 0) until it has heard its ground station.
+            runner.send_heartbeat(t.system_id)
             self._request_streams(vm, t, now, runner)
         elif vm.state == CONFIGURING:
             self._configure(vm, t, now, runner, done, failed)
@@ -233,16 +250,21 @@ class Mission:
 
     def _keep_in_formation(self, vm: VehicleMission, t: VehicleTrack, now: float, runner, done: bool) -> None:
         """A vehicle that a failsafe put in hold is asked back once its telemetry is fresh again; one
-        that decided to land or return home is left to it (that is what its parameters promise)."""
+        that decided to land or return home, or disarmed, is left to it (that is what its parameters
+        promise)."""
+        if not t.armed:
+            vm.state = OUT
+            vm.note(now, f"disarmed on its own ({t.mode}): out of the formation")
+            return
         if _in_external_mode(t):
             if vm.away_since_s is not None:
                 vm.rejoins += 1
                 vm.note(now, f"back in formation after {now - vm.away_since_s:.1f} s")
                 vm.away_since_s = None
             return
-        if t.mode in SELF_LANDING_MODES or not t.armed:
+        if t.mode in SELF_LANDING_MODES:
             vm.state = OUT
-            vm.note(now, f"{t.mode}{'' if t.armed else ', disarmed'} on its own: out of the formation")
+            vm.note(now, f"{t.mode} on its own: out of the formation")
             return
         if vm.away_since_s is None:
             vm.away_since_s = now
@@ -299,6 +321,7 @@ class Mission:
         vm.step_index = index
         vm.state = step.state
         vm.pending = step.send(self, vm, t, now, runner) if step.send else []
+        vm.last_step_send_s = now
         vm.note(now, step.state)
 
     def _advance(self, vm: VehicleMission, t: VehicleTrack, now: float, runner, done: bool, failed: list) -> None:
@@ -314,8 +337,14 @@ class Mission:
                 vm.pending = step.send(self, vm, t, now, runner)
                 return
             if step.retry_s and outcome == "temporarily_rejected":
-                if now - vm.last_mode_request_s > step.retry_s:  # e.g. offboard before the stream is ready
+                # PX4's word for "not now" (a mode before its setpoint, arming before it heard us):
+                # ask again; the phase timeout bounds how long.
+                if now - vm.last_step_send_s > step.retry_s:
+                    if not vm.retried:
+                        vm.note(now, f"{step.state}: temporarily rejected, asking again every {step.retry_s:g} s")
+                    vm.retried = True
                     vm.pending = step.send(self, vm, t, now, runner)
+                    vm.last_step_send_s = now
                 return
             self._fail(vm, now, f"{step.state}: {outcome}")
             return
@@ -399,7 +428,8 @@ class Step:
 
 
 # PX4 takes off in AUTO.TAKEOFF, then switches to OFFBOARD (setpoints already streaming, > 2 Hz).
-PX4_STEPS = (Step(TAKEOFF_CMD, _cmd_takeoff_px4), Step(ARMING, _cmd_arm), Step(CLIMBING, None, _at_altitude),
+PX4_STEPS = (Step(TAKEOFF_CMD, _cmd_takeoff_px4, retry_s=ARM_RETRY_S), Step(ARMING, _cmd_arm, retry_s=ARM_RETRY_S),
+             Step(CLIMBING, None, _at_altitude),
              Step(MODE_CMD, _cmd_mode, _mode_confirmed, MODE_RETRY_S))
 # ArduPilot takes off from GUIDED, armed, with NAV_TAKEOFF (altitude above home).
 ARDUPILOT_STEPS = (Step(MODE_CMD, _cmd_mode, _mode_confirmed, MODE_RETRY_S), Step(ARMING, _cmd_arm),

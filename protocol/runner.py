@@ -14,9 +14,11 @@ import numpy as np
 
 from .clock import Scheduler
 from .endpoint import Endpoint
+from .codec import mavlink
 from .peers import MAX_SOURCES, forget_oldest_source
 
 Address = Hashable
+_ID_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 Sink = Callable[[bytes, Address, Address], "bool | None"]  # (datagram, src, dst); False: could not send
 
 
@@ -155,6 +157,12 @@ class EndpointRunner:
     def send(self, msg, target_system: int | None = None) -> None:
         self.endpoint.send(msg, target_system)
         self.flush()
+
+    def send_heartbeat(self, target_system: int | None = None) -> None:
+        """Our HEARTBEAT now, besides the periodic one (to a system just heard: it learns of us at once)."""
+        provider = self.endpoint.streams.provider(_ID_HEARTBEAT)
+        if provider is not None:
+            self.send(provider(self.scheduler.time()), target_system)
 
     def command_long(self, target_system: int, target_component: int, command: int, params=(),
                      timeout_s: float | None = None):

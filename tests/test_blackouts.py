@@ -66,7 +66,7 @@ def test_blackout_ends_landed_and_every_failsafe_is_reported(seed):
                         if any(text.startswith("Disarmed by") and t <= end for t, _, text in ap.statustexts)}
     assert down_in_blackout <= reported, (down_in_blackout, summary["failsafes"])
     for f in summary["failsafes"]:
-        assert start - t0 < f["t_s"] and f["kind"] in ("mode_change", "statustext")
+        assert start - t0 < f["t_s"] and f["kind"] in ("mode_change", "statustext", "disarmed")
         if f["kind"] == "mode_change":
             assert f["mode"] in ("POSCTL", "AUTO.LOITER", "AUTO.LAND"), f
     # Whoever did not land on its own came back into the formation: by itself, or asked back.
