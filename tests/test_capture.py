@@ -25,6 +25,7 @@ from pathlib import Path
 
 import pytest
 
+from gcs.mission import EXTENDED_SYS_STATE_HZ
 from gcs.realtime import GCS_COMPID, GCS_SYSID
 from gcs.scenario import Scenario, load
 from gcs.station import MASK_POSITION, MASK_POSITION_VELOCITY
@@ -365,7 +366,8 @@ def test_telemetry_arrives_at_the_intervals_the_station_requested(flight, sysid)
     requested = {int(p.num(prefix + "param1")): p.num(prefix + "param2") for p in commands}
     rates = flight.scenario.rates
     assert requested == {mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 1e6 / rates.position_hz,
-                         mavlink.MAVLINK_MSG_ID_ATTITUDE: 1e6 / rates.attitude_hz}
+                         mavlink.MAVLINK_MSG_ID_ATTITUDE: 1e6 / rates.attitude_hz,
+                         mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1e6 / EXTENDED_SYS_STATE_HZ}
     acks = [p for p in flight.downlink(sysid, packets) if p.msgid == mavlink.MAVLINK_MSG_ID_COMMAND_ACK
             and p.num("mavlink_proto.COMMAND_ACK_command") == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL]
     assert acks and {p.num("mavlink_proto.COMMAND_ACK_result") for p in acks} == {mavlink.MAV_RESULT_ACCEPTED}

@@ -758,7 +758,8 @@ def test_vehicle_sim_gives_no_telemetry_or_acks_to_an_unsigned_impostor_over_udp
         # The genuine client speaks again (the impostor goes on): the vehicle's socket is FIFO, so
         # its ACK comes after the vehicle handled every impostor frame sent before the command.
         second = (mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAV_RESULT_ACCEPTED)
-        send_genuine(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_HEARTBEAT, 1e6)
+        # (PX4 answers FAILED for HEARTBEAT's interval: a streamed message it knows.)
+        send_genuine(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_SYS_STATUS, 1e6)
         answered = wait_for(lambda: second in acks, 5.0, impostor_every_s=0.2)
         poll(0.0)  # whatever loopback already holds for the impostor
         assert to_attacker == [], f"the impostor received {len(to_attacker)} datagrams from the vehicle"
