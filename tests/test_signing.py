@@ -623,15 +623,21 @@ def _pymavlink_mav(key: bytes | None, link_id: int = 5):
     return mav
 
 
-@pytest.mark.realtime
-def test_vehicle_sim_signed_over_udp_with_a_pymavlink_client(tmp_path):
+def _signed_vehicle_sim(tmp_path, duration_s: float):
+    """One signed vehicle-sim vehicle on free ports: (key, vehicle port, ground-station port, process)."""
     key_path = tmp_path / "fleet.key"
     key = create_key_file(key_path)
     base = free_consecutive_ports(2)
     vport, gport = base, base + 1
     vehicle = subprocess.Popen([sys.executable, "-m", "vehicle_sim", "--count", "1", "--vehicle-port", str(vport),
-                                "--gcs-port", str(gport), "--duration", "20", "--quiet",
+                                "--gcs-port", str(gport), "--duration", str(duration_s), "--quiet",
                                 "--signing-key", str(key_path)], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    return key, vport, gport, vehicle
+
+
+@pytest.mark.realtime
+def test_vehicle_sim_signed_over_udp_with_a_pymavlink_client(tmp_path):
+    key, vport, gport, vehicle = _signed_vehicle_sim(tmp_path, 20)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         sock.bind(("127.0.0.1", gport))
@@ -690,13 +696,7 @@ def test_vehicle_sim_gives_no_telemetry_or_acks_to_an_unsigned_impostor_over_udp
     silent for more than ROUTE_HOLD_S (an outage), and an attacker without the key that keeps
     sending unsigned RADIO_STATUS (allow-listed) as sysid 255 from another port. The attacker gets
     nothing from the vehicle; when the genuine client speaks again, its ACK comes back to it."""
-    key_path = tmp_path / "fleet.key"
-    key = create_key_file(key_path)
-    base = free_consecutive_ports(2)
-    vport, gport = base, base + 1
-    vehicle = subprocess.Popen([sys.executable, "-m", "vehicle_sim", "--count", "1", "--vehicle-port", str(vport),
-                                "--gcs-port", str(gport), "--duration", "30", "--quiet",
-                                "--signing-key", str(key_path)], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    key, vport, gport, vehicle = _signed_vehicle_sim(tmp_path, 30)
     genuine_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     attacker_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
