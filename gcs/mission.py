@@ -360,11 +360,6 @@ class Mission:
         return (track is not None and self.vehicles[sysid].state == READY and track.armed
                 and _in_external_mode(track))
 
-    def streaming(self, sysid: int, track: VehicleTrack | None) -> bool:
-        """Whether setpoints go to this vehicle now."""
-        return (track is not None and self.phase in STREAMING_PHASES
-                and streams_setpoints(self.vehicles[sysid].state, track.profile))
-
     def why_out(self, sysid: int, track: VehicleTrack | None, now: float, stale_after_s: float) -> str:
         """Why a vehicle is not flying the formation now (for the summary and the log)."""
         vm = self.vehicles[sysid]
@@ -427,7 +422,8 @@ class Step:
     retry_s: float = 0.0  # resend this often while TEMPORARILY_REJECTED
 
 
-# PX4 takes off in AUTO.TAKEOFF, then switches to OFFBOARD (setpoints already streaming, > 2 Hz).
+# PX4 takes off in AUTO.TAKEOFF, then switches to OFFBOARD (setpoints already streaming: OFFBOARD needs
+# one newer than COM_OF_LOSS_T, and the ground station keeps them above PX4's 2 Hz).
 PX4_STEPS = (Step(TAKEOFF_CMD, _cmd_takeoff_px4, retry_s=ARM_RETRY_S), Step(ARMING, _cmd_arm, retry_s=ARM_RETRY_S),
              Step(CLIMBING, None, _at_altitude),
              Step(MODE_CMD, _cmd_mode, _mode_confirmed, MODE_RETRY_S))
