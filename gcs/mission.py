@@ -330,6 +330,11 @@ class Mission:
         step = _steps(t)[vm.step_index]
         if failed:
             outcome = failed[0].outcome
+            if outcome == "timed_out" and step.observed is not None and step.observed(self, t):
+                # A lossy link ate the ACKs, not the command: the vehicle shows it took effect.
+                vm.note(now, f"{step.state}: no ACK, but the vehicle shows it done")
+                self._begin_step(vm, t, now, runner, vm.step_index + 1)
+                return
             if outcome == "timed_out" and step.send is not None:
                 # Every retry of the endpoint went unanswered (a lossy link): these commands are
                 # idempotent, so send again; the phase timeout bounds how long we keep trying.
@@ -420,16 +425,32 @@ class Step:
     send: Callable | None  # commands sent on entering the step
     done_when: Callable | None = None  # besides every ACK accepted
     retry_s: float = 0.0  # resend this often while TEMPORARILY_REJECTED
+    observed: Callable | None = None  # the vehicle shows the command took effect: a lost ACK is no reason to resend
+
+
+def _armed(m: "Mission", t: VehicleTrack) -> bool:
+    return t.armed
+
+
+def _in_px4_takeoff(m: "Mission", t: VehicleTrack) -> bool:
+    return t.mode == "AUTO.TAKEOFF"
+
+
+def _lifting_off(m: "Mission", t: VehicleTrack) -> bool:
+    return t.armed and t.landed_state in (mavlink.MAV_LANDED_STATE_TAKEOFF, mavlink.MAV_LANDED_STATE_IN_AIR)
 
 
 # PX4 takes off in AUTO.TAKEOFF, then switches to OFFBOARD (setpoints already streaming: OFFBOARD needs
 # one newer than COM_OF_LOSS_T, and the ground station keeps them above PX4's 2 Hz).
-PX4_STEPS = (Step(TAKEOFF_CMD, _cmd_takeoff_px4, retry_s=ARM_RETRY_S), Step(ARMING, _cmd_arm, retry_s=ARM_RETRY_S),
+PX4_STEPS = (Step(TAKEOFF_CMD, _cmd_takeoff_px4, retry_s=ARM_RETRY_S, observed=_in_px4_takeoff),
+             Step(ARMING, _cmd_arm, retry_s=ARM_RETRY_S, observed=_armed),
              Step(CLIMBING, None, _at_altitude),
-             Step(MODE_CMD, _cmd_mode, _mode_confirmed, MODE_RETRY_S))
+             Step(MODE_CMD, _cmd_mode, _mode_confirmed, MODE_RETRY_S, observed=_mode_confirmed))
 # ArduPilot takes off from GUIDED, armed, with NAV_TAKEOFF (altitude above home).
-ARDUPILOT_STEPS = (Step(MODE_CMD, _cmd_mode, _mode_confirmed, MODE_RETRY_S), Step(ARMING, _cmd_arm),
-                   Step(TAKEOFF_CMD, _cmd_takeoff_ardupilot), Step(CLIMBING, None, _at_altitude))
+ARDUPILOT_STEPS = (Step(MODE_CMD, _cmd_mode, _mode_confirmed, MODE_RETRY_S, observed=_mode_confirmed),
+                   Step(ARMING, _cmd_arm, observed=_armed),
+                   Step(TAKEOFF_CMD, _cmd_takeoff_ardupilot, observed=_lifting_off),
+                   Step(CLIMBING, None, _at_altitude))
 STEP_STATES = {step.state for step in PX4_STEPS + ARDUPILOT_STEPS}
 
 

@@ -276,6 +276,25 @@ def test_takeoff_spools_up_slews_and_stays_on_ground_until_lift_off(rig):
     assert rig.msg("HEARTBEAT").system_status == mavlink.MAV_STATE_ACTIVE
 
 
+def test_a_repeated_takeoff_goes_on_where_the_first_one_is():
+    # A COMMAND_LONG retried because its ACK was lost reaches the vehicle again during the spool-up
+    # and the slew: _TakeOff::start only sets the target, the spool state and throttle go on.
+    lift_off_s = []
+    for repeats in (1, 4):
+        rig = ardupilot_rig()
+        assert rig.command(SET_MODE, CUSTOM, GUIDED).accepted
+        assert rig.command(ARM, 1, settle_s=1.0).accepted
+        t0 = rig.now()
+        for _ in range(repeats):  # every 0.3 s while still on the ground: accepted each time
+            assert rig.command(TAKEOFF, 0, 0, 0, 0, 0, 0, 5, settle_s=0.0).accepted
+            rig.run(0.3)
+        _run_until_airborne(rig, 3.0)
+        lift_off_s.append(rig.now() - t0)
+        rig.run(6.0)
+        assert rig.position()[2] == pytest.approx(-5.0, abs=0.2)
+    assert lift_off_s[1] == pytest.approx(lift_off_s[0], abs=0.05)  # not restarted by the repeats
+
+
 def _run_until_airborne(rig, limit_s):
     end = rig.now() + limit_s
     while rig.autopilot().profile.land_complete and rig.now() < end:

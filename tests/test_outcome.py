@@ -202,3 +202,19 @@ def test_gcs_refuses_vehicles_that_are_already_flying_before_arming_anything(tmp
     commands = {m.command for _, frame in read_tlog(tmp_path / "run" / "flight.tlog") for m in parser.feed(frame)
                 if m.get_type() == "COMMAND_LONG" and m.get_srcSystem() == 255}
     assert not commands & {400, 22, 176}, commands  # no arm, takeoff or mode command went out
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_lost_acks_do_not_stop_a_takeoff_the_vehicles_show_done(autopilot):
+    # A radio that loses the answers, not the commands: from the takeoff on, every
+    # COMMAND_ACK is lost. The vehicles take off, arm and switch mode all the same, and show it
+    # (HEARTBEAT mode and armed flag, landed state): the mission goes by what it sees.
+    from dataclasses import replace as _replace
+    base = load("scenarios/paper_4_circle.toml").with_overrides(duration_s=10.0)
+    scenario = base.with_overrides(
+        links={"default": {"downlink": {"model": "tests.faulty_acks:DropCommandAcks", "after_s": 0.5}},
+               "vehicle": {}},
+        mission=_replace(base.mission, autopilot=autopilot))
+    s = run_batch(scenario, write=False).summary
+    assert s["ended"] == "completed", (s["mission"]["abort_reason"], s["mission"]["vehicles"]["1"])
+    assert any("no ACK, but the vehicle shows it done" in text for _, text in s["mission"]["vehicles"]["1"])

@@ -263,6 +263,12 @@ class ArduPilotProfile(ProfileBase):
         if not math.isfinite(altitude_m) or int(altitude_m * 100) <= int(current_m * 100):
             return mavlink.MAV_RESULT_FAILED
         self._takeoff_alt_m = altitude_m
+        if self._taking_off:
+            # A repeat (a retry whose first ACK was lost): _TakeOff::start only sets the new target;
+            # the motors' spool state and the throttle slew go on where they are.
+            if self._spool_until_s is None:  # climbing already: to the new altitude above home
+                ap.takeoff_z_local = -altitude_m
+            return mavlink.MAV_RESULT_ACCEPTED
         self._taking_off = True
         self._spool_until_s = now + self.p("MOT_SPOOL_TIME")  # THROTTLE_UNLIMITED requested: spool up first
         self._idle_since_s = None  # the spool-up resets DISARM_DELAY's timer
