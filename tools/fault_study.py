@@ -196,8 +196,9 @@ r(t): the followers hold each other and stop tracking the reference. With failov
 station promotes a follower as soon as the leader's telemetry is 1 s old.
 
 Time to re-form: from the loss until the fresh vehicles' RMS error is back below 0.5 m for 5 s
-(0 when it never left that band). After the outage the old leader (held by PX4's offboard
-failsafe where its link failed) is asked back into OFFBOARD and flies to its slot.
+(0 when it never left that band). During the outage the old leader holds where its link failed
+(PX4's offboard failsafe: Position mode at once); when setpoints reach it again PX4 returns it to
+OFFBOARD by itself (failsafe.cpp: the user still means OFFBOARD) and it flies to its slot.
 
 | | followers' RMS error during the outage | time to re-form | old leader back in its slot after | RMS, last 30 s |
 | --- | --- | --- | --- | --- |
