@@ -60,6 +60,8 @@ class VehicleMission:
     step_index: int = 0
     last_stream_request_s: float = -math.inf
     stream_requests: int = 0
+    stream_queue: list = field(default_factory=list)  # (msg id, interval us) still to ask for, one at a time
+    streams_refused: bool = False  # a SET_MESSAGE_INTERVAL was not accepted
     was_external: bool = False  # last seen in OFFBOARD/GUIDED (leaving it uncommanded is a failsafe)
     was_armed: bool = False  # last seen armed (disarming uncommanded is a failsafe too)
     statustexts_seen: int = 0
@@ -273,15 +275,21 @@ class Mission:
             vm.pending = _cmd_mode(self, vm, t, now, runner)
 
     def _request_streams(self, vm: VehicleMission, t: VehicleTrack, now: float, runner) -> None:
-        """The telemetry the mission and the law fly on, at the scenario's rates."""
+        """The telemetry the mission and the law fly on, at the scenario's rates. One request at a
+        time: an ACK names only the command, so a second SET_MESSAGE_INTERVAL in flight to the same
+        vehicle would supersede the first (and its retries)."""
         vm.last_stream_request_s = now
         vm.stream_requests += 1
         attitude_us = 1e6 / self.rates.attitude_hz if self.rates.attitude_hz > 0 else -1
+        vm.stream_queue = [(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / self.rates.position_hz),
+                           (mavlink.MAVLINK_MSG_ID_ATTITUDE, attitude_us),
+                           (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 1e6 / EXTENDED_SYS_STATE_HZ)]
+        self._next_stream_request(vm, t, runner)
+
+    def _next_stream_request(self, vm: VehicleMission, t: VehicleTrack, runner) -> None:
+        msg_id, interval_us = vm.stream_queue.pop(0)
         vm.pending = [runner.command_long(t.system_id, t.component_id, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
-                                          [msg_id, us])
-                      for msg_id, us in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / self.rates.position_hz),
-                                         (mavlink.MAVLINK_MSG_ID_ATTITUDE, attitude_us),
-                                         (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 1e6 / EXTENDED_SYS_STATE_HZ))]
+                                          [msg_id, interval_us])]
 
     def _configure(self, vm: VehicleMission, t: VehicleTrack, now: float, runner, done: bool, failed: list) -> None:
         """Until its telemetry streams and its frame is known; then, in the takeoff phase, take off."""
@@ -290,20 +298,28 @@ class Mission:
             vm.last_mode_request_s = now
             for msg_id in (mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mavlink.MAVLINK_MSG_ID_HOME_POSITION):
                 runner.command_long(t.system_id, t.component_id, mavlink.MAV_CMD_REQUEST_MESSAGE, [msg_id])
-        if done and failed and t.profile == ARDUPILOT and vm.stream_requests == 1:
+        if not done:
+            return
+        if failed:
+            vm.streams_refused = True
+            vm.pending = []
+        if vm.stream_queue:
+            self._next_stream_request(vm, t, runner)
+            return
+        if vm.streams_refused and t.profile == ARDUPILOT and vm.stream_requests == 1:
             # An ArduPilot that refuses SET_MESSAGE_INTERVAL (older firmware): the legacy stream request.
             for stream, hz in ((mavlink.MAV_DATA_STREAM_POSITION, self.rates.position_hz),
                                (mavlink.MAV_DATA_STREAM_EXTRA1, self.rates.attitude_hz)):
                 runner.send(mavlink.MAVLink_request_data_stream_message(t.system_id, t.component_id, stream,
                                                                         int(hz), 1), t.system_id)
-            vm.pending = []  # asked once; the retries below go by SET_MESSAGE_INTERVAL again
+            vm.streams_refused = False  # asked once; the retries below go by SET_MESSAGE_INTERVAL again
         if not _has_position(t):
-            if done and now - vm.last_stream_request_s >= STREAM_RETRY_S:
+            if now - vm.last_stream_request_s >= STREAM_RETRY_S:
                 if vm.stream_requests == 1:
                     vm.note(now, "no LOCAL_POSITION_NED yet: requesting telemetry again")
                 self._request_streams(vm, t, now, runner)
             return
-        if self.phase != "takeoff" or not done or t.offset_ned_m is None:
+        if self.phase != "takeoff" or t.offset_ned_m is None:
             return
         if t.profile != ARDUPILOT and _home_amsl(t) is None:
             return  # PX4's takeoff altitude is AMSL: wait for GLOBAL_POSITION_INT / HOME_POSITION

@@ -19,8 +19,8 @@ from tests.helpers import free_consecutive_ports
 from tools.batch import run_batch
 
 ROOT = Path(__file__).resolve().parent.parent
-SET_POSITION_TARGET_LOCAL_NED, LOCAL_POSITION_NED, COMMAND_ACK = 84, 32, 77
-NAV_TAKEOFF = 22
+SET_POSITION_TARGET_LOCAL_NED, LOCAL_POSITION_NED, COMMAND_ACK, COMMAND_LONG = 84, 32, 77, 76
+NAV_TAKEOFF, SET_MESSAGE_INTERVAL = 22, 511
 
 
 def _ardupilot(duration_s: float, components=("gimbal",)):
@@ -44,6 +44,20 @@ def _first_setpoint_and_climb(tlog: Path, altitude_m: float) -> dict[int, tuple[
     return {s: (accepted.get(s), at_altitude.get(s), first_setpoint.get(s)) for s in first_setpoint}
 
 
+def _streamed_only_once_asked(tlog: Path) -> dict[int, tuple[int, int]]:
+    """Per sysid: the tlog positions (packet index, in the order the station sent and received) of
+    the first SET_MESSAGE_INTERVAL the station sent it and of its first LOCAL_POSITION_NED."""
+    parser = FrameParser()
+    asked, first_position = {}, {}
+    for k, (_, frame) in enumerate(read_tlog(tlog)):
+        for m in parser.feed(frame):
+            if m.get_msgId() == COMMAND_LONG and m.command == SET_MESSAGE_INTERVAL and m.get_srcSystem() == 255:
+                asked.setdefault(m.target_system, k)
+            elif m.get_msgId() == LOCAL_POSITION_NED:
+                first_position.setdefault(m.get_srcSystem(), k)
+    return {s: (asked.get(s), first_position[s]) for s in first_position}
+
+
 def test_ardupilot_fleet_with_gimbals_on_the_virtual_clock(tmp_path):
     result = run_batch(_ardupilot(20.0), tmp_path)
     s = result.summary
@@ -51,6 +65,9 @@ def test_ardupilot_fleet_with_gimbals_on_the_virtual_clock(tmp_path):
     for v in s["vehicles"]:
         assert [c["type"] for c in v["components"]] == ["GIMBAL"]
         assert any("GUIDED" in text for _, text in s["mission"]["vehicles"][str(v["sysid"])])
+    # ArduCopter's stream rates are zero until asked: nothing before the station's request.
+    for sysid, (asked, first_position) in _streamed_only_once_asked(tmp_path / "flight.tlog").items():
+        assert asked is not None and asked < first_position, sysid
     order = _first_setpoint_and_climb(tmp_path / "flight.tlog", 5.0)
     assert sorted(order) == [1, 2, 3, 4]
     for sysid, (takeoff_ok, at_altitude, first_setpoint) in order.items():
@@ -85,3 +102,5 @@ def test_gcs_flies_four_ardupilot_vehicles_over_tcp_with_gimbals(tmp_path):
     for sysid, (takeoff_ok, at_altitude, first_setpoint) in _first_setpoint_and_climb(tmp_path / "flight.tlog",
                                                                                        5.0).items():
         assert takeoff_ok < at_altitude <= first_setpoint, sysid
+    streams = _streamed_only_once_asked(tmp_path / "flight.tlog")
+    assert sorted(streams) == [1, 2, 3, 4] and all(asked < first for asked, first in streams.values())
