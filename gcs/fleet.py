@@ -109,6 +109,11 @@ class VehicleTrack:
     global_geo: tuple[float, float, float] | None = None
     rtt_s: float = math.nan  # last TIMESYNC round trip
     position_time_boot_ms: int = 0  # the vehicle's clock on the newest LOCAL_POSITION_NED
+    # The shortest step of that clock between two positions received since the mission last looked:
+    # the interval the vehicle sends at (loss makes some steps longer, never the shortest).
+    position_step_ms: float = math.inf
+    last_attitude_s: float = -math.inf
+    last_landed_state_s: float = -math.inf  # EXTENDED_SYS_STATE
     out_of_order: int = 0  # older positions that arrived after newer ones (dropped)
     rejected: Counter = field(default_factory=Counter)  # dropped messages by reason
     statustexts: deque = field(default_factory=lambda: deque(maxlen=20))
@@ -313,9 +318,12 @@ class Fleet:
         # A reordering link can deliver an older position after a newer one: keep the newest
         # (a jump back of more than 10 s is a reboot, not reordering).
         time_boot_ms = m.time_boot_ms
-        if 0 < t.position_time_boot_ms - time_boot_ms < 10_000:
+        step_ms = time_boot_ms - t.position_time_boot_ms
+        if -10_000 < step_ms < 0:
             t.out_of_order += 1
             return
+        if 0 < step_ms < t.position_step_ms:
+            t.position_step_ms = step_ms
         t.position_time_boot_ms = time_boot_ms
         t.position_local_ned_m = (x, y, z)
         t.velocity_ned_m_s = (vx, vy, vz)
@@ -327,9 +335,11 @@ class Fleet:
             t.rejected["ATTITUDE"] += 1
             return
         t.attitude_rpy_rad = (roll, pitch, yaw)
+        t.last_attitude_s = now
 
     def _extended_sys_state(self, t: VehicleTrack, m, now) -> None:
         t.landed_state = m.landed_state
+        t.last_landed_state_s = now
 
     def _global_position(self, t: VehicleTrack, m, now) -> None:
         if not _on_earth(m.lat, m.lon):

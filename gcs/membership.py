@@ -38,15 +38,7 @@ class FormationMembership:
         to it. why_out(k) explains vehicle k's absence (called only when it has just left)."""
         flying = np.asarray(flying, bool)
         if self._started:
-            dt = max(0.0, t_formation_s - self._last_t)
-            was = self._was
-            self.phase_s += dt
-            self.in_formation_s[was] += dt
-            count = int(was.sum())
-            if count == len(was):
-                self.fleet_s += dt
-            if count >= self._need:
-                self.held_s += dt
+            self._count_since_last(t_formation_s)
         self._last_t = t_formation_s
         if self._started:
             for k in np.flatnonzero(self._was != flying).tolist():
@@ -60,10 +52,27 @@ class FormationMembership:
                 self.left[k].append((round(t_formation_s, 3), why_out(k)))
         self._was = flying
 
+    def close(self, t_formation_s: float) -> None:
+        """The formation phase ended at `t_formation_s`: the last cycle's mask counts up to then."""
+        if self._started:
+            self._count_since_last(t_formation_s)
+
     @property
     def in_formation_now(self) -> np.ndarray:
         """The mask of the latest formation cycle (all False before the first)."""
         return self._was
+
+    def _count_since_last(self, t_formation_s: float) -> None:
+        dt = max(0.0, t_formation_s - self._last_t)
+        self._last_t = t_formation_s
+        was = self._was
+        self.phase_s += dt
+        self.in_formation_s[was] += dt
+        count = int(was.sum())
+        if count == len(was):
+            self.fleet_s += dt
+        if count >= self._need:
+            self.held_s += dt
 
     def flown(self, completed: bool) -> bool:
         return completed and self.phase_s > 0 and self.held_s >= self.min_held_share * self.phase_s

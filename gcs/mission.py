@@ -31,6 +31,11 @@ ALTITUDE_REACHED_M = 0.3
 MODE_RETRY_S = 2.0
 STREAM_RETRY_S = 2.0  # telemetry requested again this often until LOCAL_POSITION_NED arrives
 EXTENDED_SYS_STATE_HZ = 1.0  # landed state: the pre-flight check and landing
+LIFTED_OFF_M = 0.3  # this far above its origin a vehicle is off the ground
+OBSERVE_GRACE_S = 3.0  # a refused retry: how long to watch for the first attempt's effect
+TELEMETRY_CHECK_S = 5.0  # how often a flying vehicle's streams are held to the rates asked (longer than a
+                         # command's retries: a second SET_MESSAGE_INTERVAL in flight would supersede the first)
+SLOW_STREAM_FACTOR = 1.5  # LOCAL_POSITION_NED this much slower than asked is asked for again
 ARM_RETRY_S = 1.0  # arming (or a takeoff) TEMPORARILY_REJECTED is asked again this often
 HEARTBEAT_STALE_S = 2.5  # a mode heard longer ago than this is not known now (PX4's heartbeat timeout)
 ARDU_GUIDED = 4
@@ -53,7 +58,8 @@ class VehicleMission:
     hold_local_ned: list | None = None  # where it holds before formation: takeoff x, y at altitude
     last_mode_request_s: float = -math.inf
     last_step_send_s: float = -math.inf  # when the current step's commands were last sent
-    retried: bool = False  # a step was asked again after TEMPORARILY_REJECTED (noted once)
+    retried: bool = False  # the current step was asked again after TEMPORARILY_REJECTED (noted once)
+    observe_until_s: float | None = None  # a retry was refused: watching for the first attempt's effect until then
     events: list = field(default_factory=list)  # (t, text)
     rejoins: int = 0  # times it came back into the formation after leaving it
     away_since_s: float | None = None
@@ -61,7 +67,8 @@ class VehicleMission:
     last_stream_request_s: float = -math.inf
     stream_requests: int = 0
     stream_queue: list = field(default_factory=list)  # (msg id, interval us) still to ask for, one at a time
-    streams_refused: bool = False  # a SET_MESSAGE_INTERVAL was not accepted
+    streams_refused: bool = False  # a SET_MESSAGE_INTERVAL was refused (answered, not accepted)
+    stream_repairs: int = 0  # streams asked for again because they were not at the rate asked
     was_external: bool = False  # last seen in OFFBOARD/GUIDED (leaving it uncommanded is a failsafe)
     was_armed: bool = False  # last seen armed (disarming uncommanded is a failsafe too)
     statustexts_seen: int = 0
@@ -181,7 +188,9 @@ class Mission:
         """Notice a vehicle's own failsafe: it left OFFBOARD/GUIDED without being told to (we only
         ever command land), or it said so in a STATUSTEXT. Both are reported, once each."""
         if _in_external_mode(t):
-            vm.was_external = True
+            # Ours only once we asked for it: a disarmed PX4 shows OFFBOARD again after a landing
+            # (onDisarm), and the next run's NAV_TAKEOFF leaving it is no failsafe.
+            vm.was_external = vm.was_external or (t.armed and vm.state in (MODE_CMD, READY))
         elif vm.was_external and vm.state not in (LANDING, LANDED):
             vm.was_external = False
             self._failsafe(vm, now, "mode_change", mode=t.mode, armed=t.armed)
@@ -235,8 +244,10 @@ class Mission:
             self._configure(vm, t, now, runner, done, failed)
         elif vm.state in STEP_STATES:
             self._advance(vm, t, now, runner, done, failed)
+            self._keep_telemetry(vm, t, now, runner)
         elif vm.state == READY and self.phase == "formation":
             self._keep_in_formation(vm, t, now, runner, done)
+            self._keep_telemetry(vm, t, now, runner)
         elif vm.state == OUT and not t.armed and t.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND:
             vm.state = LANDED
             vm.note(now, "landed on its own: out of the formation")
@@ -291,6 +302,30 @@ class Mission:
         vm.pending = [runner.command_long(t.system_id, t.component_id, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
                                           [msg_id, interval_us])]
 
+    def _keep_telemetry(self, vm: VehicleMission, t: VehicleTrack, now: float, runner) -> None:
+        """Every TELEMETRY_CHECK_S: a stream that is not what was asked for (the request or all its
+        ACKs were lost on the way, or the vehicle rebooted) is asked for again, one at a time. PX4
+        streams LOCAL_POSITION_NED at 10 Hz unasked, so a lost request would otherwise leave the
+        formation law on a fifth of its data for the whole run; ArduCopter streams nothing."""
+        if now - vm.last_stream_request_s < TELEMETRY_CHECK_S:
+            return
+        vm.last_stream_request_s = now
+        step_ms, t.position_step_ms = t.position_step_ms, math.inf  # the shortest since the last look
+        rates = self.rates
+        if math.isfinite(step_ms) and step_ms > SLOW_STREAM_FACTOR * 1e3 / rates.position_hz:
+            msg_id, hz, what = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rates.position_hz, f"at {1e3 / step_ms:.0f} Hz"
+        elif rates.attitude_hz > 0 and now - t.last_attitude_s > TELEMETRY_CHECK_S:
+            msg_id, hz, what = mavlink.MAVLINK_MSG_ID_ATTITUDE, rates.attitude_hz, "not streaming"
+        elif now - t.last_landed_state_s > 2 * TELEMETRY_CHECK_S:
+            msg_id, hz, what = mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, EXTENDED_SYS_STATE_HZ, "not streaming"
+        else:
+            return
+        name = mavlink.mavlink_map[msg_id].msgname
+        vm.stream_repairs += 1
+        if vm.stream_repairs <= 3:
+            vm.note(now, f"{name} {what}, asked {hz:g} Hz: asking again")
+        runner.command_long(t.system_id, t.component_id, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, 1e6 / hz])
+
     def _configure(self, vm: VehicleMission, t: VehicleTrack, now: float, runner, done: bool, failed: list) -> None:
         """Until its telemetry streams and its frame is known; then, in the takeoff phase, take off."""
         if t.offset_ned_m is None and now - vm.last_mode_request_s > MODE_RETRY_S:
@@ -301,7 +336,8 @@ class Mission:
         if not done:
             return
         if failed:
-            vm.streams_refused = True
+            if failed[0].outcome != "timed_out":
+                vm.streams_refused = True  # unanswered ones are asked again once their stream shows it
             vm.pending = []
         if vm.stream_queue:
             self._next_stream_request(vm, t, runner)
@@ -338,6 +374,8 @@ class Mission:
         vm.state = step.state
         vm.pending = step.send(self, vm, t, now, runner) if step.send else []
         vm.last_step_send_s = now
+        vm.retried = False
+        vm.observe_until_s = None
         vm.note(now, step.state)
 
     def _advance(self, vm: VehicleMission, t: VehicleTrack, now: float, runner, done: bool, failed: list) -> None:
@@ -346,16 +384,25 @@ class Mission:
         step = _steps(t)[vm.step_index]
         if failed:
             outcome = failed[0].outcome
-            if outcome == "timed_out" and step.observed is not None and step.observed(self, t):
-                # A lossy link ate the ACKs, not the command: the vehicle shows it took effect.
-                vm.note(now, f"{step.state}: no ACK, but the vehicle shows it done")
+            if step.observed is not None and step.observed(self, t):
+                # The vehicle shows the command took effect: a lossy link ate its ACKs, or a retry
+                # arrived after it did (ArduCopter answers a second NAV_TAKEOFF FAILED once airborne).
+                vm.note(now, f"{step.state}: {outcome.replace('_', ' ')}, but the vehicle shows it done")
                 self._begin_step(vm, t, now, runner, vm.step_index + 1)
                 return
+            if step.observed is not None and outcome != "timed_out" and failed[0].attempts > 1:
+                # A retry was refused: the first attempt may have worked with its ACK lost. Watch a
+                # while for its effect before calling the step failed.
+                if vm.observe_until_s is None:
+                    vm.observe_until_s = now + OBSERVE_GRACE_S
+                if now < vm.observe_until_s:
+                    return
             if outcome == "timed_out" and step.send is not None:
                 # Every retry of the endpoint went unanswered (a lossy link): these commands are
                 # idempotent, so send again; the phase timeout bounds how long we keep trying.
                 vm.note(now, f"{step.state}: no ACK after {failed[0].attempts} attempts, sending again")
                 vm.pending = step.send(self, vm, t, now, runner)
+                vm.last_step_send_s = now
                 return
             if step.retry_s and outcome == "temporarily_rejected":
                 # PX4's word for "not now" (a mode before its setpoint, arming before it heard us):
@@ -381,7 +428,7 @@ class Mission:
         return (track is not None and self.vehicles[sysid].state == READY and track.armed
                 and _in_external_mode(track))
 
-    def why_out(self, sysid: int, track: VehicleTrack | None, now: float, stale_after_s: float) -> str:
+    def why_out(self, sysid: int, track: VehicleTrack | None, now: float) -> str:
         """Why a vehicle is not flying the formation now (for the summary and the log)."""
         vm = self.vehicles[sysid]
         if track is None:
@@ -453,7 +500,9 @@ def _in_px4_takeoff(m: "Mission", t: VehicleTrack) -> bool:
 
 
 def _lifting_off(m: "Mission", t: VehicleTrack) -> bool:
-    return t.armed and t.landed_state in (mavlink.MAV_LANDED_STATE_TAKEOFF, mavlink.MAV_LANDED_STATE_IN_AIR)
+    """Armed and leaving the ground, by its landed state or (that stream lost) its height."""
+    return t.armed and (t.landed_state in (mavlink.MAV_LANDED_STATE_TAKEOFF, mavlink.MAV_LANDED_STATE_IN_AIR)
+                        or t.position_local_ned_m[2] < -LIFTED_OFF_M)
 
 
 # PX4 takes off in AUTO.TAKEOFF, then switches to OFFBOARD (setpoints already streaming: OFFBOARD needs

@@ -85,7 +85,10 @@ class GroundStation:
             return
         now = self.scheduler.time()
         self.cycles += 1
+        was_formation = self.mission.phase == "formation"
         self.mission.step(now, self.fleet, self.runner_of, self.scenario.duration_s)
+        if was_formation and self.mission.phase != "formation":
+            self.membership.close(now - self.mission.formation_start_s)  # the phase ended at this cycle
         p, v, z, age = self.fleet.snapshot(self.sysids, now)
         if self.mission.phase == "formation":
             self._formation(p, v, age)
@@ -148,7 +151,7 @@ class GroundStation:
             if now - vehicles[sysids[k]].last_heartbeat_s > HEARTBEAT_STALE_S:
                 in_formation[k] = False  # its mode is not known now (after an outage, say)
         self.membership.update(t_formation_s, in_formation,
-                               lambda k: mission.why_out(sysids[k], vehicles.get(sysids[k]), now, stale_s))
+                               lambda k: mission.why_out(sysids[k], vehicles.get(sysids[k]), now))
 
     def _send_timesync(self, now: float) -> None:
         """TIMESYNC requests (tc1 = 0, ts1 = our clock): the answers give each link's round trip."""

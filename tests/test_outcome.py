@@ -217,4 +217,4 @@ def test_lost_acks_do_not_stop_a_takeoff_the_vehicles_show_done(autopilot):
         mission=_replace(base.mission, autopilot=autopilot))
     s = run_batch(scenario, write=False).summary
     assert s["ended"] == "completed", (s["mission"]["abort_reason"], s["mission"]["vehicles"]["1"])
-    assert any("no ACK, but the vehicle shows it done" in text for _, text in s["mission"]["vehicles"]["1"])
+    assert any("timed out, but the vehicle shows it done" in text for _, text in s["mission"]["vehicles"]["1"])
