@@ -127,7 +127,7 @@ class RealtimeRun:
             station.on_cycle.extend(self.on_cycle)
             station.on_cycle.append(self._flusher(recorder, tlog, pcap))
             station.on_cycle.append(lambda st, now: st.mission.finished and finished.set())
-            for sig in LANDING_SIGNALS:
+            for sig in eventloop.stop_signals(LANDING_SIGNALS):  # not SIGHUP under nohup
                 loop.add_signal_handler(sig, self._interrupt, sig)
             eventloop.freeze_heap()
             station.start()

@@ -49,3 +49,10 @@ def freeze_heap() -> None:
     later collections; what the run allocates is still collected as usual."""
     gc.collect()
     gc.freeze()
+
+
+def stop_signals(wanted) -> list:
+    """The signals of `wanted` to handle: all but those this process was started ignoring (`nohup`
+    starts it with SIGHUP ignored, and a handler would undo what the operator asked for)."""
+    import signal
+    return [sig for sig in wanted if signal.getsignal(sig) is not signal.SIG_IGN]

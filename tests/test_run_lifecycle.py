@@ -275,3 +275,39 @@ def test_kill_9_of_formation_run_takes_its_vehicle_sim_along(tmp_path):
         if sim_pid is not None and not wait_gone(sim_pid, 0):
             os.kill(sim_pid, signal.SIGKILL)
     assert sim_gone, f"vehicle-sim (pid {sim_pid}) outlived its formation run by more than 10 s"
+
+
+def _ignore_sighup() -> None:
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)  # what nohup does before it execs the command
+
+
+def test_nohup_keeps_vehicle_sim_and_gcs_running_through_a_hang_up(tmp_path):
+    # Started under nohup, a hang-up is what the operator asked to survive: neither the simulator
+    # nor the ground station may install a SIGHUP handler over the inherited SIG_IGN.
+    gcs_port, vehicle_port = ports()
+    vehicles = subprocess.Popen([sys.executable, "-m", "vehicle_sim", "--count", "4", "--gcs-port", str(gcs_port),
+                                 "--vehicle-port", str(vehicle_port), "--spawn", "0,2;-2,0;0,-2;2,0",
+                                 "--duration", "60"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, preexec_fn=_ignore_sighup)
+    gcs = None
+    try:
+        assert "vehicle-sim: 4 px4 vehicles" in vehicles.stdout.readline()  # up, handlers installed
+        conns = [a for k in range(4) for a in ("--connect", f"udpin:127.0.0.1:{gcs_port + k}")]
+        gcs = subprocess.Popen([sys.executable, "-m", "gcs", str(fast_scenario(tmp_path)), "--out", str(tmp_path / "run"),
+                                "--no-dashboard", "--duration", "4", *conns], cwd=ROOT, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, preexec_fn=_ignore_sighup)
+        for line in gcs.stdout:
+            if "phase takeoff" in line:
+                break
+        vehicles.send_signal(signal.SIGHUP)
+        gcs.send_signal(signal.SIGHUP)
+        out, err = gcs.communicate(timeout=60)  # flies its formation and lands as if nothing happened
+        assert gcs.returncode == 0, out[-2000:] + err[-2000:]
+        assert vehicles.poll() is None  # still serving
+        summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+        assert summary["ended"] == "completed" and "interrupted" not in summary
+    finally:
+        if gcs is not None and gcs.poll() is None:
+            gcs.kill()
+        vehicles.terminate()
+        vehicles.communicate(timeout=10)

@@ -188,7 +188,7 @@ async def run(args) -> int:
         print(f"vehicle-sim: {args.count} {args.autopilot} vehicles, sysids {args.first_index + 1}.."
               f"{args.first_index + args.count}, {where}{signed}", flush=True)
     stop = asyncio.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+    for sig in eventloop.stop_signals((signal.SIGINT, signal.SIGTERM, signal.SIGHUP)):  # not SIGHUP under nohup
         loop.add_signal_handler(sig, stop.set)
     if args.duration:
         loop.call_later(args.duration, stop.set)
