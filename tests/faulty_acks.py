@@ -17,3 +17,20 @@ class DropCommandAcks:
             self.dropped += 1
             return []
         return [(now, datagram)]
+
+
+COMMAND_LONG, SET_MESSAGE_INTERVAL = 76, 511
+
+
+class DropStreamRequests:
+    """Loses every SET_MESSAGE_INTERVAL (COMMAND_LONG 511) sent before `until_s`; the rest passes at once."""
+
+    def __init__(self, until_s: float) -> None:
+        self.until_s = until_s
+
+    def transmit(self, datagram: bytes, now: float, rng) -> list:
+        if now < self.until_s and datagram[:1] == b"\xfd" and len(datagram) >= 40 \
+                and int.from_bytes(datagram[7:10], "little") == COMMAND_LONG \
+                and int.from_bytes(datagram[38:40], "little") == SET_MESSAGE_INTERVAL:
+            return []
+        return [(now, datagram)]

@@ -218,3 +218,18 @@ def test_lost_acks_do_not_stop_a_takeoff_the_vehicles_show_done(autopilot):
     s = run_batch(scenario, write=False).summary
     assert s["ended"] == "completed", (s["mission"]["abort_reason"], s["mission"]["vehicles"]["1"])
     assert any("timed out, but the vehicle shows it done" in text for _, text in s["mission"]["vehicles"]["1"])
+
+
+def test_a_stream_request_that_never_arrived_is_asked_again_once_the_stream_shows_it():
+    # Every SET_MESSAGE_INTERVAL of the first 6 s is lost (a radio that drops them): PX4 keeps its
+    # unasked 10 Hz LOCAL_POSITION_NED. The station sees the 100 ms steps of the vehicle's clock and
+    # asks again; the formation flies on 50 Hz positions.
+    base = load("scenarios/paper_4_circle.toml").with_overrides(duration_s=15.0)
+    scenario = base.with_overrides(links={"default": {"uplink": {"model": "tests.faulty_acks:DropStreamRequests",
+                                                                 "until_s": 6.0}}, "vehicle": {}})
+    result = run_batch(scenario, write=False)
+    assert result.summary["ended"] == "completed"
+    assert [ep.streams.interval_s(32) for ep in result.host.endpoints] == [pytest.approx(0.02)] * 4
+    for vm in result.station.mission.vehicles.values():
+        assert any(text.startswith("LOCAL_POSITION_NED at ") and text.endswith(" Hz, asked 50 Hz: asking again")
+                   for _, text in vm.events), vm.events
