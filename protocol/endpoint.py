@@ -261,8 +261,14 @@ class Endpoint:
             self._rebuild_broadcast()
 
     def remove_remote(self, address: Address) -> None:
-        """A fixed destination went away (a TCP client hung up): broadcasts stop going there."""
-        if address in self._remotes:
+        """A destination went away (a TCP client hung up): nothing goes there any more, neither
+        broadcasts nor replies to the systems last heard there (they take a route again when heard)."""
+        gone = [sysid for sysid, route in self._routes.items() if route == address]
+        for sysid in gone:
+            del self._routes[sysid]
+            self._route_heard_s.pop(sysid, None)
+            self._route_by_other.discard(sysid)
+        if address in self._remotes or gone:
             self._remotes = tuple(a for a in self._remotes if a != address)
             self._rebuild_broadcast()
 

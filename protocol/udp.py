@@ -29,6 +29,8 @@ from .runner import (Address, EndpointRunner, LinkPath, MessagesHandler, PacketL
                      SharedLinkRunner)
 
 TCP_RECONNECT_S = 1.0
+CLIENT_BUFFER_BYTES = 256 << 10
+"""tcpin: unsent bytes kept for one client before its frames are dropped (a few seconds of telemetry)."""
 
 
 DRAIN_MAX_DATAGRAMS = 64
@@ -148,6 +150,8 @@ class _SocketLink:
                                 self.run_start_s)
         self.local_address: tuple[str, int] | None = None
         self._clients: dict[Address, asyncio.Transport] = {}  # tcpin: connected clients by peer address
+        self._reconnect_task: asyncio.Task | None = None
+        self.client_frames_dropped = 0  # tcpin: frames not queued for a client that stopped reading
         self._server: asyncio.AbstractServer | None = None
 
     async def _open(self) -> None:
@@ -205,7 +209,7 @@ class _SocketLink:
             except OSError:
                 self._tcp_lost()
 
-        self.loop.create_task(attempt())
+        self._reconnect_task = self.loop.create_task(attempt())  # kept: the loop holds tasks only weakly
 
     # datagram plumbing: receiver -> out_path -> socket; socket -> in_path -> receiver
     def _transmit(self, data: bytes, dst: Address) -> None:
@@ -229,6 +233,11 @@ class _SocketLink:
             client = self._clients.get(dst)
             if client is None or client.is_closing():
                 return False  # that client hung up
+            if client.get_write_buffer_size() > CLIENT_BUFFER_BYTES:
+                # A client that stopped reading (a suspended MAVProxy): lose what it cannot take, as
+                # a radio would, instead of buffering 50 Hz telemetry without end.
+                self.client_frames_dropped += 1
+                return False
             client.write(data)
             return True
         try:

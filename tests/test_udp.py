@@ -802,3 +802,52 @@ def test_tlog_and_pcap_recorded_by_the_real_driver(tmp_path, read_with_mavutil):
 
 def _epoch_offset(loop: asyncio.AbstractEventLoop) -> float:
     return time.time() - loop.time()  # loop time -> UNIX time, as the driver computes it
+
+
+# --- the TCP server link (tcpin: ArduPilot SITL's SERIAL0) ------------------------------------
+
+@realtime_test(timeout_s=30.0)
+async def test_tcp_server_serves_clients_forgets_those_that_hang_up_and_drops_for_one_that_stops_reading():
+    loop = asyncio.get_running_loop()
+    vehicle_ep = Endpoint(vehicle_config(), loop.time())
+    # A fast stream of a large message: a client that stops reading fills its buffer in seconds.
+    vehicle_ep.register_stream(mavlink.MAVLINK_MSG_ID_STATUSTEXT,
+                               lambda now: mavlink.MAVLink_statustext_message(6, b"x" * 50), 0.001, loop.time())
+    async with Links() as links:
+        server = await links.open("tcpin:127.0.0.1:0", vehicle_ep)
+        port = server.local_address[1]
+        # A reading client hears the vehicle at once, before it says anything (it is a destination).
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        parser_ep = Endpoint(gcs_config(heartbeat_interval_s=None), loop.time())
+        data = await asyncio.wait_for(reader.read(4096), WAIT_S)
+        assert any(m.get_type() in ("HEARTBEAT", "STATUSTEXT")
+                   for m in parser_ep.receive_bytes(data, "vehicle", loop.time()))
+        peer = writer.get_extra_info("sockname")[:2]
+        # It speaks (the vehicle learns a route to 255 there), then hangs up: routes and broadcasts forget it.
+        writer.write(new_mav(255, 190).heartbeat_encode(6, 8, 0, 0, 4).pack(new_mav(255, 190)))
+        await writer.drain()
+        deadline = loop.time() + WAIT_S
+        while vehicle_ep.address_of(255) != peer and loop.time() < deadline:
+            await asyncio.sleep(0.01)
+        assert vehicle_ep.address_of(255) == peer
+        writer.close()
+        deadline = loop.time() + WAIT_S
+        while peer in vehicle_ep.destinations() and loop.time() < deadline:
+            await asyncio.sleep(0.01)
+        assert vehicle_ep.address_of(255) is None and peer not in vehicle_ep.destinations()
+        # A client that connects and never reads: what it cannot take is dropped, not buffered.
+        stuck = socket.create_connection(("127.0.0.1", port))
+        stuck.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        try:
+            deadline = loop.time() + WAIT_S
+            while not server._clients and loop.time() < deadline:
+                await asyncio.sleep(0.01)
+            (client,) = server._clients.values()
+            client.get_extra_info("socket").setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)  # kernel: no slack
+            deadline = loop.time() + 15.0
+            while server.client_frames_dropped == 0 and loop.time() < deadline:
+                await asyncio.sleep(0.05)
+            assert server.client_frames_dropped > 0
+            assert client.get_write_buffer_size() <= udp.CLIENT_BUFFER_BYTES + 300
+        finally:
+            stuck.close()
