@@ -24,7 +24,8 @@ vehicle's sysid or their own; they are kept as `ComponentTrack`s (`Fleet.compone
 `track.components`), never as vehicles, and their address never binds or rebinds a vehicle.
 
 With signing on, frames accepted only because their message is allowed unsigned (RADIO_STATUS)
-reach their handler and nothing else: they discover nothing, bind nothing and are not liveness.
+are unauthenticated claims: the fleet takes no vehicle state from them (no discovery, binding,
+liveness, mode or telemetry), whatever the allow-list holds.
 """
 from __future__ import annotations
 
@@ -219,6 +220,8 @@ class Fleet:
         now = self.clock.time()
         vehicles, dispatch = self.vehicles, self._dispatch
         for m in msgs:
+            if accepted_unsigned(m):
+                continue  # allowed unsigned (RADIO_STATUS): unauthenticated, so no vehicle state from it
             entry = dispatch.get(m.__class__)
             handler, heartbeat = entry if entry is not None else self._dispatch_of(m)
             header = m._header
@@ -229,8 +232,6 @@ class Fleet:
                     self._component(sysid, compid, m, source, now)  # a camera, a gimbal, another GCS...
                     continue
                 if track is None:
-                    if accepted_unsigned(m):
-                        continue  # unauthenticated: discovers nothing
                     track = self._discover(sysid, m, runner, source, now)  # a vehicle is its autopilot
                 elif compid != track.component_id:
                     self._component(sysid, compid, m, source, now)  # a second autopilot on one sysid
@@ -238,16 +239,13 @@ class Fleet:
             elif track is None or compid != track.component_id:
                 continue  # not from a vehicle's autopilot: its telemetry is not the vehicle's
             if source is not None and source != track.address:
-                if accepted_unsigned(m):
-                    continue  # unauthenticated: binds nothing, and is not the vehicle's data
                 if now - track.last_heard_s < REBIND_AFTER_S:
                     self._report_duplicate(track, source)
                     track.rejected["duplicate_sysid"] += 1
                     continue
                 track.address = source  # its old address went silent: it moved (reconnected)
                 track.runner = runner if runner is not None else track.runner
-            if not accepted_unsigned(m):
-                track.last_heard_s = now
+            track.last_heard_s = now
             if handler is not None:
                 handler(track, m, now)
 
@@ -269,8 +267,6 @@ class Fleet:
 
     def _component(self, sysid: int, compid: int, hb, source, now: float) -> None:
         """Keep a non-autopilot component's record (what it is, where from, when last heard)."""
-        if accepted_unsigned(hb):
-            return  # unauthenticated: not even a component record
         known = self.components.get(sysid)
         component = known.get(compid) if known is not None else None
         if component is None:

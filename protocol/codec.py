@@ -35,6 +35,9 @@ from . import fastcodec
 # pymavlink reads MAV_IGNORE_CRC from the environment at import; a stray variable must not turn
 # CRC checking off for our endpoints.
 mavlink.MAVLINK_IGNORE_CRC = 0
+# The mark protocol.signing.accepted_unsigned reads: False unless a parser set it on a message (a
+# class attribute, so that reading it on the usual message costs no failed lookup).
+mavlink.MAVLink_message._accepted_unsigned = False
 
 MAGIC_V1 = 0xFE
 MAGIC_V2 = 0xFD
