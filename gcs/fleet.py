@@ -46,6 +46,8 @@ PX4, ARDUPILOT, UNKNOWN = "px4", "ardupilot", "unknown"
 REBIND_AFTER_S = 3.0
 MAX_LOCAL_M = 1e5  # beyond 100 km of its own origin a reported position is garbage
 MAX_SPEED_M_S = 1e3
+STATUSTEXT_CHUNK_CHARS = 50  # STATUSTEXT.text's length: a chunk this long is not the last
+MAX_CHUNKED_TEXTS = 8  # texts being reassembled per vehicle
 MAX_COMPONENTS = 1024  # component records kept: spoofed sysids/compids must not grow memory without end
 
 
@@ -119,6 +121,7 @@ class VehicleTrack:
     rejected: Counter = field(default_factory=Counter)  # dropped messages by reason
     statustexts: deque = field(default_factory=lambda: deque(maxlen=20))
     statustexts_received: int = 0  # all ever received (the deque keeps the latest)
+    statustext_chunks: dict = field(default_factory=dict)  # id -> {chunk_seq: text}: long texts being reassembled
     mode_history: deque = field(default_factory=lambda: deque(maxlen=64))  # (t, mode name), latest changes
     components: dict = field(default_factory=dict)  # compid -> ComponentTrack: the system's other components
 
@@ -364,7 +367,21 @@ class Fleet:
             t.offset_source = "gps_origin"
 
     def _statustext(self, t: VehicleTrack, m, now) -> None:
-        t.statustexts.append((now, m.severity, m.text))
+        """A text longer than one STATUSTEXT comes in chunks with one id (chunk_seq 0, 1, ...; the
+        last one shorter than 50 characters): kept whole once its last chunk arrives."""
+        text, chunk_id = m.text, m.id
+        if chunk_id:
+            parts = t.statustext_chunks.get(chunk_id)
+            if parts is None:
+                if len(t.statustext_chunks) >= MAX_CHUNKED_TEXTS:  # the last chunk of the oldest was lost
+                    t.statustext_chunks.pop(next(iter(t.statustext_chunks)))
+                parts = t.statustext_chunks[chunk_id] = {}
+            parts[m.chunk_seq] = text
+            if len(text) >= STATUSTEXT_CHUNK_CHARS:
+                return  # more to come
+            del t.statustext_chunks[chunk_id]
+            text = "".join(parts.get(k, "…") for k in range(max(parts) + 1))  # a lost chunk shows as …
+        t.statustexts.append((now, m.severity, text))
         t.statustexts_received += 1
 
     def _timesync(self, t: VehicleTrack, m, now) -> None:

@@ -222,3 +222,24 @@ def test_vehicle_sim_components_over_udp():
     assert heartbeats == {(2, 1): (mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4),
                           (2, 100): (mavlink.MAV_TYPE_CAMERA, mavlink.MAV_AUTOPILOT_INVALID),
                           (2, 191): (mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID)}
+
+
+def test_a_long_statustext_in_chunks_is_kept_whole():
+    # PX4 and ArduPilot (and our profiles) send a text longer than 50 characters in chunks with one id.
+    feed = Feed()
+    feed.autopilot_armed_offboard()
+    text = "Arming denied: Resolve system health failures first, then try again please"  # 74 characters
+    chunks = [text[k:k + 50].encode() for k in range(0, len(text), 50)]
+    for seq, chunk in enumerate(chunks):
+        feed.send(1, 1, mavlink.MAVLink_statustext_message(4, chunk, 7, seq))
+    feed.send(1, 1, mavlink.MAVLink_statustext_message(6, b"Armed", 0, 0))
+    exactly_100 = "x" * 100  # two full chunks and an empty last one
+    for seq, chunk in enumerate([exactly_100[:50], exactly_100[50:], ""]):
+        feed.send(1, 1, mavlink.MAVLink_statustext_message(4, chunk.encode(), 8, seq))
+    lost_middle = ["a" * 50, "b" * 50, "c"]
+    for seq, chunk in enumerate(lost_middle):
+        if seq != 1:
+            feed.send(1, 1, mavlink.MAVLink_statustext_message(4, chunk.encode(), 9, seq))
+    track = feed.fleet.vehicles[1]
+    assert [t for _, _, t in track.statustexts] == [text, "Armed", exactly_100, "a" * 50 + "…" + "c"]
+    assert track.statustexts_received == 4 and track.statustext_chunks == {}
