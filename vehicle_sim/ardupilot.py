@@ -48,7 +48,8 @@ import numpy as np
 from protocol.codec import mavlink
 from protocol.params import C_CAST, INT32, REAL32, ParamSpec
 
-from .autopilot import NAV_ALTHOLD, NAV_EXTERNAL, NAV_HOLD, NAV_IDLE, NAV_LAND, NAV_RTL, NAV_TAKEOFF, NO_ACK
+from .autopilot import (FORCE_DISARM_MAGIC, NAV_ALTHOLD, NAV_EXTERNAL, NAV_HOLD, NAV_IDLE, NAV_LAND, NAV_RTL,
+                        NAV_TAKEOFF, NO_ACK)
 from .profile_base import ProfileBase
 from .setpoints import Setpoint, in_local_frame, parse_local_ned_ardupilot
 
@@ -72,7 +73,6 @@ _GUIDED_FLAG_MODES = {AUTO, RTL, LOITER, AVOID_ADSB, FOLLOW, GUIDED, CIRCLE, POS
 _TAKEOFF_MODES = {GUIDED, LOITER, POSHOLD}  # has_user_takeoff(), whatever param3 says
 _TAKEOFF_MODES_NO_NAV = {ALT_HOLD, SPORT, FLOWHOLD}  # only with param3 != 0 ("need not navigate")
 FS_GCS_ACTIONS = {1: "rtl", 2: "rtl", 3: "rtl", 4: "land", 5: "land", 6: "rtl", 7: "brake"}
-FORCE_DISARM_MAGIC = 21196
 
 # REQUEST_DATA_STREAM groups (GCS_MAVLink_Copter.cpp all_stream_entries) -> the messages we produce in each.
 DATA_STREAMS = {

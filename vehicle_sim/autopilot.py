@@ -33,7 +33,6 @@ from .setpoints import Setpoint
 NAV_IDLE, NAV_TAKEOFF, NAV_HOLD, NAV_EXTERNAL, NAV_LAND, NAV_RTL = "idle", "takeoff", "hold", "external", "land", "rtl"
 NAV_ALTHOLD = "althold"
 
-LANDED_CONFIRM_S = 0.3  # ground contact this long = landed (PX4's land detector; profiles may differ)
 TAKEOFF_DONE_M = 0.2  # within this of the takeoff altitude = takeoff complete
 RTL_ARRIVED_M = 0.5
 FORCE_DISARM_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: disarm even in flight

@@ -164,7 +164,7 @@ async def run(args) -> int:
                 host.add_runner(shared.add(ep, ap.on_messages, timers=False))
         elif args.tcp:
             for k, (ep, ap) in enumerate(zip(host.endpoints, host.autopilots)):
-                port = layout.tcp_port(host.index_of(k) - args.first_index, args.tcp_port)
+                port = layout.tcp_port(host.index_of(k), args.tcp_port)  # by fleet index, as the UDP layout
                 link = await open_link(f"tcpin:{args.bind_host}:{port}", ep, ap.on_messages, timers=False)
                 links.append(link)
                 host.add_runner(link.runner)

@@ -49,7 +49,7 @@ from protocol import modes as m
 from protocol.codec import mavlink
 from protocol.params import BYTEWISE, INT32, REAL32, ParamSpec
 
-from .autopilot import NAV_ALTHOLD, NAV_EXTERNAL, NAV_HOLD, NAV_IDLE, NAV_LAND, NAV_RTL, NO_ACK
+from .autopilot import FORCE_DISARM_MAGIC, NAV_ALTHOLD, NAV_EXTERNAL, NAV_HOLD, NAV_IDLE, NAV_LAND, NAV_RTL, NO_ACK
 from .profile_base import ProfileBase
 from .setpoints import in_local_frame, parse_local_ned, whole_vectors
 
@@ -84,7 +84,6 @@ _FALLBACK_COUNTERS = {POSCTL: "position", ALTCTL: "altitude", STAB: "stabilized"
 DLL_ACTIONS = {1: "hold", 2: "rtl", 3: "land", 5: "terminate", 6: "disarm"}  # 4 is not a valid value
 _DLL_MODES = {"hold": LOITER, "rtl": RTL, "land": LAND}
 
-FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2
 _ANY_SYSTEM_COMMANDS = (mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION)
 _SETPOINT_FRAMES = (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_NED)
 _DISARMED_BY = {"command": "external command", "landing": "landing", "preflight": "auto preflight disarming",
@@ -306,7 +305,7 @@ class PX4Profile(ProfileBase):
         if action not in (0, 1):
             ap.say(mavlink.MAV_SEVERITY_CRITICAL, f"Unsupported ARM_DISARM param: {cmd.param1:.3f}")
             return NO_ACK  # cmd_result stays UNSUPPORTED, which Commander does not answer
-        forced = lround(cmd.param2) == FORCE_MAGIC
+        forced = lround(cmd.param2) == FORCE_DISARM_MAGIC
         if action == 1:
             if ap.armed:
                 return mavlink.MAV_RESULT_ACCEPTED
@@ -351,10 +350,6 @@ class PX4Profile(ProfileBase):
         if cmd.target_system == self.ap.system_id or cmd.command in _ANY_SYSTEM_COMMANDS:
             return None
         return mavlink.MAV_RESULT_FAILED
-
-    def cmd_capabilities(self, cmd, now: float) -> int:
-        self.ap._send(self.ap.autopilot_version(now), cmd.get_srcSystem())
-        return mavlink.MAV_RESULT_ACCEPTED
 
     def stream_command(self, cmd, now: float):
         ep, command = self.ap.ep, cmd.command
