@@ -25,7 +25,7 @@ class FormationMembership:
         self.in_formation_s = np.zeros(n)  # per vehicle
         self.fleet_s = 0.0  # every vehicle in it
         self.held_s = 0.0  # the formation existed: at least two in it (one for a fleet of one)
-        self.phase_s = 0.0  # formation cycles counted
+        self.phase_s = 0.0  # formation phase time counted so far
         self.left: list[list[tuple[float, str]]] = [[] for _ in range(n)]  # (formation t, why)
         self.rejoined: list[list[float]] = [[] for _ in range(n)]
         self._was = np.zeros(n, bool)
@@ -39,15 +39,13 @@ class FormationMembership:
         flying = np.asarray(flying, bool)
         if self._started:
             self._count_since_last(t_formation_s)
-        self._last_t = t_formation_s
-        if self._started:
             for k in np.flatnonzero(self._was != flying).tolist():
                 if flying[k]:
                     self.rejoined[k].append(round(t_formation_s, 3))
                 else:
                     self.left[k].append((round(t_formation_s, 3), why_out(k)))
         else:
-            self._started = True
+            self._started, self._last_t = True, t_formation_s
             for k in np.flatnonzero(~flying).tolist():  # out from the first cycle
                 self.left[k].append((round(t_formation_s, 3), why_out(k)))
         self._was = flying
