@@ -34,7 +34,7 @@ batch: $(VENV)/.installed
 test: $(VENV)/.installed system-deps
 	$(PY) -m pytest -q
 
-# Every benchmark against its baseline, ~4 minutes (tools/bench_suite.py; `formation bench --help`).
+# Every benchmark against its baseline, ~4 minutes (tools/bench/suite.py; `formation bench --help`).
 bench: $(VENV)/.installed
 	$(VENV)/bin/formation bench
 

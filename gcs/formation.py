@@ -390,7 +390,7 @@ def neighbor_sets(p_ne_m: np.ndarray, biases: np.ndarray, params: LawParams,
     if method == "kdtree":
         # Pairs come as (i, j) with i < j in sub's numbering; idx is increasing, so also globally.
         # A sliding-midpoint tree with small leaves builds and answers fastest for a few neighbours each
-        # (about 2x the default at N = 1000; tools/bench_formation.py).
+        # (about 2x the default at N = 1000; tools/bench/formation.py).
         tree = cKDTree(sub, leafsize=8, balanced_tree=False, compact_nodes=False)
         local = tree.query_pairs(radius * (1.0 + _KDTREE_RADIUS_SLACK), output_type="ndarray")
         li, lj = local[:, 0], local[:, 1]

@@ -59,7 +59,7 @@ def _scalar_only(cls) -> bool:
 
 
 # MAVFORMATION_CODEC=pymavlink sends every message through pymavlink: the baseline the batch
-# benchmark measures this module against (tools/bench_batch.py), and a way to rule it out.
+# benchmark measures this module against (tools/bench/batch.py), and a way to rule it out.
 _DISABLED = os.environ.get("MAVFORMATION_CODEC", "") == "pymavlink"
 LAYOUTS: dict[int, _Layout] = {} if _DISABLED else {
     cls.id: _Layout(cls) for cls in mavlink.mavlink_map.values() if _scalar_only(cls)}

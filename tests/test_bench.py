@@ -12,8 +12,8 @@ from gcs.scenario import from_dict
 from protocol.codec import mavlink, new_mav
 from protocol.recording import TlogWriter
 from protocol.ticktiming import TickStats
-from tools import bench_fleet, bench_suite, bench_udp
-from tools.fleet_scenario import grid_scenario, to_toml
+from tools.bench import fleet as bench_fleet, suite as bench_suite, udp as bench_udp
+from tools.bench.fleet_scenario import grid_scenario, to_toml
 
 from tests.helpers import free_consecutive_ports
 

@@ -3,7 +3,7 @@ import math
 import pytest
 
 from gcs.scenario import load
-from tools.delay_margin import delay_margin
+from tools.studies.delay_margin import delay_margin
 
 
 def test_delay_margin_of_the_paper_ring():

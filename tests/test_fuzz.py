@@ -1,4 +1,4 @@
-"""The fuzzer's CI run (tools/fuzz.py, shorter and seeded) and properties of the vehicle's command
+"""The fuzzer's CI run (tools/fuzz/run.py, shorter and seeded) and properties of the vehicle's command
 and setpoint handling and of the ground station's telemetry handling (hypothesis)."""
 import math
 
@@ -12,8 +12,8 @@ from protocol.codec import FrameParser, mavlink
 from protocol.endpoint import Endpoint, EndpointConfig
 from tests.helpers import Sender
 from tests.simrig import SimRig
-from tools.fuzz import HOLD_LOCAL_NED, GcsTarget, VehicleTarget, main, obeyable, run
-from tools.fuzz_gen import SETPOINT_FRAMES, VEHICLE_COMMANDS
+from tools.fuzz.run import HOLD_LOCAL_NED, GcsTarget, VehicleTarget, main, obeyable, run
+from tools.fuzz.generate import SETPOINT_FRAMES, VEHICLE_COMMANDS
 from vehicle_sim.px4 import lround
 
 SCENARIO = "scenarios/paper_4_circle.toml"

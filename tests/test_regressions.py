@@ -21,8 +21,8 @@ from protocol.netsim import VirtualNetwork
 from tests.helpers import Sender, command_long_msg
 from tests.simrig import SimRig
 from tests.test_malformed import with_valid_crc
-from tools.fuzz import HOLD_LOCAL_NED, HOSTILE, VehicleTarget
-from tools.fuzz_gen import DatagramFactory, FastRandom, Generator
+from tools.fuzz.run import HOLD_LOCAL_NED, HOSTILE, VehicleTarget
+from tools.fuzz.generate import DatagramFactory, FastRandom, Generator
 from vehicle_sim.host import HostConfig, VehicleHost
 
 OTHER = ("10.9.9.9", 7777)  # a second, unguarded source address on the vehicle's link

@@ -1,4 +1,4 @@
-"""tools/sweep.py and tools/sweep_plots.py: parsing and grid expansion, stable keys, resuming (counted
+"""tools/sweep/run.py and tools/sweep/plots.py: parsing and grid expansion, stable keys, resuming (counted
 executions), the results files, the aggregation maths, the plots, the command's exit codes (local
 spawned worker processes) and the Dask executor on a LocalCluster. Flights use a 2-UAV scenario with
 a 5 s formation phase at 1 m altitude (a fraction of a second each)."""
@@ -16,8 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from tools import sweep as sw
-from tools import sweep_plots as sp
+from tools.sweep import executors, grid, tables
+from tools.sweep import run as sw
+from tools.sweep import plots as sp
 from tools.formation_cli import main as formation_main
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -51,7 +52,7 @@ def tiny(tmp_path) -> Path:
     return path
 
 
-class CountingExecutor(sw.InlineExecutor):
+class CountingExecutor(executors.InlineExecutor):
     """Runs tasks here, one after another, and counts them."""
 
     def __init__(self) -> None:
@@ -74,32 +75,32 @@ def formation(*args, timeout=120):
     ("[-2, 0]", [-2, 0]), ('{"p": 0.1}', {"p": 0.1}),
 ])
 def test_values_are_typed(text, value):
-    parsed = sw.parse_value(text)
+    parsed = grid.parse_value(text)
     assert parsed == value and type(parsed) is type(value)
 
 
 @pytest.mark.parametrize("text", ["", "  ", "nan", "[1,"])
 def test_bad_values_are_errors(text):
-    with pytest.raises(sw.SweepError):
-        sw.parse_value(text)
+    with pytest.raises(grid.SweepError):
+        grid.parse_value(text)
 
 
 def test_param_parsing():
-    p = sw.parse_param("law.feedforward=none,neighbors")
-    assert p == sw.Param("law.feedforward", ("none", "neighbors"))
-    p = sw.parse_param("vehicles[1].bias_ne_m=[-2,0],[-3.5,0]")
+    p = grid.parse_param("law.feedforward=none,neighbors")
+    assert p == grid.Param("law.feedforward", ("none", "neighbors"))
+    p = grid.parse_param("vehicles[1].bias_ne_m=[-2,0],[-3.5,0]")
     assert p.path == "vehicles.1.bias_ne_m" and p.values == ([-2, 0], [-3.5, 0])
-    assert sw.parse_param('name="a,b",c').values == ("a,b", "c")
-    assert sw.parse_param("links.default.loss=0,0.1,0.3").values == (0, 0.1, 0.3)
+    assert grid.parse_param('name="a,b",c').values == ("a,b", "c")
+    assert grid.parse_param("links.default.loss=0,0.1,0.3").values == (0, 0.1, 0.3)
     for bad, words in (("links.default.loss", "expected PATH=V1"), ("a..b=1", "dotted path"),
                        ("links.default.loss=0,0.0", "given twice"), ("links.default.loss=0,,1", "empty value")):
-        with pytest.raises(sw.SweepError, match=words) as err:
-            sw.parse_param(bad)
+        with pytest.raises(grid.SweepError, match=words) as err:
+            grid.parse_param(bad)
         assert str(err.value).startswith(f"--param {bad}")
 
 
 def test_grid_expansion(tiny):
-    s = sw.Sweep.from_file(tiny, ["links.default.loss=0,0.2", "links.vehicle.2.delay_ms=0,100,200",
+    s = grid.Sweep.from_file(tiny, ["links.default.loss=0,0.2", "links.vehicle.2.delay_ms=0,100,200",
                                   "law.feedforward=none,neighbors"], seeds=2)
     assert len(s.variants) == 2 * 3 * 2 * 2 and s.grid_points == 12 and s.seeds == [1, 2]
     first, last = s.variants[0], s.variants[-1]
@@ -111,12 +112,12 @@ def test_grid_expansion(tiny):
     assert "links" not in s.base_data  # the base is not changed by the expansion
     assert len({v.key for v in s.variants}) == len(s.variants)
     # seed order: innermost; --seed moves the start; --duration goes into every variant
-    s = sw.Sweep.from_file(tiny, ["duration_s=3,4"], seeds=3, base_seed=10)
+    s = grid.Sweep.from_file(tiny, ["duration_s=3,4"], seeds=3, base_seed=10)
     assert [(v.params["duration_s"], v.seed) for v in s.variants][:4] == [(3, 10), (3, 11), (3, 12), (4, 10)]
-    s = sw.Sweep.from_file(tiny, ["law.sensing_range_m=3,4"], duration_s=2.5)
+    s = grid.Sweep.from_file(tiny, ["law.sensing_range_m=3,4"], duration_s=2.5)
     assert all(v.data["duration_s"] == 2.5 for v in s.variants)
     # no --param: only seeds
-    assert len(sw.Sweep.from_file(tiny, [], seeds=4).variants) == 4
+    assert len(grid.Sweep.from_file(tiny, [], seeds=4).variants) == 4
 
 
 @pytest.mark.parametrize("spec, field", [
@@ -134,8 +135,8 @@ def test_grid_expansion(tiny):
     ("mission.autopilot=px4,betaflight", "mission.autopilot: must be one of"),
 ])
 def test_bad_grid_values_name_the_field(tiny, spec, field):
-    with pytest.raises(sw.SweepError) as err:
-        sw.Sweep.from_file(tiny, [spec])
+    with pytest.raises(grid.SweepError) as err:
+        grid.Sweep.from_file(tiny, [spec])
     message = str(err.value)
     assert message.startswith(f"--param {spec.split('=')[0]}=") and field in message, message
 
@@ -145,38 +146,38 @@ def test_other_sweep_input_errors(tiny):
                                                                   "--duration"),
                           ({"seeds": 0}, "--seeds"), ({"duration_s": -1.0}, "--duration"),
                           ({"params": ["law.feedforward=none", "law.feedforward=neighbors"]}, "swept twice")):
-        with pytest.raises(sw.SweepError, match=words):
-            sw.Sweep.from_file(tiny, kwargs.pop("params", []), **kwargs)
-    with pytest.raises(sw.SweepError, match="cannot read the scenario file"):
-        sw.Sweep.from_file(tiny.parent / "none.toml")
+        with pytest.raises(grid.SweepError, match=words):
+            grid.Sweep.from_file(tiny, kwargs.pop("params", []), **kwargs)
+    with pytest.raises(grid.SweepError, match="cannot read the scenario file"):
+        grid.Sweep.from_file(tiny.parent / "none.toml")
 
 
 # ------------------------------------------------------------------------------------ keys
 def test_keys_are_stable(tiny):
     data = tomllib.loads(TINY)
-    key = sw.variant_key(data)
+    key = grid.variant_key(data)
     assert len(key) == 16 and int(key, 16) >= 0
-    assert sw.variant_key(dict(reversed(list(data.items())))) == key          # key order does not matter
-    assert sw.variant_key({**data, "duration_s": 5.0}) == key                 # 5 and 5.0 are one flight
-    assert sw.variant_key({**data, "seed": 2}) != key
-    assert sw.variant_key({**data, "links": {"default": {"loss": 0.1}}}) != key
-    assert sw.variant_key({"a": 1, "b": [0.5, True, "x"]}) == "ada45b837275b2c2"   # pinned: results stay reusable
+    assert grid.variant_key(dict(reversed(list(data.items())))) == key          # key order does not matter
+    assert grid.variant_key({**data, "duration_s": 5.0}) == key                 # 5 and 5.0 are one flight
+    assert grid.variant_key({**data, "seed": 2}) != key
+    assert grid.variant_key({**data, "links": {"default": {"loss": 0.1}}}) != key
+    assert grid.variant_key({"a": 1, "b": [0.5, True, "x"]}) == "ada45b837275b2c2"   # pinned: results stay reusable
     # the same in a fresh interpreter with another hash seed, and the same for a re-expanded sweep
-    code = ("import tomllib, sys; from tools.sweep import variant_key; "
+    code = ("import tomllib, sys; from tools.sweep.grid import variant_key; "
             f"print(variant_key(tomllib.loads(open({str(tiny)!r}).read())))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
                          env={**os.environ, "PYTHONHASHSEED": "123"}, check=True)
     assert out.stdout.strip() == key
-    a = sw.Sweep.from_file(tiny, ["links.default.loss=0,0.2"], seeds=2)
-    b = sw.Sweep.from_file(tiny, ["links.default.loss=0.2,0"], seeds=2)
+    a = grid.Sweep.from_file(tiny, ["links.default.loss=0,0.2"], seeds=2)
+    b = grid.Sweep.from_file(tiny, ["links.default.loss=0.2,0"], seeds=2)
     assert {v.key for v in a.variants} == {v.key for v in b.variants}
-    assert a.variants[0].key == sw.variant_key({**tomllib.loads(TINY), "links": {"default": {"loss": 0}}})
+    assert a.variants[0].key == grid.variant_key({**tomllib.loads(TINY), "links": {"default": {"loss": 0}}})
 
 
 # ------------------------------------------------------------------------------------ running
 def test_resume_runs_nothing_twice(tiny, tmp_path):
     out = tmp_path / "sweep"
-    s = sw.Sweep.from_file(tiny, ["links.default.loss=0,0.2", "links.default.delay_ms=0,100"])
+    s = grid.Sweep.from_file(tiny, ["links.default.loss=0,0.2", "links.default.delay_ms=0,100"])
     ex = CountingExecutor()
     first = sw.run_sweep(s, out, executor=ex)
     assert len(ex.submitted) == 4 and first.executed == 4 and first.skipped == 0 and not first.failed
@@ -188,7 +189,7 @@ def test_resume_runs_nothing_twice(tiny, tmp_path):
     assert ex.submitted == [] and again.executed == 0 and again.skipped == 4 and again.rows == first.rows
 
     # a wider grid reuses what is there; a lost result file is flown again, alone
-    wider = sw.Sweep.from_file(tiny, ["links.default.loss=0,0.2", "links.default.delay_ms=0,100,200"])
+    wider = grid.Sweep.from_file(tiny, ["links.default.loss=0,0.2", "links.default.delay_ms=0,100,200"])
     (out / "runs" / f"{s.variants[0].key}.json").unlink()
     ex = CountingExecutor()
     more = sw.run_sweep(wider, out, executor=ex)
@@ -205,12 +206,12 @@ def test_resume_runs_nothing_twice(tiny, tmp_path):
 
 def test_results_files_and_columns(tiny, tmp_path):
     out = tmp_path / "sweep"
-    s = sw.Sweep.from_file(tiny, ["links.default.delay_ms=0,100"], seeds=2)
+    s = grid.Sweep.from_file(tiny, ["links.default.delay_ms=0,100"], seeds=2)
     result = sw.run_sweep(s, out, executor="serial", keep_runs=True)
     params = ["links.default.delay_ms"]
     with open(out / "results.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert list(rows[0]) == sw.row_columns(params) == [*params, "seed", *sw.METRIC_COLUMNS, "key"]
+    assert list(rows[0]) == tables.row_columns(params) == [*params, "seed", *tables.METRIC_COLUMNS, "key"]
     assert [(r["links.default.delay_ms"], r["seed"]) for r in rows] == [("0", "1"), ("0", "2"), ("100", "1"),
                                                                         ("100", "2")]
     for name in ("formation_rms_error_m", "max_vehicle_rms_error_m", "convergence_time_s", "min_separation_m",
@@ -219,7 +220,7 @@ def test_results_files_and_columns(tiny, tmp_path):
     assert {r["mission_phase"] for r in rows} == {"done"} and {r["formation_lost"] for r in rows} <= {"True", "False"}
     with open(out / "aggregate.csv", newline="") as f:
         agg = list(csv.DictReader(f))
-    assert list(agg[0]) == sw.aggregate_columns(params) and len(agg) == 2 and agg[0]["n_runs"] == "2"
+    assert list(agg[0]) == tables.aggregate_columns(params) and len(agg) == 2 and agg[0]["n_runs"] == "2"
     data = json.loads((out / "results.json").read_text())
     assert data["params"] == params and data["param_values"] == {"links.default.delay_ms": [0, 100]}
     assert data["complete"] and len(data["rows"]) == 4 and len(data["aggregate"]) == 2 and data["failed"] == []
@@ -242,7 +243,7 @@ def test_results_files_and_columns(tiny, tmp_path):
 
 def test_a_failing_run_is_reported_and_retried(tiny, tmp_path, monkeypatch):
     out = tmp_path / "sweep"
-    s = sw.Sweep.from_file(tiny, ["links.default.loss=0,0.2"])
+    s = grid.Sweep.from_file(tiny, ["links.default.loss=0,0.2"])
     real = sw.run_task
 
     def flaky(task):
@@ -268,7 +269,7 @@ def _row(seed, rms, lost=False, conv=None, breaks=0, **params):
 def test_aggregation_math():
     rows = [_row(1, 1.0, conv=2.0, breaks=1, d=0), _row(2, 2.0, conv=None, breaks=3, d=0),
             _row(3, 4.0, lost=True, conv=4.0, breaks=8, d=0), _row(1, 0.5, d=100), _row(1, None, lost=True, d=200)]
-    agg = sw.aggregate(rows, ["d"])
+    agg = tables.aggregate(rows, ["d"])
     assert [a["d"] for a in agg] == [0, 100, 200]
     a = agg[0]
     assert (a["n_runs"], a["n_lost"], a["lost_share"], a["seeds"]) == (3, 1, pytest.approx(1 / 3), [1, 2, 3])
@@ -281,20 +282,20 @@ def test_aggregation_math():
     assert a["edge_breaks_mean"] == 4.0
     assert agg[1]["formation_rms_error_m_std"] is None and agg[1]["formation_rms_error_m_mean"] == 0.5   # one run
     assert agg[2]["formation_rms_error_m_mean"] is None and agg[2]["lost_share"] == 1.0
-    assert set(sw.aggregate_columns(["d"])) <= set(a) | {"d"}
-    table = sw.format_table(agg, ["d"])
+    assert set(tables.aggregate_columns(["d"])) <= set(a) | {"d"}
+    table = tables.format_table(agg, ["d"])
     assert "2.333 [1/3 lost]" in table and "- [1/1 lost]" in table
 
 
 def test_formation_lost_definition():
     done = {"mission": {"phase": "done", "abort_reason": None}, "formation_rms_error_m": 0.2}
-    assert sw.formation_lost(done, 1) == (False, "")
-    assert sw.formation_lost({**done, "mission": {"phase": "aborted", "abort_reason": "takeoff failed"}}, 1) == \
+    assert tables.formation_lost(done, 1) == (False, "")
+    assert tables.formation_lost({**done, "mission": {"phase": "aborted", "abort_reason": "takeoff failed"}}, 1) == \
         (True, "mission aborted: takeoff failed")
-    assert sw.formation_lost({**done, "formation_rms_error_m": None}, None) == (True, "no formation phase")
-    assert sw.formation_lost(done, 2) == (True, "2 components at the end")
-    assert sw.formation_lost({**done, "formation_rms_error_m": 1.2}, 1)[0]
-    assert not sw.formation_lost({**done, "formation_rms_error_m": 1.2}, 1, lost_rms_m=1.5)[0]
+    assert tables.formation_lost({**done, "formation_rms_error_m": None}, None) == (True, "no formation phase")
+    assert tables.formation_lost(done, 2) == (True, "2 components at the end")
+    assert tables.formation_lost({**done, "formation_rms_error_m": 1.2}, 1)[0]
+    assert not tables.formation_lost({**done, "formation_rms_error_m": 1.2}, 1, lost_rms_m=1.5)[0]
 
 
 # ------------------------------------------------------------------------------------ plots
@@ -310,7 +311,7 @@ def _synthetic(params: dict[str, list], seeds=(1, 2, 3)) -> dict:
                          "max_vehicle_rms_error_m": None if rms is None else rms * 1.3, "edge_breaks": seed,
                          "formation_lost": rms is None or rms > 1.0})
     return {"sweep": {"scenario": "synthetic", "seeds": list(seeds)}, "params": list(params),
-            "param_values": params, "rows": rows, "aggregate": sw.aggregate(rows, list(params))}
+            "param_values": params, "rows": rows, "aggregate": tables.aggregate(rows, list(params))}
 
 
 def _pngs(paths):
@@ -402,7 +403,7 @@ def test_command_exit_1_when_a_run_fails(tiny, tmp_path, monkeypatch, capsys):
 def test_plain_progress_lines(tiny, tmp_path):
     import io
     stream = io.StringIO()
-    s = sw.Sweep.from_file(tiny, ["links.default.loss=0,0.2"], duration_s=2)
+    s = grid.Sweep.from_file(tiny, ["links.default.loss=0,0.2"], duration_s=2)
     with sw.ConsoleProgress(stream, rich_bar=False) as progress:
         sw.run_sweep(s, tmp_path / "s", executor="serial", progress=progress)
     lines = stream.getvalue().splitlines()
@@ -414,7 +415,7 @@ def test_plain_progress_lines(tiny, tmp_path):
 # ------------------------------------------------------------------------------------ Dask
 def test_dask_executor_on_a_local_cluster(tiny, tmp_path):
     distributed = pytest.importorskip("dask.distributed")
-    s = sw.Sweep.from_file(tiny, ["links.default.delay_ms=0,100"], seeds=2, duration_s=3)
+    s = grid.Sweep.from_file(tiny, ["links.default.delay_ms=0,100"], seeds=2, duration_s=3)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         address = cluster.scheduler_address.removeprefix("tcp://")
         result = sw.run_sweep(s, tmp_path / "s", executor=f"dask://{address}")
@@ -430,7 +431,7 @@ def test_dask_executor_on_a_local_cluster(tiny, tmp_path):
 
 def test_dask_missing_is_a_clear_error(tiny, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "dask.distributed", None)   # import fails as if not installed
-    with pytest.raises(sw.SweepError, match=r'pip install "dask\[distributed\]"'):
-        sw.check_executor("dask://127.0.0.1:8786")
-    with pytest.raises(sw.SweepError, match="expected dask://HOST:PORT"):
-        sw.check_executor("dask://nohost")
+    with pytest.raises(grid.SweepError, match=r'pip install "dask\[distributed\]"'):
+        executors.check_executor("dask://127.0.0.1:8786")
+    with pytest.raises(grid.SweepError, match="expected dask://HOST:PORT"):
+        executors.check_executor("dask://nohost")

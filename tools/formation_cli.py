@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import importlib
 import signal
 import subprocess
 import sys
@@ -226,7 +227,33 @@ def cmd_keygen(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+# Verbs whose modules load only when they are the verb given: `formation run` does not import the sweep
+# machinery, the fuzzer or the benchmarks. name -> (module, one-line help).
+LAZY_VERBS = {
+    "sweep": ("tools.sweep.run", "fly a grid of parameter values x seeds on the virtual clock, in parallel"),
+    "linkem": ("tools.linkem", "UDP link emulator: lag, loss, bursts, outages between a ground station and a vehicle"),
+    "dissector": ("tools.wireshark", "write the Wireshark MAVLink dissector and print capture/decode commands for the fleet's ports"),
+    "soak": ("tools.soak", "fly many vehicles for a long simulated time under faults: memory, rates, errors"),
+    "fuzz": ("tools.fuzz.run", "fire mutated MAVLink at a flying simulated vehicle or the ground station"),
+    "bench": ("tools.bench.suite", "run every benchmark against its baseline (see formation bench --help)"),
+}
+
+
+def _lazy_verb(sub, name: str) -> None:
+    module_name, help_text = LAZY_VERBS[name]
+    module = importlib.import_module(module_name)
+    if name in ("linkem", "dissector"):  # they name their own subparser
+        module.add_subparser(sub)
+        return
+    p = sub.add_parser(name, help=help_text, description=f"{help_text} ({module_name.replace('.', '/')}.py)")
+    if name == "sweep":
+        module.add_arguments(p, str(DEFAULT_SCENARIO))
+    else:
+        module.add_arguments(p)
+
+
+def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
+    """The parser; `verb` (the first argument) is the one lazy verb whose module is imported."""
     ap = argparse.ArgumentParser(prog="formation", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -252,11 +279,6 @@ def build_parser() -> argparse.ArgumentParser:
                            help="ground-station UDP port of vehicle 1, consecutive for the others "
                                 "(default: PX4 layout, 14540+i)")
         p.set_defaults(fn=fn)
-    from tools.sweep import add_arguments as add_sweep_arguments
-    p = sub.add_parser("sweep", help="fly a grid of parameter values x seeds on the virtual clock, in parallel",
-                       description="fly a grid of parameter values x seeds on the virtual clock, in parallel "
-                                   "(tools/sweep.py)")
-    add_sweep_arguments(p, str(DEFAULT_SCENARIO))
     p = sub.add_parser("plot", help="draw the figures of a run directory")
     p.add_argument("run_dir")
     p.set_defaults(fn=cmd_plot)
@@ -265,30 +287,19 @@ def build_parser() -> argparse.ArgumentParser:
                                    "refuses to overwrite an existing file")
     p.add_argument("path")
     p.set_defaults(fn=cmd_keygen)
-    from tools.linkem import add_subparser as add_linkem_parser  # UDP link emulator (tools/linkem.py)
-    add_linkem_parser(sub)
-    from tools.wireshark import add_subparser as add_dissector_parser  # Wireshark dissector (tools/wireshark.py)
-    add_dissector_parser(sub)
-    sub.add_parser("bench", help="run every benchmark against its baseline (tools/bench_suite.py; "
-                                 "see formation bench --help)")
-    from tools.fuzz import add_arguments as add_fuzz_arguments  # hostile-input fuzzer (tools/fuzz.py)
-    p = sub.add_parser("fuzz", help="fire mutated MAVLink at a flying simulated vehicle or the ground station",
-                       description="seeded mutation fuzzer (tools/fuzz.py): exceptions, hangs, receive times, "
-                                   "invariants")
-    add_fuzz_arguments(p)
-    from tools.soak import add_arguments as add_soak_arguments  # long runs under faults (tools/soak.py)
-    add_soak_arguments(sub.add_parser("soak", help="fly many vehicles for a long simulated time under faults: "
-                                      "memory, rates, errors", description="soak test on the virtual clock "
-                                      "(tools/soak.py)"))
+    for name, (_, help_text) in LAZY_VERBS.items():
+        if name == verb:
+            _lazy_verb(sub, name)
+        else:  # listed in --help; its module (and its options) only when it is the verb given
+            sub.add_parser(name, help=help_text, add_help=False)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["bench"]:  # its own parser: every option (and --help) belongs to the suite
-        from tools.bench_suite import main as bench_main
-        return bench_main(argv[1:])
-    args = build_parser().parse_args(argv)
+        return importlib.import_module(LAZY_VERBS["bench"][0]).main(argv[1:])
+    args = build_parser(argv[0] if argv else None).parse_args(argv)
     try:
         return args.fn(args)
     except (ScenarioError, RunDirError) as exc:

@@ -1,4 +1,4 @@
-"""Hostile MAVLink datagrams for the fuzzer (tools/fuzz.py): seeded generators of valid messages of
+"""Hostile MAVLink datagrams for the fuzzer (tools/fuzz/run.py): seeded generators of valid messages of
 every type the vehicle and the ground station handle, and the mutations applied to their frames.
 
 Everything random comes from one `numpy.random.Generator`. A datagram is built from one to four

@@ -1,7 +1,7 @@
 """Benchmark: one cycle of the formation law with the spatial index against the O(N^2) computation.
 
-    python -m tools.bench_formation [--sizes 10 100 250 1000] [--repeats 5] [--json out.json]
-    python -m tools.bench_formation --station [--sizes 4 30 100 250]
+    python -m tools.bench.formation [--sizes 10 100 250 1000] [--repeats 5] [--json out.json]
+    python -m tools.bench.formation --station [--sizes 4 30 100 250]
 
 Fleet: biases on a square grid with 3 m spacing, positions = r(t) + bias + 0.4 m (1 sigma) seeded
 jitter, random velocities, one leader per ~100 vehicles; the default law (hysteresis, neighbours'
@@ -21,7 +21,7 @@ flight runs it every setpoint cycle: r(t) and the biases at t, leader failover, 
 mask, formation_step with metrics, and the target latching. The station is fed a flight-like
 sequence of snapshots (the fleet drifting a few cm around its places, data 0-60 ms old, the neighbour
 graph steady as in the shipped scenarios' flights); N = 4 is scenarios/paper_4_circle.toml, other
-sizes are tools/fleet_scenario.py grids. Reported in microseconds of CPU time per cycle (the
+sizes are tools/bench/fleet_scenario.py grids. Reported in microseconds of CPU time per cycle (the
 machine is shared: CPU time is what other load disturbs least), next to the law alone
 (formation_step with r(t) on the same snapshots) as flights run it and through the numpy code (the
 baseline: what every fleet ran before the compiled small-fleet path, gcs/formation_kernel.py).
@@ -49,7 +49,7 @@ from gcs.scenario import from_dict, load
 from gcs.station import GroundStation
 from protocol import modes
 from protocol.codec import mavlink
-from tools.fleet_scenario import grid_scenario
+from tools.bench.fleet_scenario import grid_scenario
 
 SPACING_M = 3.0
 JITTER_M = 0.4
@@ -133,7 +133,7 @@ class _SetClock:
 def make_station(n: int, seed: int = 0):
     """A GroundStation in its formation phase with n armed OFFBOARD tracks, and SNAPSHOTS
     (t, p, v, age) cycles to feed it."""
-    scenario = (load(Path(__file__).resolve().parent.parent / PAPER_SCENARIO) if n == 4
+    scenario = (load(Path(__file__).resolve().parents[2] / PAPER_SCENARIO) if n == 4
                 else from_dict(grid_scenario(n)))
     clock = _SetClock()
     fleet = Fleet(clock)

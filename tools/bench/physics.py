@@ -1,6 +1,6 @@
 """Benchmark: the fleet's two engines against a per-vehicle Python loop of the same model.
 
-    python -m tools.bench_physics [--sizes 1 4 10 100 250] [--seconds 1.0] [--steps-per-call 5]
+    python -m tools.bench.physics [--sizes 1 4 10 100 250] [--seconds 1.0] [--steps-per-call 5]
                                   [--repeats 3] [--json out.json]
 
 For each fleet size N the same flight (every vehicle hovering at 10 m, then given a 2 m position

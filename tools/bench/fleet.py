@@ -1,11 +1,11 @@
 """Benchmark: the simulated fleet and the ground station as separate processes over real UDP, in
 real time, at the full rates; the largest fleet that keeps them.
 
-    python -m tools.bench_fleet [--sizes 25 50 100 150 200 250] [--shards 1] [--formation-s 15] [--json out.json]
+    python -m tools.bench.fleet [--sizes 25 50 100 150 200 250] [--shards 1] [--formation-s 15] [--json out.json]
 
 For each fleet size N: `vehicle-sim` process(es) (`--shards K` splits the fleet into K contiguous
 blocks, one process each) with 500 Hz physics and a 100 Hz autopilot tick, and one `gcs` process
-flying a grid formation (tools/fleet_scenario.py) with SET_POSITION_TARGET_LOCAL_NED at 20 Hz to
+flying a grid formation (tools/bench/fleet_scenario.py) with SET_POSITION_TARGET_LOCAL_NED at 20 Hz to
 every vehicle, having asked every vehicle for LOCAL_POSITION_NED at 50 Hz and ATTITUDE at 10 Hz
 (HEARTBEAT is 1 Hz). After the formation phase the fleet lands and everything stops.
 
@@ -43,9 +43,9 @@ from pathlib import Path
 from protocol.codec import mavlink
 from protocol.lifeline import Lifeline
 from protocol.recording import read_tlog
-from tools.fleet_scenario import grid_scenario, to_toml
+from tools.bench.fleet_scenario import grid_scenario, to_toml
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 VEHICLE_PORT_BASE = 33000
 GCS_PORT_BASE = 23000
 REQUESTED_HZ = {"LOCAL_POSITION_NED": 50.0, "ATTITUDE": 10.0, "HEARTBEAT": 1.0}

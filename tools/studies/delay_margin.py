@@ -7,7 +7,7 @@ weights are 1/|N_i| and the matrix is the random-walk Laplacian D^-1 L (spectrum
 one, in [0, 2]). The graph is the desired geometry's (edges where ||d_i0 - d_j0|| <= d). Both the
 normalised and the combinatorial figures are reported.
 
-    python -m tools.delay_margin scenarios/paper_4_circle.toml
+    python -m tools.studies.delay_margin scenarios/paper_4_circle.toml
 """
 from __future__ import annotations
 

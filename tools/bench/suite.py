@@ -2,17 +2,17 @@
 
     formation bench [--quick] [--json bench.json] [--fleet-sizes 50 100 175 250] [--shards 1] [--links shared]
 
-  1. real-time fleet  (tools/bench_fleet.py)      vehicle-sim + gcs processes over real UDP at full rates;
+  1. real-time fleet  (tools/bench/fleet.py)      vehicle-sim + gcs processes over real UDP at full rates;
                                                    the largest N that keeps them (baseline: the smallest N)
-  2. batch            (tools/bench_batch.py)      `formation batch` real-time factor, 4 UAVs and N = 100
+  2. batch            (tools/bench/batch.py)      `formation batch` real-time factor, 4 UAVs and N = 100
                                                    (baseline: the same flights with pymavlink's codec)
-  3. formation cycle  (tools/bench_formation.py)  the law per cycle against N (baseline: O(N^2) search);
+  3. formation cycle  (tools/bench/formation.py)  the law per cycle against N (baseline: O(N^2) search);
                                                    the station's whole step as flights run it, compiled
                                                    up to 64 vehicles (baseline: the law's numpy path)
-  4. endpoint         (tools/bench_protocol.py)   our MAVLink endpoint (baseline: raw pymavlink)
-     UDP receive      (tools/bench_udp.py)        ground-station CPU per datagram over real UDP, shared
+  4. endpoint         (tools/bench/endpoint.py)   our MAVLink endpoint (baseline: raw pymavlink)
+     UDP receive      (tools/bench/udp.py)        ground-station CPU per datagram over real UDP, shared
                                                    and per-vehicle sockets (baseline: a raw pymavlink loop)
-  5. fleet physics    (tools/bench_physics.py)    compiled fleet kernel (baselines: numpy, per-vehicle loop)
+  5. fleet physics    (tools/bench/physics.py)    compiled fleet kernel (baselines: numpy, per-vehicle loop)
 
 Each part prints its own table; a summary with the targets follows, and --json writes everything.
 Default: about 4 minutes on a 2-core machine (200 s measured); --quick: about 2 (smaller fleets, shorter flights).
@@ -27,7 +27,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from tools import bench_batch, bench_fleet, bench_formation, bench_physics, bench_protocol, bench_udp
+from tools.bench import batch as bench_batch, endpoint as bench_endpoint, fleet as bench_fleet, formation as bench_formation
+from tools.bench import physics as bench_physics, udp as bench_udp
 
 
 def _part(title: str, fn, argv: list[str], tmp: Path, name: str):
@@ -118,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
                                        ["--station", "--sizes", "4", "30", "100", "250", "--repeats", "3"],
                                        tmp, "station")
         if "protocol" not in args.skip:
-            results["protocol"] = _part("endpoint against raw pymavlink", bench_protocol.main,
+            results["protocol"] = _part("endpoint against raw pymavlink", bench_endpoint.main,
                                         ["--messages", "10000" if args.quick else "20000", "--repeats", "3"],
                                         tmp, "protocol")
             results["udp"] = _part("ground-station receive over real UDP", bench_udp.main,

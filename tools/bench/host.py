@@ -1,6 +1,6 @@
 """Benchmark: one vehicle-sim host process serving N vehicles over real UDP in real time.
 
-    python -m tools.bench_host [--count 100] [--duration 20] [--json out.json]
+    python -m tools.bench.host [--count 100] [--duration 20] [--json out.json]
 
 Starts `python -m vehicle_sim` with LOCAL_POSITION_NED at 50 Hz and ATTITUDE at 10 Hz on every
 vehicle (plus the default telemetry), listens on every vehicle's ground-station port, and reports:

@@ -1,9 +1,9 @@
 """Benchmark: `formation batch` speed, the real-time factor of whole flights on the virtual clock.
 
-    python -m tools.bench_batch [--sizes 4 100] [--formation-s 30] [--json out.json]
+    python -m tools.bench.batch [--sizes 4 100] [--formation-s 30] [--json out.json]
 
 Size 4 is the paper's scenario as shipped (scenarios/paper_4_circle.toml: 180 s of formation plus
-take-off and landing); other sizes are grid fleets (tools/fleet_scenario.py) with --formation-s of
+take-off and landing); other sizes are grid fleets (tools/bench/fleet_scenario.py) with --formation-s of
 formation. Every run is a full flight with MAVLink encoding and decoding of every message on the
 in-memory network and the run directory written (tlog, metrics, summary), as `formation batch`
 does it. Each run happens in a fresh process, twice: with the project's codec and with pymavlink
@@ -26,7 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 TARGETS = {4: 100.0, 100: 5.0}
 
 _CHILD = r"""
@@ -34,7 +34,7 @@ import json, sys, time
 t_import = time.perf_counter()
 from gcs.scenario import from_dict, load
 from tools.batch import run_batch
-from tools.fleet_scenario import grid_scenario
+from tools.bench.fleet_scenario import grid_scenario
 n, formation_s, out = int(sys.argv[1]), float(sys.argv[2]), sys.argv[3]
 scenario = load("scenarios/paper_4_circle.toml") if n == 4 else from_dict(grid_scenario(n, duration_s=formation_s))
 t0, cpu0 = time.perf_counter(), time.process_time()

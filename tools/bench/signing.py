@@ -1,6 +1,6 @@
 """Cost of MAVLink 2 signing per frame, against packing and parsing the same frame unsigned.
 
-    python -m tools.bench_signing [--frames 20000] [--repeats 5]
+    python -m tools.bench.signing [--frames 20000] [--repeats 5]
 
 Measured on SET_POSITION_TARGET_LOCAL_NED (the ground station's most frequent message) and
 HEARTBEAT: pymavlink pack (baseline), pack + sign, verify alone, and our FrameParser decoding

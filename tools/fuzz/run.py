@@ -1,8 +1,8 @@
 """Mutation fuzzer: hostile MAVLink datagrams against a flying simulated vehicle or the ground station.
 
-    python -m tools.fuzz --target vehicle --datagrams 1000000 --seed 1 --json fuzz-vehicle.json
-    python -m tools.fuzz --target gcs --datagrams 1000000 --seed 1 --json fuzz-gcs.json
-    python -m tools.fuzz --udp 127.0.0.1:14580 --datagrams 100000     # a running `vehicle_sim`
+    python -m tools.fuzz.run --target vehicle --datagrams 1000000 --seed 1 --json fuzz-vehicle.json
+    python -m tools.fuzz.run --target gcs --datagrams 1000000 --seed 1 --json fuzz-gcs.json
+    python -m tools.fuzz.run --udp 127.0.0.1:14580 --datagrams 100000     # a running `vehicle_sim`
     formation fuzz ...                                                 # the same, as a subcommand
 
 Targets (in process, on the virtual clock; datagrams come from a hostile address of their own and
@@ -12,7 +12,7 @@ are interleaved with the clock advancing, `--rate` datagrams per virtual second,
   gcs      the ground station flying the 4-UAV scenario (mission, formation law, fleet tracking)
            while the simulated vehicles stream telemetry; datagrams go to its vehicle ports.
 
-Datagrams are built by tools/fuzz_gen.py (valid messages of every handled type, mutated; at least
+Datagrams are built by tools/fuzz/generate.py (valid messages of every handled type, mutated; at least
 half get a checksum recomputed for the message id they claim). Each delivery (endpoint receive +
 the application's handling + what it sends in reply) is timed with perf_counter_ns: this tool is
 the I/O edge. Exceptions are caught, recorded with their traceback and the datagram (in
@@ -52,7 +52,7 @@ import numpy as np
 from protocol import layout
 from protocol.codec import mavlink
 from protocol.modes import PX4_OFFBOARD
-from tools.fuzz_gen import DatagramFactory, FastRandom, Generator
+from tools.fuzz.generate import DatagramFactory, FastRandom, Generator
 
 HOSTILE = ("10.66.6.6", 6666)
 HOLD_LOCAL_NED = (1.0, -1.0, -5.0)
@@ -563,7 +563,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--rate", type=float, default=2000.0, help="hostile datagrams per virtual second")
     p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
-    p.add_argument("--scenario", default=str(Path(__file__).resolve().parent.parent / "scenarios" / "paper_4_circle.toml"),
+    p.add_argument("--scenario", default=str(Path(__file__).resolve().parents[2] / "scenarios" / "paper_4_circle.toml"),
                    help="gcs target: the scenario to fly")
     p.add_argument("--tolerance-m", type=float, default=1.0)
     p.add_argument("--hang-s", type=float, default=1.0, help="one delivery longer than this is a hang")
@@ -595,7 +595,7 @@ def main_args(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.fuzz", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m tools.fuzz.run", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(p)
     return p.parse_args(argv).fn(p.parse_args(argv))

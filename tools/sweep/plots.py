@@ -1,6 +1,6 @@
-"""Figures of a parameter sweep (tools/sweep.py), PNG, Agg canvas (no display, no pyplot state).
+"""Figures of a parameter sweep (tools/sweep/run.py), PNG, Agg canvas (no display, no pyplot state).
 
-    python -m tools.sweep_plots SWEEP_DIR [--out DIR] [--x PARAM] [--y PARAM] [--vline PARAM=VALUE[:LABEL]]
+    python -m tools.sweep.plots SWEEP_DIR [--out DIR] [--x PARAM] [--y PARAM] [--vline PARAM=VALUE[:LABEL]]
 
 `plot_sweep(source, out_dir=None, *, x=None, y=None, extra_lines=None) -> list[Path]`; source is a sweep
 directory, its results.json, the dict in it, or a `tools.sweep.SweepResult`. Default out: SWEEP_DIR/plots.
@@ -9,7 +9,7 @@ Two or more swept parameters: heat maps over (x, y) of
     heatmap_rms.png          mean steady-state formation RMS error over the seeds
     heatmap_worst.png        worst error: the largest per-vehicle steady-state RMS error of any seed
     heatmap_edge_breaks.png  edge breaks, mean over the seeds
-    heatmap_lost.png         share of runs with the formation lost (tools/sweep.py defines it)
+    heatmap_lost.png         share of runs with the formation lost (tools/sweep/run.py defines it)
     heatmaps.png             the four side by side
 and lines.png (the same four against x, one line per y value). Parameters beyond x and y are held at
 each of their values in turn: one set of files per combination, named ...__PATH=VALUE.png.
@@ -40,11 +40,12 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from tools.sweep import _show  # one formatting of swept values for tables and plots
 from matplotlib import colormaps
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import LogNorm, Normalize
 from matplotlib.figure import Figure
+
+from .grid import show_value  # one formatting of swept values for tables and plots
 
 DPI = 120
 LINE_STYLE = {"color": "tab:red", "ls": "--", "lw": 1.6}
@@ -199,7 +200,7 @@ def _draw_extra(info: AxesInfo, extra_lines: ExtraLines) -> None:
             if label and not isinstance(label, str):
                 label = str(label)
             if label is None:
-                label = f"{param} = {_show(value)}"
+                label = f"{param} = {show_value(value)}"
             labelled |= info.line(param, value, label=label)
     if labelled:
         info.ax.legend(fontsize=7, loc="best", framealpha=0.8)
@@ -261,8 +262,8 @@ def draw_heatmap(ax, data: SweepData, panel: Panel, x: str, y: str, fixed: Mappi
             dark = panel.share and shade > 0.55 or (not panel.share and shade < 0.55)
             ax.text(j, i, _fmt(v) if not panel.share or not math.isfinite(v) else f"{v:.0%}", ha="center",
                     va="center", fontsize=8, color="white" if dark and math.isfinite(v) else "black")
-    ax.set_xticks(range(len(xv)), [_show(v) for v in xv])
-    ax.set_yticks(range(len(yv)), [_show(v) for v in yv])
+    ax.set_xticks(range(len(xv)), [show_value(v) for v in xv])
+    ax.set_yticks(range(len(yv)), [show_value(v) for v in yv])
     ax.set_xlabel(x)
     ax.set_ylabel(y)
     ax.set_title(panel.title, fontsize=9)
@@ -302,7 +303,7 @@ def draw_lines(ax, data: SweepData, panel: Panel, x: str, series: str | None = N
         if not xs:
             continue
         color = palette[n % len(palette)]
-        label = None if series is None else f"{series} = {_show(s)}"
+        label = None if series is None else f"{series} = {show_value(s)}"
         if panel.share:
             ax.plot(xs, mean, "o-", color=color, label=label, lw=1.4, ms=4)
         else:
@@ -314,7 +315,7 @@ def draw_lines(ax, data: SweepData, panel: Panel, x: str, series: str | None = N
     elif panel.log and positive_span and min(positive_span) > 0 and max(positive_span) / min(positive_span) >= 20:
         ax.set_yscale("log")
     if not numeric:
-        ax.set_xticks(pos, [_show(v) for v in xv])
+        ax.set_xticks(pos, [show_value(v) for v in xv])
         ax.set_xlim(-0.5, len(xv) - 0.5)
     ax.set_xlabel(x)
     ax.set_title(panel.title, fontsize=9)
@@ -329,12 +330,12 @@ def draw_lines(ax, data: SweepData, panel: Panel, x: str, series: str | None = N
 def _suffix(fixed: Mapping[str, Any]) -> str:
     if not fixed:
         return ""
-    text = "__".join(f"{p}={_show(v)}" for p, v in fixed.items())
+    text = "__".join(f"{p}={show_value(v)}" for p, v in fixed.items())
     return "__" + re.sub(r"[^A-Za-z0-9_.=,\-]+", "_", text)
 
 
 def _title(data: SweepData, fixed: Mapping[str, Any]) -> str:
-    held = ", ".join(f"{p} = {_show(v)}" for p, v in fixed.items())
+    held = ", ".join(f"{p} = {show_value(v)}" for p, v in fixed.items())
     return f"{data.name}: sweep over {data.n_seeds} seed{'s' if data.n_seeds != 1 else ''}" + \
         (f" ({held})" if held else "")
 
@@ -442,7 +443,7 @@ def vlines_to_extra(specs: Sequence[str]) -> dict | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tools.sweep_plots", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m tools.sweep.plots", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("sweep_dir", metavar="SWEEP_DIR", help="a sweep directory (results.json)")
     ap.add_argument("--out", metavar="DIR", help="where to write the PNGs (default SWEEP_DIR/plots)")

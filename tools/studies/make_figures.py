@@ -2,7 +2,7 @@
 6-UAV cases) as a batch run, their figures copied to docs/figures/, their numbers to
 docs/results.json.
 
-    python -m tools.make_figures      (about a minute)
+    python -m tools.studies.make_figures      (about a minute)
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from gcs.scenario import load
 from tools.batch import run_batch
 from tools.plots import plot_run
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 FIGURES = {  # run -> figures to publish
     "paper_4_circle": ["fig6_generated_xy", "fig7_paths_2d", "fig8_paths_3d", "fig11_roll_pitch", "formation_error"],
     "paper_4_wide": ["fig7_paths_2d"],

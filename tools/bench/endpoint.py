@@ -1,6 +1,6 @@
 """Benchmark: our MAVLink endpoint against raw pymavlink, and the in-memory network's throughput.
 
-    python -m tools.bench_protocol [--messages 20000] [--repeats 5] [--json out.json]
+    python -m tools.bench.endpoint [--messages 20000] [--repeats 5] [--json out.json]
 
 Every figure is measured in the same run as its baseline and reported as a ratio (the machine is
 shared and noisy; absolute rates move, ratios much less). Each measurement is the best of

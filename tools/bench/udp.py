@@ -1,6 +1,6 @@
 """Benchmark: the ground station's receive path over real UDP, CPU per datagram.
 
-    python -m tools.bench_udp [--senders 250] [--rate-hz 60] [--seconds 5] [--json out.json]
+    python -m tools.bench.udp [--senders 250] [--rate-hz 60] [--seconds 5] [--json out.json]
 
 A sender process plays a fleet: `--senders` sockets, each sending one LOCAL_POSITION_NED frame per
 1/rate-hz to the ground station, all in one burst per period (as a host tick does). This process
