@@ -100,6 +100,7 @@ def test_pass_rules():
     assert not bench_fleet._passes(_result(gcs_cycle={"late_fraction": 0.0, "duration_ms": {"p95": 10.5}}))
     assert not bench_fleet._passes(_result(host_ticks={"late_fraction": 0.02}))
     assert not bench_fleet._passes(_result(host_ticks={"late_fraction": None}))
+    assert bench_fleet._passes(_result(host_ticks={"late_fraction": 0.0}))  # no late tick at all is a pass
 
 
 def test_suite_summary_names_the_largest_fleet_held():

@@ -259,7 +259,8 @@ def _passes(r: dict) -> bool:
             return False
     cycle = r.get("gcs_cycle", {})
     host = r.get("host_ticks", {})
-    return (cycle.get("late_fraction", 1.0) < LATE_LIMIT and (host.get("late_fraction") or 1.0) < LATE_LIMIT
+    host_late = host.get("late_fraction")  # None: the hosts reported no ticks (0.0 is a perfect run)
+    return (cycle.get("late_fraction", 1.0) < LATE_LIMIT and host_late is not None and host_late < LATE_LIMIT
             and cycle.get("duration_ms", {}).get("p95", 1e9) <= CYCLE_P95_LIMIT_MS)
 
 
