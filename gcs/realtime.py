@@ -23,13 +23,14 @@ from protocol import eventloop, layout
 from protocol.endpoint import Endpoint, EndpointConfig
 from protocol.faults import build_link, link_rng
 from protocol.recording import PcapWriter, TlogWriter, trim_tlog
+from protocol.atomicfile import write_json
 from protocol.signing import Signing
 from protocol.udp import TCP_RECONNECT_S, open_link
 
 from .fleet import Fleet
 from .logguard import LogGuard, flush_all
 from .outcome import ended
-from .runlog import RunRecorder, write_json
+from .runlog import RunRecorder
 from .rundir import check_free_space, write_resolved_scenario
 from .scenario import Scenario
 from .signing_report import SigningMonitor, signing_summary

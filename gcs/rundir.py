@@ -4,12 +4,13 @@ Created and checked for writing before any flight, so a full disk or a read-only
 error up front, not a crash mid-flight."""
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import time
 from pathlib import Path
 from typing import Callable
+
+from protocol.atomicfile import write_json
 
 
 class RunDirError(OSError):
@@ -36,7 +37,7 @@ def make_run_dir(out: str | Path | None, scenario_name: str, base: str | Path = 
 
 
 def write_resolved_scenario(run_dir: Path, resolved: dict) -> None:
-    (run_dir / "scenario.json").write_text(json.dumps(resolved, indent=2) + "\n")
+    write_json(run_dir / "scenario.json", resolved)
 
 
 # Bytes the logs take, measured on simulated runs (tlog ~55 B per record with its timestamp; pcap

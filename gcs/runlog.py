@@ -33,7 +33,6 @@ summary.json fields (names are stable; scripts read them):
 from __future__ import annotations
 
 import csv
-import json
 import math
 from collections import deque
 from pathlib import Path
@@ -380,17 +379,3 @@ def _round(value, digits: int = 4):
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return None
     return round(float(value), digits)
-
-
-def write_json(path: Path, data: dict) -> None:
-    tmp = Path(str(path) + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
-    tmp.replace(path)
-
-
-def _json_default(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")

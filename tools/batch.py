@@ -19,7 +19,7 @@ import numpy as np
 from gcs.fleet import Fleet
 from gcs.logguard import LogGuard, flush_all
 from gcs.outcome import ended
-from gcs.runlog import RunRecorder, write_json
+from gcs.runlog import RunRecorder
 from gcs.rundir import check_free_space, make_run_dir, write_resolved_scenario
 from gcs.scenario import Scenario
 from gcs.signing_report import SigningMonitor, signing_summary
@@ -30,6 +30,7 @@ from protocol.endpoint import Endpoint, EndpointConfig
 from protocol.faults import Ideal, build_link
 from protocol.netsim import DEFAULT_EPOCH_S, VirtualNetwork
 from protocol.recording import PcapWriter, TlogWriter, trim_tlog
+from protocol.atomicfile import write_json
 from protocol.signing import Signing
 from vehicle_sim.host import HostConfig, VehicleHost
 

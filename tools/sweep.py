@@ -77,6 +77,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from gcs.rundir import make_run_dir
+from protocol.atomicfile import atomic_path, write_json
 from gcs.scenario import ScenarioError, from_dict
 
 KEY_FORMAT = 1
@@ -556,19 +557,15 @@ def _cell(value: Any) -> Any:
 
 
 def _write_csv(path: Path, columns: list[str], rows: Iterable[Mapping]) -> None:
-    tmp = Path(str(path) + ".tmp")
-    with open(tmp, "w", newline="") as f:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(columns)
         for r in rows:
             w.writerow([_cell(r.get(c)) for c in columns])
-    tmp.replace(path)
 
 
 def _write_json(path: Path, data: Any) -> None:
-    tmp = Path(str(path) + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1, default=_json_default) + "\n")
-    tmp.replace(path)
+    write_json(path, data, indent=1, default=_json_default)
 
 
 def load_record(path: Path, key: str | None = None) -> dict | None:

@@ -23,12 +23,12 @@ import io
 import os
 import shlex
 import sys
-import tempfile
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Iterable
 
 from protocol import layout
+from protocol.atomicfile import atomic_path
 
 PROTOCOL = "mavlink_proto"  # the name the generated Lua registers (Proto("mavlink_proto", ...))
 DIALECT = "ardupilotmega"   # what protocol.codec decodes (it includes common.xml)
@@ -68,12 +68,10 @@ def dissector(cache_dir: Path | None = None, dialect: str = DIALECT) -> Path:
 
     cache_dir.mkdir(parents=True, exist_ok=True)
     xml = dialect_xml(dialect)
-    # Generate beside the target and rename: concurrent callers never see a half-written file.
-    fd, tmp = tempfile.mkstemp(suffix=".lua", dir=cache_dir)
-    os.close(fd)
     chatter = io.StringIO()  # mavgen prints its progress; keep it for the error message only
-    try:
-        opts = mavgen.Opts(tmp, wire_protocol=WIRE_PROTOCOL, language="WLua", validate=False)
+    # Generated beside the target and renamed: concurrent callers never see a half-written file.
+    with atomic_path(path, suffix=".lua") as tmp:  # mavgen adds .lua to a name without it
+        opts = mavgen.Opts(str(tmp), wire_protocol=WIRE_PROTOCOL, language="WLua", validate=False)
         try:
             with contextlib.redirect_stdout(chatter):
                 ok = mavgen.mavgen(opts, [str(xml)])
@@ -81,10 +79,6 @@ def dissector(cache_dir: Path | None = None, dialect: str = DIALECT) -> Path:
             ok = False
         if ok is False or os.path.getsize(tmp) == 0:
             raise DissectorError(f"mavgen --lang=WLua failed on {xml}:\n{chatter.getvalue()}")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path
 
 
