@@ -26,7 +26,6 @@ from pathlib import Path
 import pytest
 
 from gcs.mission import EXTENDED_SYS_STATE_HZ
-from gcs.realtime import GCS_COMPID, GCS_SYSID
 from gcs.scenario import Scenario, load
 from gcs.station import MASK_POSITION, MASK_POSITION_VELOCITY
 from protocol.codec import mavlink
@@ -276,8 +275,9 @@ def test_every_datagram_is_one_well_formed_mavlink2_message(flight):
 
 def test_senders_are_the_fleet_and_the_ground_station(flight):
     senders = {(p.src, p.sysid, p.compid) for p in flight.live()}
+    gcs = flight.scenario.gcs  # our ids: the scenario's [gcs] (here the defaults)
     expected = ({(flight.vehicle_ports[i], i + 1, 1) for i in range(N)}
-                | {(flight.gcs_ports[i], GCS_SYSID, GCS_COMPID) for i in range(N)})
+                | {(flight.gcs_ports[i], gcs.system_id, gcs.component_id) for i in range(N)})
     assert senders == expected
     # every datagram goes between a vehicle and its own ground-station port
     pairs = {(p.src, p.dst) for p in flight.live()}
@@ -351,7 +351,7 @@ def test_lossy_uplink_sequence_has_gaps_but_no_duplicates_or_reordering(flight):
 def test_ground_station_heartbeat_is_1_hz(flight, sysid):
     beats = [p for p in flight.uplink(sysid) if p.msgid == mavlink.MAVLINK_MSG_ID_HEARTBEAT]
     assert {p.num("mavlink_proto.HEARTBEAT_type") for p in beats} == {mavlink.MAV_TYPE_GCS}
-    configured_hz = 1.0 / EndpointConfig(GCS_SYSID, GCS_COMPID).heartbeat_interval_s
+    configured_hz = 1.0 / EndpointConfig(flight.scenario.gcs.system_id, 0).heartbeat_interval_s
     assert configured_hz == 1.0
     assert len(beats) >= 8
     assert rate_hz([p.t_s for p in beats]) == pytest.approx(configured_hz, rel=TOLERANCE)

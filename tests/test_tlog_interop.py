@@ -23,7 +23,7 @@ from gcs.scenario import load
 from protocol.codec import mavlink
 from protocol.modes import mode_name
 from protocol.netsim import DEFAULT_EPOCH_S
-from tools.batch import GCS_COMPID, GCS_SYSID, run_batch
+from tools.batch import run_batch
 
 MASK_POSITION, MASK_POSITION_VELOCITY = 0x0DF8, 0x0DC0  # DESIGN.md section 4
 CSV_DIGITS_TOL = 2e-4  # metrics.csv keeps 4 decimals
@@ -45,8 +45,9 @@ def type_names(by_msgid: Counter) -> Counter:
 def received_by_vehicle(flown) -> dict[int, Counter]:
     """What each vehicle got from the ground station, by type, as the vehicle counted it."""
     out = {}
+    gcs = flown.station.scenario.gcs  # our ids: the scenario's [gcs]
     for ep in flown.host.endpoints:
-        out[ep.system_id] = type_names(ep.peers[(GCS_SYSID, GCS_COMPID)].by_type)
+        out[ep.system_id] = type_names(ep.peers[(gcs.system_id, gcs.component_id)].by_type)
     return out
 
 
@@ -92,16 +93,17 @@ def test_mavlogdump_text_lists_every_packet_each_end_received(flown):
 
     from_vehicles = received_from_vehicle(flown)
     to_vehicles = received_by_vehicle(flown)
-    assert set(counts) == {1, 2, 3, 4, GCS_SYSID}
+    gcs_sysid = flown.station.scenario.gcs.system_id
+    assert set(counts) == {1, 2, 3, 4, gcs_sysid}
     for sysid, expected in from_vehicles.items():
         assert counts[sysid] == expected, sysid
         # ...and that is all the vehicle sent: nothing lost between it and the log.
         assert sum(expected.values()) == flown.host.endpoints[sysid - 1].packets_sent
     sent_by_gcs = sum(to_vehicles.values(), Counter())
-    assert counts[GCS_SYSID] == sent_by_gcs
-    assert counts[GCS_SYSID]["SET_POSITION_TARGET_LOCAL_NED"] == flown.station.setpoints_sent
+    assert counts[gcs_sysid] == sent_by_gcs
+    assert counts[gcs_sysid]["SET_POSITION_TARGET_LOCAL_NED"] == flown.station.setpoints_sent
     assert {"HEARTBEAT", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "COMMAND_ACK"} <= set(counts[1])
-    assert {"HEARTBEAT", "COMMAND_LONG", "SET_POSITION_TARGET_LOCAL_NED"} <= set(counts[GCS_SYSID])
+    assert {"HEARTBEAT", "COMMAND_LONG", "SET_POSITION_TARGET_LOCAL_NED"} <= set(counts[gcs_sysid])
     # Local time of the run's virtual clock: t = 0 is 2026-01-01T00:00:00Z.
     assert stamps == sorted(stamps)
     assert stamps[0].startswith("2026-01-01 00:00:0") and stamps[-1] <= "2026-01-01 00:00:%05.2f" % (
@@ -150,6 +152,7 @@ def test_mavutil_reads_positions_and_modes_the_station_saw_on_the_run_clock(flow
     assert DEFAULT_EPOCH_S <= stamps[0] and stamps[-1] <= DEFAULT_EPOCH_S + flown.network.scheduler.time()
 
     spawn = {v.sysid: v.spawn_ne_m for v in flown.station.scenario.vehicles}
+    gcs_sysid = flown.station.scenario.gcs.system_id
     positions: dict[int, list] = {}
     modes: dict[int, list[str]] = {}
     for m in msgs:
@@ -158,7 +161,7 @@ def test_mavutil_reads_positions_and_modes_the_station_saw_on_the_run_clock(flow
             # Vehicle clocks start with the run: the log time is time_boot_ms plus the sub-ms rest.
             assert 0 <= run_us(m._timestamp) - m.time_boot_ms * 1000 <= 1000
             positions.setdefault(sysid, []).append(m)
-        elif m.get_type() == "HEARTBEAT" and sysid != GCS_SYSID:
+        elif m.get_type() == "HEARTBEAT" and sysid != gcs_sysid:
             name = mode_name(m.autopilot, m.custom_mode)
             if not modes.get(sysid) or modes[sysid][-1] != name:
                 modes.setdefault(sysid, []).append(name)

@@ -10,32 +10,26 @@ the ground station both sign (each its own timestamp source and link ids, as two
 from __future__ import annotations
 
 import time
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterable
 
 import numpy as np
 
 from gcs.fleet import Fleet
-from gcs.logguard import LogGuard, flush_all
-from gcs.outcome import ended
-from gcs.runlog import RunRecorder
-from gcs.rundir import check_free_space, make_run_dir, write_resolved_scenario
+from gcs.rundir import make_run_dir
 from gcs.scenario import Scenario
-from gcs.signing_report import SigningMonitor, signing_summary
+from gcs.session import RunSession
 from gcs.station import GroundStation
 from protocol import layout
 from protocol.clock import VirtualScheduler
-from protocol.endpoint import Endpoint, EndpointConfig
 from protocol.faults import Ideal, build_link
 from protocol.netsim import DEFAULT_EPOCH_S, VirtualNetwork
-from protocol.recording import PcapWriter, TlogWriter, trim_tlog
-from protocol.atomicfile import write_json
-from protocol.signing import Signing
+from protocol.runner import PathStats
 from vehicle_sim.host import HostConfig, VehicleHost
 
 HOST = "127.0.0.1"
-GCS_SYSID, GCS_COMPID = 255, 190  # the defaults (scenario [gcs] system_id / component_id)
 SCENARIO_KEY = object()  # run_batch's vehicle_signing_key default: the scenario's key
 
 
@@ -74,43 +68,34 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
     must differ from the ground station's (a mismatched fleet); by default the scenario's.
     history=False keeps the recorder's memory bounded (no per-cycle series on the result).
     observe(result) is called after every chunk_s of virtual time with the run so far (summary
-    still empty): what a soak samples. host_config: extra HostConfig fields (e.g. physics_rate_hz)."""
+    still empty): what a soak samples. host_config: extra HostConfig fields (e.g. physics_rate_hz).
+
+    An exception in flight still closes the logs and writes summary.json (ended "error"), then
+    propagates. The logs, signing, station and summary are the RunSession's (gcs/session.py)."""
     wall0 = time.perf_counter()
     run_dir = make_run_dir(out, scenario.name, now_unix_s=DEFAULT_EPOCH_S) if (write or out) else None
-    if run_dir:
-        check_free_space(run_dir, scenario, pcap)
+    session = RunSession(scenario, run_dir, clock="virtual", pcap=pcap, history=history, wall_start_s=wall0)
     sched = VirtualScheduler()
-    # A log that cannot be written (disk full) stops that log and lands the fleet; the summary says so.
-    guard = LogGuard(lambda name, exc: station.mission.request_land(sched.time(), f"cannot write {name}: "
-                                                                                  f"{exc.strerror or exc}"))
-    tlog = guard.wrap("flight.tlog", TlogWriter(run_dir / "flight.tlog"), trim_tlog) if run_dir else None
-    pcap_writer = guard.wrap("flight.pcap", PcapWriter(run_dir / "flight.pcap")) if (run_dir and pcap) else None
-    recorder = RunRecorder(run_dir, scenario, history=history, guard=guard)
-    station = None
+    host = links = None
     try:
-        net = VirtualNetwork(sched, seed=scenario.seed, pcap=pcap_writer, model_factory=_model_factory(scenario))
+        net = VirtualNetwork(sched, seed=scenario.seed, pcap=session.pcap, model_factory=_model_factory(scenario))
+        links = _NetworkLinks(net, scenario.n)
         spawns = np.column_stack([scenario.spawns, np.zeros(scenario.n)])
         key = scenario.signing.key()
-        allow = scenario.signing.allow_unsigned
         host = VehicleHost(HostConfig(count=scenario.n, autopilot=scenario.mission.autopilot, spawn_ned=spawns,
                                       geo_origin=scenario.geo_origin, params=dict(scenario.vehicle_params),
                                       signing_key=key if vehicle_signing_key is SCENARIO_KEY else vehicle_signing_key,
-                                      allow_unsigned=allow, components=scenario.mission.components,
+                                      allow_unsigned=scenario.signing.allow_unsigned,
+                                      components=scenario.mission.components,
                                       **(host_config or {})), sched, DEFAULT_EPOCH_S)
         host.attach_virtual(net, HOST, HOST)
         offsets = {v.sysid: spawns[k] for k, v in enumerate(scenario.vehicles)} if spawn_offsets else None
         fleet = Fleet(sched, scenario.geo_origin, offsets)
-        signing = Signing(key, sched, DEFAULT_EPOCH_S, allow) if key is not None else None
+        session.begin(sched, DEFAULT_EPOCH_S)  # the ground station's own timestamp source and link ids
         for i in range(scenario.n):  # link id i for vehicle i's connection
-            ep = Endpoint(EndpointConfig(scenario.gcs.system_id, scenario.gcs.component_id,
-                                         signing=signing.link() if signing else None))
-            runner = net.attach(ep, (HOST, layout.gcs_port(i)), tlog=tlog)
+            runner = net.attach(session.endpoint(), (HOST, layout.gcs_port(i)), tlog=session.tlog)
             runner.on_messages = fleet.runner_handler(runner)
-        station = GroundStation(scenario, sched, fleet, lambda track: track.runner if track else None, recorder)
-        if signing is not None:
-            station.on_cycle.append(SigningMonitor(signing))
-        if run_dir:
-            write_resolved_scenario(run_dir, scenario.as_dict())
+        station = session.make_station(sched, fleet, lambda track: track.runner if track else None)
         setup_s = time.perf_counter() - wall0
         host.start()
         station.start()
@@ -123,48 +108,30 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
                 progress(sched.time(), limit_s, station.mission.phase)
             if observe is not None:
                 observe(so_far)
-        station.stop()
-        host.stop()
-        flush_all(recorder, tlog, pcap_writer)  # a failing last write is in the summary below
-        summary = recorder.summary(station, wall_time_s=time.perf_counter() - wall0, clock="virtual",
-                                   links=_link_stats(net, scenario))
-        summary["signing"] = signing_summary(signing, host.signing)
-        summary["ended"] = ended(station.mission, station.membership.flown(station.mission.formation_completed),
-                                 log_failed=bool(guard.failures))
-        recorder.close()
-        for writer in (tlog, pcap_writer):
-            if writer is not None:
-                writer.close()
-        if guard.failures:
-            summary["log_errors"] = guard.report()
-        if run_dir:
-            guard.call("summary.json", write_json, run_dir / "summary.json", summary)
-        return BatchResult(summary, run_dir, station, host, net, setup_s)
-    finally:
-        recorder.close()
-        for writer in (tlog, pcap_writer):
-            if writer is not None:
-                writer.close()
+        host.stop()  # the station stops in session.finish
+    except BaseException:
+        session.error = traceback.format_exc()
+        session.finish(links, vehicles_signing=host.signing if host is not None else None)
+        raise
+    summary = session.finish(links, vehicles_signing=host.signing)
+    if session.error:  # the summary could not be built: as an exception in flight
+        raise RuntimeError(f"the run's summary could not be built:\n{session.error}")
+    return BatchResult(summary, run_dir, station, host, net, setup_s)
 
 
-def _link_stats(net: VirtualNetwork, scenario: Scenario) -> dict:
-    """Per direction, summed over the vehicles: sent, received, lost, duplicated, mean latency."""
-    out = {}
-    for direction, pick in (("uplink", lambda i: ((HOST, layout.gcs_port(i)), (HOST, layout.vehicle_port(i)))),
-                            ("downlink", lambda i: ((HOST, layout.vehicle_port(i)), (HOST, layout.gcs_port(i))))):
-        total = {"sent": 0, "received": 0, "lost": 0, "duplicated": 0}
-        delay_sum, delivered = 0.0, 0
-        for i in range(scenario.n):
-            path = net.paths.get(pick(i))
-            if path is None:
-                continue
-            st = path.stats
-            total["sent"] += st.sent
-            total["received"] += st.delivered
-            total["lost"] += st.lost
-            total["duplicated"] += st.duplicated
-            delay_sum += st.delay_sum_s
-            delivered += st.delivered
-        total["mean_latency_ms"] = round(delay_sum / delivered * 1e3, 3) if delivered else 0.0
-        out[direction] = total
-    return out
+class _NetworkLinks:
+    """LinkCounters (gcs/session.py) of the in-memory network: vehicle i's two directed paths."""
+
+    def __init__(self, net: VirtualNetwork, n: int) -> None:
+        self.net, self.n = net, n
+
+    def path_stats(self) -> Iterable[tuple[PathStats | None, PathStats | None]]:
+        out = []
+        for i in range(self.n):
+            gcs_addr, veh_addr = (HOST, layout.gcs_port(i)), (HOST, layout.vehicle_port(i))
+            up, down = self.net.paths.get((gcs_addr, veh_addr)), self.net.paths.get((veh_addr, gcs_addr))
+            out.append((up.stats if up is not None else None, down.stats if down is not None else None))
+        return out
+
+    def lost_by_sequence(self) -> None:
+        return None  # batch summaries leave it out: the downlink's `lost` is what the fault models dropped

@@ -27,13 +27,14 @@ import errno
 import signal
 import subprocess
 import sys
+import traceback
 from pathlib import Path
 
 from protocol import eventloop, layout
 from protocol.connstr import parse_connection
 from protocol.lifeline import Lifeline
 from protocol.portcheck import describe_holder, udp_port_free
-from gcs.outcome import exit_status, outcome_line
+from gcs.outcome import EXIT_ERROR, exit_status, outcome_line
 from gcs.progress import ProgressPrinter, print_summary
 from gcs.realtime import RealtimeRun, default_connections
 from gcs.rundir import RunDirError, make_run_dir
@@ -172,8 +173,6 @@ def cmd_run(args) -> int:
 
 
 def cmd_batch(args) -> int:
-    from tools.batch import run_batch
-
     scenario = _scenario(args)
     run_dir = make_run_dir(args.out, scenario.name)
     for warning in scenario.warnings:
@@ -187,7 +186,7 @@ def cmd_batch(args) -> int:
 
             def progress(t, limit, phase):
                 bar.update(task, completed=t, total=limit, phase=phase)
-            result = run_batch(scenario, run_dir, pcap=args.pcap, progress=progress)
+            result = _run_batch(scenario, run_dir, args, progress)
     else:
         state = {"last": -1.0}
 
@@ -195,8 +194,22 @@ def cmd_batch(args) -> int:
             if t - state["last"] >= 20.0:
                 state["last"] = t
                 print(f"formation: batch t={t:6.0f} s  phase {phase}", flush=True)
-        result = run_batch(scenario, run_dir, pcap=args.pcap, progress=progress)
+        result = _run_batch(scenario, run_dir, args, progress)
+    if result is None:
+        return EXIT_ERROR
     return _finish(result.summary, run_dir, not args.no_plots)
+
+
+def _run_batch(scenario: Scenario, run_dir: Path, args, progress):
+    """run_batch's result, or None after an unexpected error (said here, as `gcs` says it)."""
+    from tools.batch import run_batch
+    try:
+        return run_batch(scenario, run_dir, pcap=args.pcap, progress=progress)
+    except (ScenarioError, RunDirError, OSError):
+        raise  # bad input, or a run directory that cannot take the logs (main says so: exit 2)
+    except Exception:  # the logs are closed and summary.json says "error" (gcs/session.py)
+        print(f"formation: unexpected error; logs closed in {run_dir}\n{traceback.format_exc()}", file=sys.stderr)
+        return None
 
 
 def _finish(summary: dict, run_dir: Path, plots: bool) -> int:
