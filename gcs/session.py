@@ -56,7 +56,8 @@ class RunSession:
                  wall_clock: Callable[[], float] = time.perf_counter, wall_start_s: float | None = None) -> None:
         """clock: the summary's "clock" ("real-time", "virtual"). history: RunRecorder's (per-cycle
         series kept in memory). flush_every_s: hand the logs to the OS this often (run time), so that
-        a crash or kill -9 loses at most that; None: only at the end (the bytes are the same).
+        a crash or kill -9 loses at most that; None: when a buffer fills, and at the end (what the
+        virtual clock wants: the same bytes, without a flush per simulated second).
         say: where a failing log is announced (one line), if anywhere. wall_clock/wall_start_s: what
         wall_time_s and realtime_factor are measured with, and from (default: now)."""
         self.scenario = scenario
@@ -69,20 +70,26 @@ class RunSession:
             check_free_space(run_dir, scenario, pcap)  # before any link opens, so before any arming
         self.guard = LogGuard(self._log_failed)
         self.tlog = self.guard.wrap("flight.tlog", TlogWriter(run_dir / "flight.tlog"), trim_tlog) if run_dir else None
-        self.pcap = self.guard.wrap("flight.pcap", PcapWriter(run_dir / "flight.pcap")) if run_dir and pcap else None
-        self.recorder = RunRecorder(run_dir, scenario, history=history, guard=self.guard)
+        self.pcap = None
+        try:
+            if run_dir and pcap:
+                self.pcap = self.guard.wrap("flight.pcap", PcapWriter(run_dir / "flight.pcap"))
+            self.recorder = RunRecorder(run_dir, scenario, history=history, guard=self.guard)
+        except BaseException:  # a log that cannot be opened: close the ones that were
+            for writer in (self.tlog, self.pcap):
+                if writer is not None:
+                    writer.close()
+            raise
         self.flush_every_s = flush_every_s
         self.signing: Signing | None = None
         self.station: GroundStation | None = None
         self.error: str | None = None  # traceback of an unexpected exception
         self.on_stop: Callable[[], None] | None = None  # the driver's "end the run now"
-        self._scheduler = None
 
     # ------------------------------------------------------------------ setting up
     def begin(self, scheduler, epoch_unix_s: float) -> None:
         """Write scenario.json and set up signing: one timestamp source for all links, UNIX time
         epoch_unix_s + scheduler.time()."""
-        self._scheduler = scheduler
         if self.run_dir:
             write_resolved_scenario(self.run_dir, self.scenario.as_dict())
         s = self.scenario.signing
