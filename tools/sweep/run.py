@@ -70,11 +70,12 @@ from typing import Any, Callable
 
 from gcs.rundir import make_run_dir
 from gcs.scenario import from_dict
+from protocol.atomicfile import json_plain, write_json
 
 from .executors import check_executor, open_executor
 from .grid import RECORD_FORMAT, Sweep, SweepError, Variant, show_value
 from .tables import (DEFAULT_LOST_RMS_M, LOST_DEFINITION, aggregate, aggregate_columns, format_table, formation_lost,
-                     json_default, load_record, row_columns, row_of, write_csv, write_json)
+                     load_record, row_columns, row_of, write_csv)
 
 
 
@@ -94,7 +95,7 @@ def run_task(task: dict) -> dict:
               "host": socket.gethostname(), "pid": os.getpid(), "task_wall_s": round(time.perf_counter() - t0, 4),
               "task_cpu_s": round(time.process_time() - cpu0, 4),
               "finished_unix_s": round(time.time(), 3)}
-    return json.loads(json.dumps(record, default=json_default))
+    return json.loads(json.dumps(record, default=json_plain))
 
 
 
@@ -157,7 +158,7 @@ def run_sweep(sweep: Sweep, out: str | Path | None = None, *, executor: str | cf
     out = make_run_dir(out if out is not None else sweep.default_out(), sweep.name)
     runs_dir = out / "runs"
     runs_dir.mkdir(exist_ok=True)
-    write_json(out / "sweep.json", sweep.manifest())
+    write_json(out / "sweep.json", sweep.manifest(), indent=1)
     records: dict[str, dict] = {}
     todo: list[Variant] = []
     for v in sweep.variants:
@@ -186,7 +187,7 @@ def run_sweep(sweep: Sweep, out: str | Path | None = None, *, executor: str | cf
             failed.append({"key": v.key, "params": v.params, "seed": v.seed, "error": detail})
             event["error"] = detail
         else:
-            write_json(runs_dir / f"{v.key}.json", rec)   # as it finishes: what resuming relies on
+            write_json(runs_dir / f"{v.key}.json", rec, indent=1)   # as it finishes: what resuming relies on
             records[v.key] = rec
             executed += 1
             event["record"] = rec
@@ -243,7 +244,7 @@ def write_tables(out: Path, sweep: Sweep, rows: list[dict], agg: list[dict], fai
         "params": params, "param_values": {p.path: list(p.values) for p in sweep.params},
         "lost_rms_m": lost_rms_m, "lost_definition": LOST_DEFINITION.format(lost_rms_m=lost_rms_m),
         "complete": complete, "n_runs": len(sweep.variants), "n_results": len(rows),
-        "row_columns": row_columns(params), "rows": rows, "aggregate": agg, "failed": failed})
+        "row_columns": row_columns(params), "rows": rows, "aggregate": agg, "failed": failed}, indent=1)
 
 
 class ConsoleProgress:

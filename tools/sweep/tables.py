@@ -8,6 +8,8 @@ import math
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
+from protocol.atomicfile import atomic_path
+
 from .grid import canonical, show_value
 
 
@@ -33,12 +35,6 @@ LOST_DEFINITION = ("formation_lost = mission phase != 'done' (aborted) OR no ste
 
 
 
-def json_default(value):
-    if hasattr(value, "item"):
-        return value.item()
-    if hasattr(value, "tolist"):
-        return value.tolist()
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
 # ------------------------------------------------------------------------------------ tables
@@ -148,19 +144,13 @@ def _cell(value: Any) -> Any:
 
 
 def write_csv(path: Path, columns: list[str], rows: Iterable[Mapping]) -> None:
-    tmp = Path(str(path) + ".tmp")
-    with open(tmp, "w", newline="") as f:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(columns)
         for r in rows:
             w.writerow([_cell(r.get(c)) for c in columns])
-    tmp.replace(path)
 
 
-def write_json(path: Path, data: Any) -> None:
-    tmp = Path(str(path) + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1, default=json_default) + "\n")
-    tmp.replace(path)
 
 
 def load_record(path: Path, key: str | None = None) -> dict | None:
