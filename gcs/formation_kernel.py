@@ -1,21 +1,22 @@
-"""One formation cycle for a small fleet in a single compiled call (numba): eq. 3, eq. 4 and the
-per-vehicle metrics, for `gcs.formation.formation_step`.
+"""The formation law's compiled kernels (numba), for `gcs.formation`: eq. 3 by all pairs (`eq3`), eq. 4
+over given pairs (`eq4`), and one whole cycle for a small fleet (`fused_cycle`: eq. 3, eq. 4 and the
+per-vehicle metrics in one call).
 
-For a few vehicles the numpy path costs its call overhead on tiny arrays many times over (about 150
-numpy calls per cycle); this kernel does the same arithmetic in one loop nest. It mirrors the numpy
-code operation by operation so that the results are the same bits:
+For a few vehicles numpy costs its call overhead on tiny arrays many times over (about 150 numpy
+calls per cycle); these kernels do the arithmetic in one loop nest, in a fixed order, so that they
+give the bits of the plain reference (gcs/formation_reference.py) and of gcs.graph_metrics:
 
-  neighbour distance  sqrt(dx * dx + dy * dy), dx = x_i - x_j                 (formation._pair_distance)
-  eq. 4 sums          per vehicle, neighbours in increasing index, from 0.0  (np.bincount with weights)
+  neighbour distance  sqrt(dx * dx + dy * dy), dx = x_i - x_j      (formation._pair_distance, k-d tree path)
+  eq. 4 sums          per vehicle, neighbours in increasing index, from 0.0
                       contribution (x_j + d_i) - d_j; leader ((Σ + r) + d_i) / (|N_i| + 1)
   feed-forward        Σ ((v_j + ḋ_i) - ḋ_j); leader (Σ + (ṙ + ḋ_i)) / (|N_i| + 1)
   errors              hypot((x_i - r) - d_i) (numba calls the C library's hypot, as numpy does)
   RMS                 numpy's pairwise summation of the squares (`block_sum`), then / count
   min separation      hypot over the pairs i < j in row-major order, first strict minimum (np.argmin)
 
-tests/test_formation.py checks the kernel against the numpy path bit for bit on random fleets.
+tests/test_formation.py holds them to the reference and to graph_metrics bit for bit on random fleets.
 
-The kernel is compiled with an explicit signature when this module is imported (or loaded from
+The kernels are compiled with explicit signatures when this module is imported (or loaded from
 numba's on-disk cache, `__pycache__` beside this file), so no compilation lands in a flight's cycle.
 """
 from __future__ import annotations
@@ -27,8 +28,16 @@ import numpy as np
 from numba import types
 
 FUSED_MAX_N = 64
-"""Largest fleet the kernel serves: the O(N^2) pair loop is still a few microseconds here, and up to
-this size min_separation uses the same all-pairs hypot (a k-d tree above it)."""
+"""Largest fleet the compiled all-pairs path serves (formation_step's fused cycle, neighbor_sets' eq3);
+above it the k-d tree path runs. Measured (tools/bench_formation.py fleets, d = 4 m, default law,
+CPU µs per call on the shared 2-core machine), compiled / k-d tree:
+    N        16        64        128       200       256       320
+    cycle    25 / 260  53 / 373  144 / 436 350 / 587 557 / 596 822 / 773
+    eq. 3    19 / 97   29 / 114  59 / 145  107 / 183 168 / 212 238 / 254
+so the k-d tree only pays from about 260 vehicles (cycle) or 320 (eq. 3 alone). The limit stays at 64,
+where graph_metrics.min_separation switches to cKDTree (whose distances can differ from hypot in the
+last bit) and well inside block_sum's 128 terms: raising it to 128 would make 65-128-vehicle cycles
+about 3x faster but change their minimum separation in the last bits."""
 
 MODE_SENSING, MODE_HYSTERESIS, MODE_FIXED = 0, 1, 2
 
@@ -161,41 +170,27 @@ def eq4(p, v, biases, leaders, r, r_dot, ages, use_ages, dst, src, rates, use_ra
     return count, p_target, v_target, has_target
 
 
-@_jit(_SIGNATURE)
-def fused_cycle(p, v, biases, leaders, r, r_dot, ages, use_ages, valid, prev_dst, prev_src, has_prev,
-                rates, use_rates, mode, d, margin, stale_after_s, extrapolate, feedforward, metrics):
-    """Returns (dst, src, same_as_previous, usable, count, p_target, v_target, has_target, errors,
-    rms, max_error, min_separation, pair_i, pair_j, negative_age). `valid` must be all True when
-    not given; `metrics` False leaves the metric outputs at NaN/inf/-1."""
-    n = p.shape[0]
-    nan = math.nan
-    negative_age = False
-    usable = np.empty(n, np.bool_)
-    for i in range(n):
-        ok = math.isfinite(p[i, 0]) and math.isfinite(p[i, 1]) and valid[i]
-        if use_ages:
-            if ages[i] < 0.0:
-                negative_age = True
-            ok = ok and ages[i] <= stale_after_s  # NaN: not fresh
-        usable[i] = ok
+_EQ3_SIGNATURE = types.Tuple((types.intp[:], types.intp[:]))(
+    _F2, _B1, _I1, _I1, types.boolean,     # points, usable, previous dst, src, hysteresis
+    types.float64, types.float64,          # d, margin
+)
 
-    # ---- eq. 3: who is linked (symmetric), on the same distances as the numpy path
-    if mode == MODE_FIXED:
-        pts = biases
-    else:
-        pts = p
-    linkable = usable.copy()
-    if mode == MODE_FIXED:
-        for i in range(n):
-            linkable[i] = linkable[i] and math.isfinite(biases[i, 0]) and math.isfinite(biases[i, 1])
+
+@_jit(_EQ3_SIGNATURE)
+def eq3(pts, usable, prev_dst, prev_src, hysteresis, d, margin):
+    """Neighbour sets as directed pairs (dst, src), sorted by (dst, src): i and j (both usable, both
+    with finite points) are linked when their distance is <= d, or, with `hysteresis`, <= d + margin
+    if they were linked in the previous pairs (either direction). All pairs: O(N^2), for small fleets."""
+    n = pts.shape[0]
+    linkable = np.empty(n, np.bool_)
     n_linkable = 0
     for i in range(n):
+        linkable[i] = usable[i] and math.isfinite(pts[i, 0]) and math.isfinite(pts[i, 1])
         if linkable[i]:
             n_linkable += 1
     before = np.zeros((n, n), np.bool_)
     for k in range(prev_dst.shape[0]):
         before[prev_dst[k], prev_src[k]] = True
-    hysteresis = mode == MODE_HYSTERESIS and has_prev
     radius = d + margin if hysteresis else d
     linked = np.zeros((n, n), np.bool_)
     n_pairs = 0
@@ -225,6 +220,31 @@ def fused_cycle(p, v, biases, leaders, r, r_dot, ages, use_ages, valid, prev_dst
                 dst[k] = i
                 src[k] = j
                 k += 1
+    return dst, src
+
+
+@_jit(_SIGNATURE)
+def fused_cycle(p, v, biases, leaders, r, r_dot, ages, use_ages, valid, prev_dst, prev_src, has_prev,
+                rates, use_rates, mode, d, margin, stale_after_s, extrapolate, feedforward, metrics):
+    """Returns (dst, src, same_as_previous, usable, count, p_target, v_target, has_target, errors,
+    rms, max_error, min_separation, pair_i, pair_j, negative_age). `valid` must be all True when
+    not given; `metrics` False leaves the metric outputs at NaN/inf/-1."""
+    n = p.shape[0]
+    nan = math.nan
+    negative_age = False
+    usable = np.empty(n, np.bool_)
+    for i in range(n):
+        ok = math.isfinite(p[i, 0]) and math.isfinite(p[i, 1]) and valid[i]
+        if use_ages:
+            if ages[i] < 0.0:
+                negative_age = True
+            ok = ok and ages[i] <= stale_after_s  # NaN: not fresh
+        usable[i] = ok
+
+    # ---- eq. 3
+    hysteresis = mode == MODE_HYSTERESIS and has_prev
+    dst, src = eq3(biases if mode == MODE_FIXED else p, usable, prev_dst, prev_src, hysteresis, d, margin)
+    n_pairs = dst.shape[0]
     same = has_prev and prev_dst.shape[0] == n_pairs
     if same:
         for k in range(n_pairs):
@@ -283,7 +303,8 @@ def fused_cycle(p, v, biases, leaders, r, r_dot, ages, use_ages, valid, prev_dst
 
 @_jit(types.intp(_ro(types.int32, 1), _B1, types.intp))
 def leaderless_count(labels, leaders, n_components):
-    """Components with no leader in them (graph_metrics.leaderless_components for int32 labels)."""
+    """Components with no leader in them: the body of graph_metrics.leaderless_components (it runs every
+    cycle; compiled, it costs no numpy call overhead)."""
     anchored = np.zeros(n_components, np.bool_)
     for i in range(labels.shape[0]):
         if leaders[i]:
