@@ -20,31 +20,29 @@ A follower with no neighbours has no defined target: `has_target` is False, it s
 a velocity feed-forward: with realistic position-loop gains the literal law tears the paper's own
 formations apart (tests/test_formation.py pins both findings in closed loop).
 
-`reference_generate` is a plain-Python loop implementation of the same maths, the yardstick the
-vectorised code is tested against.
+Two paths, chosen by fleet size only: up to FUSED_MAX_N vehicles one compiled call per cycle
+(gcs/formation_kernel.py), above it scipy's cKDTree for eq. 3 and the compiled eq. 4. Both are held
+to the plain-Python gcs/formation_reference.py, bit for bit (tests/test_formation.py).
 """
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field, fields
 from functools import cached_property
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Mapping
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from gcs import formation_kernel, graph_metrics
+from gcs.formation_kernel import FUSED_MAX_N
 
 NEIGHBOR_MODES = ("sensing", "hysteresis", "fixed")
 FEEDFORWARD_MODES = ("none", "neighbors")
 
-NAIVE_MAX_N = 24
-"""`neighbor_sets(method="auto")` uses the O(N^2) distance matrix up to this many vehicles (it is as
-fast as building a k-d tree there) and scipy's cKDTree above it."""
-
 # cKDTree compares squared distances with its own rounding; it is asked for a slightly larger radius
-# and every candidate is then decided by the same expression the naive path uses, so both paths
-# agree bit for bit, ties at exactly d included.
+# and every candidate is then decided by the expression the compiled all-pairs search uses, so both
+# paths agree bit for bit, ties at exactly d included.
 _KDTREE_RADIUS_SLACK = 1e-9
 
 
@@ -189,20 +187,6 @@ class Adjacency:
         object.__setattr__(self, "src", src)
 
     @classmethod
-    def from_pairs(cls, n: int, dst: Iterable[int], src: Iterable[int]) -> "Adjacency":
-        """From any directed pairs (duplicates and order do not matter; self-loops are errors)."""
-        dst = np.asarray(list(dst) if not isinstance(dst, np.ndarray) else dst, dtype=np.intp)
-        src = np.asarray(list(src) if not isinstance(src, np.ndarray) else src, dtype=np.intp)
-        if dst.shape != src.shape:
-            raise ValueError(f"Adjacency.from_pairs: {len(dst)} dst but {len(src)} src")
-        if len(dst) and (dst.min() < 0 or src.min() < 0 or dst.max() >= n or src.max() >= n):
-            raise ValueError(f"Adjacency.from_pairs: vehicle index outside 0..{n - 1}")
-        if np.any(dst == src):
-            raise ValueError("Adjacency.from_pairs: a vehicle cannot be its own neighbour")
-        keys = np.unique(dst * n + src)
-        return cls(n, keys // n, keys % n)
-
-    @classmethod
     def from_undirected(cls, n: int, i: np.ndarray, j: np.ndarray) -> "Adjacency":
         """Both directions of each undirected edge (i, j), i != j, no duplicates among the edges."""
         dst = np.concatenate([i, j])
@@ -211,30 +195,8 @@ class Adjacency:
         return cls(n, keys // n, keys % n)
 
     @classmethod
-    def from_dense(cls, matrix: np.ndarray) -> "Adjacency":
-        """From an (N, N) boolean matrix with matrix[i, j] = (j in N_i); the diagonal must be False."""
-        matrix = np.asarray(matrix, dtype=bool)
-        if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1]:
-            raise ValueError(f"Adjacency.from_dense: need a square matrix, got shape {matrix.shape}")
-        dst, src = np.nonzero(matrix)
-        return cls.from_pairs(matrix.shape[0], dst, src)
-
-    @classmethod
-    def from_neighbor_lists(cls, lists: Sequence[Iterable[int]]) -> "Adjacency":
-        """From N_i given as a list per vehicle."""
-        dst = [i for i, js in enumerate(lists) for _ in js]
-        src = [j for js in lists for j in js]
-        return cls.from_pairs(len(lists), dst, src)
-
-    @classmethod
     def empty(cls, n: int) -> "Adjacency":
         return cls(n, np.empty(0, np.intp), np.empty(0, np.intp))
-
-    def to_dense(self) -> np.ndarray:
-        """(N, N) bool, [i, j] True when j is in N_i. For small N and tests."""
-        out = np.zeros((self.n, self.n), dtype=bool)
-        out[self.dst, self.src] = True
-        return out
 
     def to_lists(self) -> list[list[int]]:
         """N_i as sorted Python lists."""
@@ -257,18 +219,10 @@ class Adjacency:
         hi = np.maximum(self.dst, self.src)
         return np.unique(lo * self.n + hi)
 
-    def undirected_pairs(self) -> np.ndarray:
-        """(E, 2) int, each linked pair once as (i, j) with i < j, sorted."""
-        keys = self.undirected_keys
-        return np.column_stack([keys // self.n, keys % self.n])
-
     @property
     def n_edges(self) -> int:
         """Number of linked pairs (undirected)."""
         return len(self.undirected_keys)
-
-    def neighbors(self, i: int) -> np.ndarray:
-        return self.src[self.indptr[i]:self.indptr[i + 1]]
 
     def has_undirected(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
         """Vectorised: is the pair (i[k], j[k]) linked in either direction?"""
@@ -333,7 +287,7 @@ def _usable(p_ne_m: np.ndarray, valid: Any) -> np.ndarray:
 
 
 def _pair_distance(pts: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
-    # The one expression that decides "<= d" on both the k-d tree and the naive path.
+    # The expression that decides "<= d" for the k-d tree's candidates, as formation_kernel.eq3 writes it.
     x, y = pts[:, 0], pts[:, 1]
     dx = x.take(i) - x.take(j)
     dy = y.take(i) - y.take(j)
@@ -354,50 +308,45 @@ def _rows(a: np.ndarray, index: np.ndarray) -> np.ndarray:
 
 
 def neighbor_sets(p_ne_m: np.ndarray, biases: np.ndarray, params: LawParams,
-                  previous_adjacency: Adjacency | None = None, valid: np.ndarray | None = None,
-                  *, method: str = "auto") -> Adjacency:
+                  previous_adjacency: Adjacency | None = None, valid: np.ndarray | None = None) -> Adjacency:
     """Neighbour sets N_i for every vehicle (eq. 3 and its variants, see `LawParams.neighbor_mode`).
 
     valid: (N,) bool; a vehicle marked False (no usable data: stale or absent) is in nobody's set and
     has an empty set itself (its distance to anyone is unknown). Vehicles with a non-finite position
     are treated as invalid.
     previous_adjacency: last cycle's result, used by "hysteresis" (None: behaves as "sensing").
-    method: "kdtree" (scipy cKDTree query_pairs, no O(N^2) step), "naive" (O(N^2) distance matrix; the
-    baseline for benchmarks and tests) or "auto" (naive up to NAIVE_MAX_N vehicles).
+    Up to FUSED_MAX_N vehicles the compiled all-pairs search (formation_kernel.eq3), above it scipy's
+    cKDTree; both decide every pair by the same expression, so they agree bit for bit.
     """
     p_ne_m = _points("p_ne_m", p_ne_m)
     n = len(p_ne_m)
     biases = _points("biases", biases, n)
-    if method not in ("auto", "kdtree", "naive"):
-        raise ValueError(f"method must be 'auto', 'kdtree' or 'naive', got {method!r}")
     if previous_adjacency is not None and previous_adjacency.n != n:
         raise ValueError(f"previous_adjacency is for {previous_adjacency.n} vehicles, positions for {n}")
     usable = _usable(p_ne_m, valid)
-    pts = biases if params.neighbor_mode == "fixed" else p_ne_m
-    if params.neighbor_mode == "fixed":
-        usable &= np.isfinite(biases).all(axis=1)
+    fixed = params.neighbor_mode == "fixed"
+    pts = biases if fixed else p_ne_m
     d = float(params.sensing_range_m)
     hysteresis = params.neighbor_mode == "hysteresis" and previous_adjacency is not None
+    if n <= FUSED_MAX_N:
+        previous = previous_adjacency if previous_adjacency is not None else Adjacency.empty(n)
+        dst, src = formation_kernel.eq3(pts, usable, previous.dst, previous.src, hysteresis, d,
+                                        float(params.hysteresis_margin_m))
+        return Adjacency(n, dst, src)
+    if fixed:
+        usable &= np.isfinite(biases).all(axis=1)
     radius = d + float(params.hysteresis_margin_m) if hysteresis else d
-
     everyone = bool(usable.all())
     idx = np.arange(n) if everyone else np.flatnonzero(usable)
-    if method == "auto":
-        method = "naive" if len(idx) <= NAIVE_MAX_N else "kdtree"
     if len(idx) < 2:
         return Adjacency.empty(n)
+    # Pairs come as (i, j) with i < j in sub's numbering; idx is increasing, so also globally.
+    # A sliding-midpoint tree with small leaves builds and answers fastest for a few neighbours each
+    # (about 2x the default at N = 1000; tools/bench_formation.py).
     sub = pts if everyone else _rows(pts, idx)
-    if method == "kdtree":
-        # Pairs come as (i, j) with i < j in sub's numbering; idx is increasing, so also globally.
-        # A sliding-midpoint tree with small leaves builds and answers fastest for a few neighbours each
-        # (about 2x the default at N = 1000; tools/bench_formation.py).
-        tree = cKDTree(sub, leafsize=8, balanced_tree=False, compact_nodes=False)
-        local = tree.query_pairs(radius * (1.0 + _KDTREE_RADIUS_SLACK), output_type="ndarray")
-        li, lj = local[:, 0], local[:, 1]
-    else:
-        dx = sub[:, None, 0] - sub[None, :, 0]
-        dy = sub[:, None, 1] - sub[None, :, 1]
-        li, lj = np.nonzero(np.triu(np.sqrt(dx * dx + dy * dy) <= radius, k=1))
+    tree = cKDTree(sub, leafsize=8, balanced_tree=False, compact_nodes=False)
+    local = tree.query_pairs(radius * (1.0 + _KDTREE_RADIUS_SLACK), output_type="ndarray")
+    li, lj = local[:, 0], local[:, 1]
     i, j = (li, lj) if everyone else (idx.take(li), idx.take(lj))
 
     dist = _pair_distance(pts, i, j)
@@ -405,13 +354,6 @@ def neighbor_sets(p_ne_m: np.ndarray, biases: np.ndarray, params: LawParams,
     if hysteresis:
         keep |= (dist <= radius) & previous_adjacency.has_undirected(i, j)
     return Adjacency.from_undirected(n, i[keep], j[keep])
-
-
-def neighbor_sets_naive(p_ne_m: np.ndarray, biases: np.ndarray, params: LawParams,
-                        previous_adjacency: Adjacency | None = None,
-                        valid: np.ndarray | None = None) -> Adjacency:
-    """`neighbor_sets` with the O(N^2) distance matrix (benchmark baseline)."""
-    return neighbor_sets(p_ne_m, biases, params, previous_adjacency, valid, method="naive")
 
 
 # --------------------------------------------------------------------------- eq. 4
@@ -434,17 +376,15 @@ class Targets:
 
 def generate(p_ne_m: np.ndarray, v_ne_m_s: np.ndarray | None, biases: np.ndarray, leaders: np.ndarray,
              r_ne_m: np.ndarray, r_dot_ne_m_s: np.ndarray, adjacency: Adjacency, params: LawParams,
-             ages_s: np.ndarray | None = None, *,
-             bias_rates_ne_m_s: np.ndarray | None = None, compiled: bool = False) -> Targets:
-    """Eq. 4 for every vehicle, vectorised over the neighbour pairs.
+             ages_s: np.ndarray | None = None, *, bias_rates_ne_m_s: np.ndarray | None = None) -> Targets:
+    """Eq. 4 for every vehicle over the given neighbour sets, in one call of formation_kernel.eq4.
 
     ages_s: (N,) age of the data held for each vehicle, seconds (None: all fresh). A neighbour j with
     ages_s[j] > stale_after_s (or NaN) is left out; with params.extrapolate a fresh one contributes
-    x_j + v_j * ages_s[j].
+    x_j + v_j * ages_s[j]. (Unlike formation_step, a stale vehicle keeps its own neighbours here.)
     bias_rates_ne_m_s: (N, 2) ḋ_i0 while biases change (gcs.biases.BiasSchedule); only used by the
     feed-forward, which is then the exact time derivative of eq. 4 for the current neighbour sets.
     v_ne_m_s may be None when neither the feed-forward nor extrapolation needs it.
-    compiled: the same sums in gcs.formation_kernel.eq4 (one call, the same bits) instead of numpy.
     """
     p_ne_m = _points("p_ne_m", p_ne_m)
     n = len(p_ne_m)
@@ -459,147 +399,16 @@ def generate(p_ne_m: np.ndarray, v_ne_m_s: np.ndarray | None, biases: np.ndarray
         v_ne_m_s = _points("v_ne_m_s", v_ne_m_s, n)
     if adjacency.n != n:
         raise ValueError(f"adjacency is for {adjacency.n} vehicles, positions for {n}")
-
-    dst, src = adjacency.dst, adjacency.src
-    if compiled:
-        if ages_s is not None:
-            ages_s = _ages(ages_s, n)
-        rates = bias_rates_ne_m_s is not None and feedforward
-        count, p_target, v_target, has_target = formation_kernel.eq4(
-            p_ne_m, v_ne_m_s if need_v else _NO_POINTS, biases, leaders, r_ne_m,
-            _vector2("r_dot_ne_m_s", r_dot_ne_m_s) if feedforward else _NO_AGES,
-            ages_s if ages_s is not None else _NO_AGES, ages_s is not None, dst, src,
-            _points("bias_rates_ne_m_s", bias_rates_ne_m_s, n) if rates else _NO_POINTS, rates,
-            float(params.stale_after_s), bool(params.extrapolate), feedforward)
-        return Targets(p_target_ne_m=p_target, v_target_ne_m_s=v_target, has_target=has_target, n_neighbors=count)
     if ages_s is not None:
         ages_s = _ages(ages_s, n)
-        fresh = ages_s.take(src) <= params.stale_after_s  # NaN age compares False: dropped
-        if not fresh.all():
-            dst, src = dst[fresh], src[fresh]
-    x_src = _rows(p_ne_m, src)
-    if ages_s is not None and params.extrapolate:
-        x_src = x_src + _rows(v_ne_m_s, src) * ages_s.take(src)[:, None]
-
-    count = np.bincount(dst, minlength=n)
-    contrib = x_src + _rows(biases, dst) - _rows(biases, src)  # x_j + d_ij
-    sum_x = np.column_stack([np.bincount(dst, weights=contrib[:, 0], minlength=n),
-                             np.bincount(dst, weights=contrib[:, 1], minlength=n)])
-    leader_col = leaders[:, None]
-    numerator = np.where(leader_col, sum_x + r_ne_m + biases, sum_x)
-    denominator = (count + leaders)[:, None]  # |N_i| + 1 for a leader
-    has_target = leaders | (count > 0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        p_target = np.where(has_target[:, None], numerator / denominator, p_ne_m)
-
-    v_target = np.zeros_like(p_ne_m)
-    if feedforward:
-        r_dot = _vector2("r_dot_ne_m_s", r_dot_ne_m_s)
-        v_contrib = _rows(v_ne_m_s, src)
-        v_own = np.broadcast_to(r_dot, (n, 2))
-        if bias_rates_ne_m_s is not None:
-            rates = _points("bias_rates_ne_m_s", bias_rates_ne_m_s, n)
-            v_contrib = v_contrib + _rows(rates, dst) - _rows(rates, src)
-            v_own = v_own + rates
-        sum_v = np.column_stack([np.bincount(dst, weights=v_contrib[:, 0], minlength=n),
-                                 np.bincount(dst, weights=v_contrib[:, 1], minlength=n)])
-        numerator_v = np.where(leader_col, sum_v + v_own, sum_v)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            v_target = np.where(has_target[:, None], numerator_v / denominator, 0.0)
+    rates = bias_rates_ne_m_s is not None and feedforward
+    count, p_target, v_target, has_target = formation_kernel.eq4(
+        p_ne_m, v_ne_m_s if need_v else _NO_POINTS, biases, leaders, r_ne_m,
+        _vector2("r_dot_ne_m_s", r_dot_ne_m_s) if feedforward else _NO_AGES,
+        ages_s if ages_s is not None else _NO_AGES, ages_s is not None, adjacency.dst, adjacency.src,
+        _points("bias_rates_ne_m_s", bias_rates_ne_m_s, n) if rates else _NO_POINTS, rates,
+        float(params.stale_after_s), bool(params.extrapolate), feedforward)
     return Targets(p_target_ne_m=p_target, v_target_ne_m_s=v_target, has_target=has_target, n_neighbors=count)
-
-
-# --------------------------------------------------------------------------- reference implementation
-
-
-def reference_generate(p_ne_m, v_ne_m_s, biases, leaders, r_ne_m, r_dot_ne_m_s, params: LawParams,
-                       previous_adjacency: Adjacency | None = None, valid=None, ages_s=None,
-                       bias_rates_ne_m_s=None) -> tuple[list[list[int]], Targets]:
-    """Neighbour sets and eq. 4 written as plainly as possible, one vehicle at a time in Python.
-
-    Same meaning of every argument as `neighbor_sets` + `generate`; returns (N_i lists, Targets).
-    Slow; for tests only.
-    """
-    n = len(p_ne_m)
-    pos = [(float(p_ne_m[i][0]), float(p_ne_m[i][1])) for i in range(n)]
-    bias = [(float(biases[i][0]), float(biases[i][1])) for i in range(n)]
-    vel = [(float(v_ne_m_s[i][0]), float(v_ne_m_s[i][1])) for i in range(n)] if v_ne_m_s is not None else None
-    rates = ([(float(b[0]), float(b[1])) for b in bias_rates_ne_m_s] if bias_rates_ne_m_s is not None
-             else [(0.0, 0.0)] * n)
-    prev = previous_adjacency.to_dense() if previous_adjacency is not None else None
-    d = params.sensing_range_m
-
-    def usable(i: int) -> bool:
-        ok = math.isfinite(pos[i][0]) and math.isfinite(pos[i][1])
-        if valid is not None:
-            ok = ok and bool(valid[i])
-        return ok
-
-    def distance(a, b) -> float:
-        dx, dy = a[0] - b[0], a[1] - b[1]
-        return math.sqrt(dx * dx + dy * dy)
-
-    neighbor_lists: list[list[int]] = []
-    for i in range(n):
-        members = []
-        for j in range(n):
-            if j == i or not usable(i) or not usable(j):
-                continue
-            if params.neighbor_mode == "fixed":
-                linked = distance(bias[i], bias[j]) <= d
-            else:
-                dist = distance(pos[i], pos[j])
-                linked = dist <= d
-                if params.neighbor_mode == "hysteresis" and prev is not None and (prev[i][j] or prev[j][i]):
-                    linked = dist <= d + params.hysteresis_margin_m
-            if linked:
-                members.append(j)
-        neighbor_lists.append(members)
-
-    p_target, v_target, has_target, n_used = [], [], [], []
-    for i in range(n):
-        sx = sy = svx = svy = 0.0
-        count = 0
-        for j in neighbor_lists[i]:
-            xj, yj = pos[j]
-            if ages_s is not None:
-                age = float(ages_s[j])
-                if not age <= params.stale_after_s:
-                    continue
-                if params.extrapolate:
-                    xj, yj = xj + vel[j][0] * age, yj + vel[j][1] * age
-            sx += xj + (bias[i][0] - bias[j][0])
-            sy += yj + (bias[i][1] - bias[j][1])
-            if params.feedforward == "neighbors":
-                svx += vel[j][0] + rates[i][0] - rates[j][0]
-                svy += vel[j][1] + rates[i][1] - rates[j][1]
-            count += 1
-        if leaders[i]:
-            tx = (sx + float(r_ne_m[0]) + bias[i][0]) / (count + 1)
-            ty = (sy + float(r_ne_m[1]) + bias[i][1]) / (count + 1)
-            if params.feedforward == "neighbors":
-                vx = (svx + float(r_dot_ne_m_s[0]) + rates[i][0]) / (count + 1)
-                vy = (svy + float(r_dot_ne_m_s[1]) + rates[i][1]) / (count + 1)
-            else:
-                vx = vy = 0.0
-            ok = True
-        elif count > 0:
-            tx, ty = sx / count, sy / count
-            vx, vy = (svx / count, svy / count) if params.feedforward == "neighbors" else (0.0, 0.0)
-            ok = True
-        else:
-            tx, ty = pos[i]
-            vx = vy = 0.0
-            ok = False
-        p_target.append((tx, ty))
-        v_target.append((vx, vy))
-        has_target.append(ok)
-        n_used.append(count)
-    targets = Targets(p_target_ne_m=np.array(p_target, dtype=float).reshape(n, 2),
-                      v_target_ne_m_s=np.array(v_target, dtype=float).reshape(n, 2),
-                      has_target=np.array(has_target, dtype=bool),
-                      n_neighbors=np.array(n_used, dtype=np.intp))
-    return neighbor_lists, targets
 
 
 # --------------------------------------------------------------------------- one cycle
@@ -621,18 +430,18 @@ def formation_step(p_ne_m: np.ndarray, v_ne_m_s: np.ndarray | None, biases: np.n
                    r_ne_m: np.ndarray, r_dot_ne_m_s: np.ndarray, params: LawParams, *,
                    previous_adjacency: Adjacency | None = None, ages_s: np.ndarray | None = None,
                    valid: np.ndarray | None = None, bias_rates_ne_m_s: np.ndarray | None = None,
-                   with_metrics: bool = True, spectral_max_n: int = graph_metrics.SPECTRAL_MAX_N,
-                   method: str = "auto") -> FormationCycle:
+                   with_metrics: bool = True, spectral_max_n: int = graph_metrics.SPECTRAL_MAX_N) -> FormationCycle:
     """Neighbour sets + eq. 4 (+ per-cycle metrics) in one call.
 
     A vehicle whose data is older than params.stale_after_s is marked invalid for the neighbour sets
     (so hysteresis does not keep an edge to it) as well as left out of eq. 4. Metrics compare with
-    previous_adjacency for edge additions/breaks (none are reported on the first cycle). `method` is
-    passed to `neighbor_sets`.
+    previous_adjacency for edge additions/breaks (none are reported on the first cycle).
+    Up to FUSED_MAX_N vehicles the whole cycle is one compiled call (formation_kernel.fused_cycle);
+    above, the k-d tree neighbour search, formation_kernel.eq4 and gcs.graph_metrics.cycle_metrics.
     """
     p_ne_m = _points("p_ne_m", p_ne_m)
     n = len(p_ne_m)
-    if method == "auto" and 0 < n <= formation_kernel.FUSED_MAX_N:
+    if 0 < n <= FUSED_MAX_N:
         return _formation_step_fused(p_ne_m, v_ne_m_s, biases, leaders, r_ne_m, r_dot_ne_m_s, params,
                                      previous_adjacency, ages_s, valid, bias_rates_ne_m_s, with_metrics,
                                      spectral_max_n)
@@ -640,11 +449,11 @@ def formation_step(p_ne_m: np.ndarray, v_ne_m_s: np.ndarray | None, biases: np.n
     if ages_s is not None:
         ages_s = _ages(ages_s, n)
         usable &= ages_s <= params.stale_after_s
-    adjacency = neighbor_sets(p_ne_m, biases, params, previous_adjacency, usable, method=method)
+    adjacency = neighbor_sets(p_ne_m, biases, params, previous_adjacency, usable)
     if previous_adjacency is not None and adjacency == previous_adjacency:
         adjacency = previous_adjacency  # the same sets: keep the object and what is known about it
     targets = generate(p_ne_m, v_ne_m_s, biases, leaders, r_ne_m, r_dot_ne_m_s, adjacency, params, ages_s,
-                       bias_rates_ne_m_s=bias_rates_ne_m_s, compiled=method == "auto")
+                       bias_rates_ne_m_s=bias_rates_ne_m_s)
     metrics = None
     if with_metrics:
         metrics = graph_metrics.cycle_metrics(p_ne_m, biases, leaders, r_ne_m, adjacency, targets.has_target,
@@ -660,8 +469,8 @@ _NO_PAIRS = np.empty(0, np.intp)
 
 def _formation_step_fused(p_ne_m, v_ne_m_s, biases, leaders, r_ne_m, r_dot_ne_m_s, params, previous_adjacency,
                           ages_s, valid, bias_rates_ne_m_s, with_metrics, spectral_max_n) -> FormationCycle:
-    """formation_step for a small fleet: the same checks, then one call of the compiled kernel
-    (gcs.formation_kernel) instead of the numpy path; the same results bit for bit."""
+    """formation_step for a small fleet: the same checks as the k-d tree path, then one call of
+    formation_kernel.fused_cycle (eq. 3, eq. 4 and the per-vehicle metrics)."""
     n = len(p_ne_m)
     biases = _points("biases", biases, n)
     leaders = _mask("leaders", leaders, n)
@@ -694,7 +503,7 @@ def _formation_step_fused(p_ne_m, v_ne_m_s, biases, leaders, r_ne_m, r_dot_ne_m_
         float(params.hysteresis_margin_m), float(params.stale_after_s), bool(params.extrapolate), feedforward,
         bool(with_metrics))
     if negative_age:
-        _ages(ages_s, n)  # raises, with the message of the numpy path
+        _ages(ages_s, n)  # raises, with the message of the k-d tree path
     adjacency = previous if same else Adjacency(n, dst, src)
     targets = Targets(p_target_ne_m=p_target, v_target_ne_m_s=v_target, has_target=has_target, n_neighbors=count)
     metrics = None
@@ -705,6 +514,6 @@ def _formation_step_fused(p_ne_m, v_ne_m_s, biases, leaders, r_ne_m, r_dot_ne_m_
     return FormationCycle(adjacency=adjacency, targets=targets, valid=usable, metrics=metrics, params=params)
 
 
-_VALID_ALL = [np.ones(k, dtype=bool) for k in range(formation_kernel.FUSED_MAX_N + 1)]
+_VALID_ALL = [np.ones(k, dtype=bool) for k in range(FUSED_MAX_N + 1)]
 for _mask_all in _VALID_ALL:
     _mask_all.setflags(write=False)

@@ -90,15 +90,18 @@ def connected_components(graph: Any) -> tuple[int, np.ndarray]:
     return int(count), labels
 
 
-def leaderless_components(labels: np.ndarray, leaders: np.ndarray) -> int:
-    """Number of components with no leader in them (nothing anchors them to r(t): they drift)."""
-    labels = np.asarray(labels)
-    if len(labels) == 0:
-        return 0
-    n_comp = int(labels.max()) + 1
-    anchored = np.zeros(n_comp, dtype=bool)
-    anchored[labels[np.asarray(leaders, dtype=bool)]] = True
-    return int(n_comp - anchored.sum())
+def leaderless_components(labels: np.ndarray, leaders: np.ndarray, n_components: int | None = None) -> int:
+    """Number of components with no leader in them (nothing anchors them to r(t): they drift).
+
+    labels: (N,) component of each vehicle (connected_components); n_components: their count (default
+    labels.max() + 1). Counted by the compiled formation_kernel.leaderless_count: this runs every cycle."""
+    labels = np.asarray(labels, dtype=np.int32)
+    leaders = np.asarray(leaders, dtype=bool)
+    if labels.shape != leaders.shape:
+        raise ValueError(f"leaderless_components: {len(labels)} labels but {len(leaders)} leader flags")
+    if n_components is None:
+        n_components = int(labels.max()) + 1 if len(labels) else 0
+    return int(formation_kernel.leaderless_count(labels, leaders, n_components))
 
 
 def _laplacian_parts(graph: Any, kind: str):
@@ -150,7 +153,9 @@ _SHIFT = -1e-3
 
 def laplacian_extremes(graph: Any, kind: str = "combinatorial", spectral_max_n: int = SPECTRAL_MAX_N,
                        n_components: int | None = None) -> tuple[float, float]:
-    """(λ_2, λ_max) of the undirected Laplacian in one go (see the two functions below)."""
+    """(λ_2, λ_max) of the undirected Laplacian in one go. λ_2, the algebraic connectivity, is 0 when
+    the graph is disconnected and NaN for fewer than 2 vehicles; λ_max is 0 with no edges; both are
+    NaN above spectral_max_n."""
     n = graph.n
     if n == 0 or n > spectral_max_n:
         return math.nan, math.nan
@@ -169,15 +174,6 @@ def laplacian_extremes(graph: Any, kind: str = "combinatorial", spectral_max_n: 
         return 0.0, lambda_max
     vals = eigsh(lap.tocsc(), k=2, sigma=_SHIFT, which="LM", v0=v0, return_eigenvectors=False)
     return float(np.sort(vals)[1]), lambda_max
-
-
-def algebraic_connectivity(graph: Any, kind: str = "combinatorial", spectral_max_n: int = SPECTRAL_MAX_N) -> float:
-    """Second-smallest eigenvalue λ_2 of the undirected Laplacian (0 when the graph is disconnected).
-
-    NaN for fewer than 2 vehicles or more than spectral_max_n."""
-    if graph.n < 2:
-        return math.nan
-    return laplacian_extremes(graph, kind, spectral_max_n)[0]
 
 
 def laplacian_lambda_max(graph: Any, kind: str = "combinatorial", spectral_max_n: int = SPECTRAL_MAX_N) -> float:
@@ -315,20 +311,13 @@ def assemble_cycle_metrics(errors_m: np.ndarray, rms_error_m: float, max_error_m
     return CycleMetrics(
         errors_m=errors_m, rms_error_m=float(rms_error_m), max_error_m=float(max_error_m),
         n_edges=len(_undirected_keys(adjacency)), n_components=count, component_labels=labels,
-        n_leaderless_components=_leaderless(labels, leaders, count),
+        n_leaderless_components=leaderless_components(labels, leaders, count),
         n_without_target=len(has_target) - int(np.count_nonzero(has_target)),
         algebraic_connectivity=lambda_2, lambda_max=lambda_max,
         edges_added=changes.added, edges_broken=changes.broken,
         min_separation_m=float(min_separation_m), min_separation_pair=(int(min_separation_pair[0]),
                                                                        int(min_separation_pair[1])),
     )
-
-
-def _leaderless(labels: np.ndarray, leaders: Any, n_components: int) -> int:
-    leaders = np.asarray(leaders)
-    if labels.dtype == np.int32 and leaders.dtype == bool and len(labels) == len(leaders):
-        return int(formation_kernel.leaderless_count(labels, leaders, n_components))
-    return leaderless_components(labels, leaders)
 
 
 def graph_structure(graph: Any, spectral_max_n: int = SPECTRAL_MAX_N) -> tuple[int, np.ndarray, float, float]:

@@ -1,9 +1,11 @@
-"""The formation law (gcs.formation) and graph metrics (gcs.graph_metrics): the paper's 4-UAV example by
-hand, properties against the plain reference implementation, hysteresis/fixed/staleness semantics, and
+"""The formation law (gcs.formation): the paper's 4-UAV example by hand, both production paths held to
+the plain reference (gcs.formation_reference) bit for bit, hysteresis/fixed/staleness semantics, and
 closed-loop checks of the paper's 4-UAV and 6-UAV formations with a test-only double-integrator fleet.
+Graph metrics have their own file, tests/test_graph_metrics.py.
 """
 from __future__ import annotations
 
+import ast
 import math
 import struct
 import subprocess
@@ -17,10 +19,10 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from gcs import formation_kernel
+from gcs import formation_reference as reference
 from gcs import graph_metrics as gm
 from gcs.biases import BiasSchedule
-from gcs.formation import (NAIVE_MAX_N, Adjacency, FormationCycle, LawParams, Targets, formation_step, generate,
-                           neighbor_sets, reference_generate)
+from gcs.formation import Adjacency, FormationCycle, LawParams, Targets, formation_step, generate, neighbor_sets
 from gcs.formation_kernel import FUSED_MAX_N
 from gcs.references import Circle
 
@@ -231,35 +233,104 @@ def fleets(draw, max_n: int = 40, lattice: bool | None = None, min_n: int = 1):
 
 FAST = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
+# Fleet sizes on both sides of FUSED_MAX_N: up to it formation_step is one compiled call, above it the
+# k-d tree search and the compiled eq. 4; each is held to the plain reference.
+SIZES = (1, 2, 5, 17, FUSED_MAX_N, FUSED_MAX_N + 1, 150, 400)
+
+
+def _ref_args(f):
+    return dict(previous_lists=None if f["previous"] is None else f["previous"].to_lists(), ages_s=f["ages"],
+                valid=f["valid"], bias_rates_ne_m_s=f["rates"])
+
+
+def _assert_matches_reference(cycle, ref, where=""):
+    """formation_step's result is the reference's, to the bit."""
+    n = len(ref.has_target)
+    assert cycle.adjacency.to_lists() == ref.neighbor_lists, where
+    assert cycle.valid.tolist() == ref.usable, where
+    assert cycle.targets.has_target.tolist() == ref.has_target, where
+    assert cycle.targets.n_neighbors.tolist() == ref.n_neighbors, where
+    for name in ("p_target_ne_m", "v_target_ne_m_s"):
+        got = getattr(cycle.targets, name)
+        want = np.array(getattr(ref, name), dtype=float).reshape(n, 2)
+        assert got.dtype == np.float64 and got.shape == (n, 2), where
+        assert got.tobytes() == want.tobytes(), f"{where} {name}: {got} != {want}"
+
+
+def _flight(seed: int, n: int):
+    """Six cycles of a seeded random fleet wandering about its places: some vehicles invalid, some
+    without a position, data of random age (some stale, some NaN), a few leaders (or none, or all),
+    biases changing, and the previous cycle's neighbour sets carried over (hysteresis)."""
+    rng, p, v, biases, leaders = _fleet(seed, n, density_m=2.5)
+    if seed % 5 == 0:
+        leaders[:] = seed % 10 == 0  # no leader at all, or every vehicle a leader
+    params = LawParams(sensing_range_m=(2.5, 3.0, 4.0)[seed % 3], neighbor_mode=MODES[(seed // 3) % 3],
+                       hysteresis_margin_m=(1.0, 0.5)[seed % 2], feedforward=("neighbors", "none")[(seed // 2) % 2],
+                       stale_after_s=(0.5, math.inf)[(seed // 4) % 2], extrapolate=bool((seed // 8) % 2))
+    r, r_dot = rng.normal(0, 3, 2), rng.normal(0, 1, 2)
+    for _ in range(6):
+        p = p + rng.normal(0.0, 0.6, p.shape)
+        p[rng.random(n) < 0.05] = np.nan
+        ages = rng.exponential(0.25, n)
+        ages[rng.random(n) < 0.03] = np.nan
+        yield dict(p=p, v=v, biases=biases + rng.normal(0, 0.05, biases.shape), leaders=leaders, params=params,
+                   r=r, r_dot=r_dot, valid=rng.random(n) < 0.9, ages=ages, rates=rng.normal(0, 0.2, (n, 2)))
+
+
+@pytest.mark.parametrize("n", SIZES)
+def test_formation_step_equals_reference_over_cycles(n):
+    seen = {"empty set": 0, "stale": 0, "invalid": 0, "leader": 0, "kept by hysteresis": 0}
+    for seed in range(12):
+        previous, previous_lists = None, None
+        for k, f in enumerate(_flight(seed, n)):
+            args = (f["p"], f["v"], f["biases"], f["leaders"], f["r"], f["r_dot"], f["params"])
+            kw = dict(ages_s=f["ages"], valid=f["valid"], bias_rates_ne_m_s=f["rates"])
+            cycle = formation_step(*args, previous_adjacency=previous, **kw)
+            ref = reference.formation_step(*args, previous_lists=previous_lists, **kw)
+            _assert_matches_reference(cycle, ref, f"n={n} seed={seed} cycle={k}")
+            if previous_lists is not None and f["params"].neighbor_mode == "hysteresis":
+                sensing = reference.neighbor_lists(f["p"], f["biases"], replace(f["params"], neighbor_mode="sensing"),
+                                                   usable=ref.usable)
+                seen["kept by hysteresis"] += sum(len(a) - len(b) for a, b in zip(ref.neighbor_lists, sensing))
+            seen["empty set"] += sum(1 for lst, ok in zip(ref.neighbor_lists, ref.usable) if ok and not lst)
+            seen["stale"] += int(np.sum(~(f["ages"] <= f["params"].stale_after_s)))
+            seen["invalid"] += int(np.sum(~f["valid"]))
+            seen["leader"] += int(np.sum(f["leaders"]))
+            previous, previous_lists = cycle.adjacency, ref.neighbor_lists
+    if n >= 5:  # the cases the comparison is about did occur
+        assert min(seen.values()) > 0, seen
+
 
 @FAST
-@given(fleets())
-def test_vectorised_law_equals_reference(f):
+@given(fleets(max_n=2 * FUSED_MAX_N))
+def test_formation_step_equals_reference(f):
+    args = (f["p"], f["v"], f["biases"], f["leaders"], f["r"], f["r_dot"], f["params"])
+    cycle = formation_step(*args, previous_adjacency=f["previous"], ages_s=f["ages"], valid=f["valid"],
+                           bias_rates_ne_m_s=f["rates"])
+    _assert_matches_reference(cycle, reference.formation_step(*args, **_ref_args(f)))
+
+
+@FAST
+@given(fleets(max_n=2 * FUSED_MAX_N))
+def test_neighbour_sets_and_eq4_equal_reference(f):
+    """The two halves alone: eq. 3 on both sides of FUSED_MAX_N, and eq. 4 on given sets (where a
+    stale vehicle keeps its own neighbours)."""
     adj = neighbor_sets(f["p"], f["biases"], f["params"], f["previous"], f["valid"])
+    usable = reference.usable_vehicles(f["p"], f["params"], f["valid"])
+    lists = reference.neighbor_lists(f["p"], f["biases"], f["params"], _ref_args(f)["previous_lists"], usable)
+    assert adj.to_lists() == lists
+    assert all(i in lists[j] for i in range(len(lists)) for j in lists[i])  # symmetric in every mode
     tg = generate(f["p"], f["v"], f["biases"], f["leaders"], f["r"], f["r_dot"], adj, f["params"], f["ages"],
                   bias_rates_ne_m_s=f["rates"])
-    lists, ref = reference_generate(f["p"], f["v"], f["biases"], f["leaders"], f["r"], f["r_dot"], f["params"],
-                                    f["previous"], f["valid"], f["ages"], f["rates"])
-    assert adj.to_lists() == lists
-    np.testing.assert_array_equal(tg.has_target, ref.has_target)
-    np.testing.assert_array_equal(tg.n_neighbors, ref.n_neighbors)
-    np.testing.assert_allclose(tg.p_target_ne_m, ref.p_target_ne_m, rtol=1e-12, atol=1e-9)
-    np.testing.assert_allclose(tg.v_target_ne_m_s, ref.v_target_ne_m_s, rtol=1e-12, atol=1e-9)
-
-
-@FAST
-@given(fleets(max_n=120))
-def test_kdtree_neighbour_sets_equal_naive(f):
-    args = (f["p"], f["biases"], f["params"], f["previous"], f["valid"])
-    kd = neighbor_sets(*args, method="kdtree")
-    naive = neighbor_sets(*args, method="naive")
-    assert kd == naive
-    assert neighbor_sets(*args) == naive  # "auto"
-    np.testing.assert_array_equal(kd.to_dense(), kd.to_dense().T)  # symmetric in every mode
+    ref = reference.eq4(f["p"], f["v"], f["biases"], f["leaders"], f["r"], f["r_dot"], lists, f["params"],
+                        ages_s=f["ages"], bias_rates_ne_m_s=f["rates"])
+    cycle = FormationCycle(adjacency=adj, targets=tg, valid=np.array(ref.usable, dtype=bool), metrics=None,
+                           params=f["params"])
+    _assert_matches_reference(cycle, ref)
 
 
 def _assert_same_bits(a, b, where="cycle"):
-    """Two results of formation_step are the same values, dtypes and shapes, to the bit."""
+    """Two results are the same values, dtypes and shapes, to the bit."""
     if isinstance(a, (FormationCycle, Targets, Adjacency, gm.CycleMetrics)):
         assert type(a) is type(b), where
         for field_ in fields(a):
@@ -276,53 +347,43 @@ def _assert_same_bits(a, b, where="cycle"):
 
 @settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(fleets(max_n=FUSED_MAX_N), st.integers(0, 3))
-def test_compiled_small_fleet_path_gives_the_bits_of_the_numpy_path(f, n_lost):
-    # formation_step's "auto" runs the compiled kernel up to FUSED_MAX_N vehicles, "naive" the numpy code.
+def test_compiled_cycle_metrics_give_the_bits_of_graph_metrics(f, n_lost):
+    # Up to FUSED_MAX_N the kernel computes the per-vehicle metrics itself; above, graph_metrics does.
     p = f["p"].copy()
     p[np.random.default_rng(n_lost).integers(0, len(p), n_lost)] = np.nan  # vehicles without a position
     args = (p, f["v"], f["biases"], f["leaders"], f["r"], f["r_dot"], f["params"])
     kw = dict(previous_adjacency=f["previous"], ages_s=f["ages"], valid=f["valid"], bias_rates_ne_m_s=f["rates"])
     fused = formation_step(*args, **kw)
-    numpy_path = formation_step(*args, method="naive", **kw)
-    _assert_same_bits(fused, numpy_path)
-    m = fused.metrics
-    assert m.n_leaderless_components == gm.leaderless_components(m.component_labels, f["leaders"])
-    # The next cycle, from each path's own adjacency (unchanged sets: the previous object is kept).
+    metrics = gm.cycle_metrics(p, f["biases"], f["leaders"], f["r"], fused.adjacency, fused.targets.has_target,
+                               previous_adjacency=f["previous"], valid=fused.valid)
+    _assert_same_bits(fused.metrics, metrics)
+    # The next cycle from its own adjacency: unchanged sets keep the previous object, no edge changes.
     again = formation_step(*args, **{**kw, "previous_adjacency": fused.adjacency})
-    _assert_same_bits(again, formation_step(*args, method="naive", **{**kw, "previous_adjacency": numpy_path.adjacency}))
     assert again.adjacency is fused.adjacency
     assert again.metrics.n_edges == fused.adjacency.n_edges and again.metrics.edges_broken.shape == (0, 2)
     without = formation_step(*args, with_metrics=False, **kw)
     assert without.metrics is None
-    _assert_same_bits(without.targets, numpy_path.targets)
+    _assert_same_bits(without.targets, fused.targets)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(fleets(min_n=FUSED_MAX_N + 1, max_n=2 * FUSED_MAX_N))
-def test_larger_fleets_compiled_eq4_gives_the_bits_of_numpy(f):
-    # Above FUSED_MAX_N, "auto" searches neighbours with numpy and sums eq. 4 in the compiled eq4.
-    args = (f["p"], f["v"], f["biases"], f["leaders"], f["r"], f["r_dot"], f["params"])
-    kw = dict(previous_adjacency=f["previous"], ages_s=f["ages"], valid=f["valid"], bias_rates_ne_m_s=f["rates"])
-    _assert_same_bits(formation_step(*args, **kw), formation_step(*args, method="kdtree", **kw))
-
-
-def test_compiled_path_checks_its_inputs_as_the_numpy_path():
-    v = np.zeros((4, 2))
-    for method in ("auto", "naive"):
-        with pytest.raises(ValueError, match=r"ages_s must be >= 0 \(data from the future\?\), got min -0.5 s"):
-            formation_step(P4_INITIAL, v, B4, L4, ZERO2, ZERO2, LawParams.default(), ages_s=np.array([0, -0.5, 0, 0]),
-                           method=method)
-        with pytest.raises(ValueError, match=r"leaders must be a boolean array of shape \(4,\)"):
-            formation_step(P4_INITIAL, v, B4, np.array([1, 0, 0, 0]), ZERO2, ZERO2, LawParams.default(), method=method)
-        with pytest.raises(ValueError, match="v_ne_m_s is needed"):
-            formation_step(P4_INITIAL, None, B4, L4, ZERO2, ZERO2, LawParams.default(), method=method)
-        with pytest.raises(ValueError, match="previous_adjacency is for 3 vehicles"):
-            formation_step(P4_INITIAL, v, B4, L4, ZERO2, ZERO2, LawParams.default(),
-                           previous_adjacency=Adjacency.empty(3), method=method)
-    frozen = B4.copy()
+@pytest.mark.parametrize("n", [4, FUSED_MAX_N + 1])
+def test_both_paths_check_their_inputs_alike(n):
+    p = np.vstack([P4_INITIAL, np.arange(2 * (n - 4), dtype=float).reshape(-1, 2) * 10.0 + 50.0])
+    v, biases, leaders = np.zeros((n, 2)), p.copy(), np.arange(n) == 0
+    ages = np.zeros(n)
+    ages[1] = -0.5
+    with pytest.raises(ValueError, match=r"ages_s must be >= 0 \(data from the future\?\), got min -0.5 s"):
+        formation_step(p, v, biases, leaders, ZERO2, ZERO2, LawParams.default(), ages_s=ages)
+    with pytest.raises(ValueError, match=rf"leaders must be a boolean array of shape \({n},\)"):
+        formation_step(p, v, biases, leaders.astype(int), ZERO2, ZERO2, LawParams.default())
+    with pytest.raises(ValueError, match="v_ne_m_s is needed"):
+        formation_step(p, None, biases, leaders, ZERO2, ZERO2, LawParams.default())
+    with pytest.raises(ValueError, match="previous_adjacency is for 3 vehicles"):
+        formation_step(p, v, biases, leaders, ZERO2, ZERO2, LawParams.default(), previous_adjacency=Adjacency.empty(3))
+    frozen = biases.copy()
     frozen.setflags(write=False)  # read-only inputs (a schedule's own biases) are accepted
-    cycle = formation_step(P4_INITIAL, v, frozen, L4, np.array([0.0, 3.0]), ZERO2, LawParams.paper(D4))
-    assert cycle.adjacency.n_edges == 4 and cycle.metrics.n_components == 1
+    cycle = formation_step(p, v, frozen, leaders, np.array([0.0, 3.0]), ZERO2, LawParams.paper(D4))
+    assert cycle.adjacency.n_edges == 4 and cycle.metrics.n_components == n - 3
 
 
 def test_compiled_rms_sums_the_squares_in_numpys_order():
@@ -336,15 +397,15 @@ def test_compiled_rms_sums_the_squares_in_numpys_order():
     assert differs > 0  # the order matters for these inputs: the equality above is not trivial
 
 
-def test_kdtree_equals_naive_on_exact_ties():
-    # A 1 m lattice with d = 1 and d = sqrt(2): thousands of pairs at exactly d.
-    g = np.stack(np.meshgrid(np.arange(12.0), np.arange(12.0)), -1).reshape(-1, 2)
+@pytest.mark.parametrize("side", [6, 12])  # 36 vehicles: the compiled search; 144: the k-d tree
+def test_neighbour_sets_on_exact_ties_equal_reference(side):
+    # A 1 m lattice with d = 1, sqrt(2), 2: hundreds of pairs at exactly d.
+    g = np.stack(np.meshgrid(np.arange(float(side)), np.arange(float(side))), -1).reshape(-1, 2)
+    assert (len(g) <= FUSED_MAX_N) == (side == 6)
     for d in (1.0, math.sqrt(2.0), 2.0):
         params = LawParams.paper(d)
-        kd = neighbor_sets(g, g, params, method="kdtree")
-        assert kd == neighbor_sets(g, g, params, method="naive")
-        assert len(g) > NAIVE_MAX_N
-    assert neighbor_sets(g, g, LawParams.paper(1.0), method="kdtree").n_edges == 2 * 12 * 11
+        assert neighbor_sets(g, g, params).to_lists() == reference.neighbor_lists(g, g, params)
+    assert neighbor_sets(g, g, LawParams.paper(1.0)).n_edges == 2 * side * (side - 1)
 
 
 @FAST
@@ -513,106 +574,52 @@ def test_bias_rates_feed_forward_is_the_derivative_of_eq4():
     assert np.abs(schedule.at(t)[1]).max() > 0.1  # the rates really matter here
 
 
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _imports_formation_reference(path: Path, root: Path = REPO) -> list[int]:
+    """Lines of `path` that import gcs.formation_reference, in any spelling (absolute or relative)."""
+    hits = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            names = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            module = node.module or ""
+            if node.level:  # relative: resolve against the file's package
+                package = list(path.parent.relative_to(root).parts)
+                module = ".".join(package[:len(package) - node.level + 1] + ([module] if module else []))
+            names = [module] + [f"{module}.{alias.name}" for alias in node.names]
+        else:
+            continue
+        if any(name == "gcs.formation_reference" or name.startswith("gcs.formation_reference.") for name in names):
+            hits.append(node.lineno)
+    return hits
+
+
+def test_no_product_module_imports_the_reference(tmp_path):
+    offenders = {}
+    for package in ("gcs", "vehicle_sim", "protocol"):
+        for path in sorted((REPO / package).rglob("*.py")):
+            if path.name != "formation_reference.py" and (lines := _imports_formation_reference(path)):
+                offenders[str(path.relative_to(REPO))] = lines
+    assert not offenders, f"product modules import the test reference: {offenders}"
+    # The check sees every spelling: this file's import, and relative ones inside the package.
+    assert _imports_formation_reference(Path(__file__))
+    (tmp_path / "gcs").mkdir()
+    for k, text in enumerate(("from . import formation_reference\n", "from .formation_reference import eq4\n",
+                              "import gcs.formation_reference as r\n", "def f():\n    from gcs import formation_reference\n")):
+        probe = tmp_path / "gcs" / f"probe_{k}.py"
+        probe.write_text(text)
+        assert _imports_formation_reference(probe, tmp_path), text
+    (tmp_path / "gcs" / "clean.py").write_text("from . import formation, formation_kernel\nimport gcs.references\n")
+    assert not _imports_formation_reference(tmp_path / "gcs" / "clean.py", tmp_path)
+
+
 def test_package_does_not_import_vehicle_sim():
     code = ("import sys, gcs.formation, gcs.references, gcs.biases, gcs.graph_metrics; "
             "bad = [m for m in sys.modules if m.split('.')[0] == 'vehicle_sim']; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parent.parent)
-
-
-# --------------------------------------------------------------------------- graph metrics
-
-
-def _graph(n: int, edges) -> Adjacency:
-    i = np.array([a for a, _ in edges], dtype=np.intp)
-    j = np.array([b for _, b in edges], dtype=np.intp)
-    return Adjacency.from_undirected(n, i, j)
-
-
-class TestGraphMetrics:
-    def test_path_of_four(self):
-        g = _graph(4, [(0, 1), (1, 2), (2, 3)])
-        assert gm.algebraic_connectivity(g) == pytest.approx(2 - math.sqrt(2), abs=1e-12)
-        assert gm.laplacian_lambda_max(g) == pytest.approx(2 + math.sqrt(2), abs=1e-12)
-        count, labels = gm.connected_components(g)
-        assert count == 1 and len(set(labels)) == 1
-
-    def test_cycle_of_five(self):
-        g = _graph(5, [(0, 1), (1, 2), (2, 3), (3, 4), (4, 0)])
-        # C_n: 2 - 2 cos(2πk/n)
-        assert gm.algebraic_connectivity(g) == pytest.approx(2 - 2 * math.cos(2 * math.pi / 5), abs=1e-12)
-        assert gm.laplacian_lambda_max(g) == pytest.approx(2 - 2 * math.cos(4 * math.pi / 5), abs=1e-12)
-
-    def test_two_components(self):
-        g = _graph(5, [(0, 1), (2, 3), (3, 4)])
-        count, labels = gm.connected_components(g)
-        assert count == 2
-        assert labels[0] == labels[1] != labels[2] == labels[3] == labels[4]
-        assert gm.algebraic_connectivity(g) == 0.0
-        assert gm.laplacian_lambda_max(g) == pytest.approx(3.0)  # the path of 3
-        assert gm.leaderless_components(labels, np.array([True, False, False, False, False])) == 1
-        assert gm.leaderless_components(labels, np.array([False, False, False, False, True])) == 1
-        assert gm.leaderless_components(labels, np.zeros(5, bool)) == 2
-
-    def test_no_edges_and_tiny_graphs(self):
-        assert gm.laplacian_lambda_max(Adjacency.empty(3)) == 0.0
-        assert math.isnan(gm.algebraic_connectivity(Adjacency.empty(1)))
-        assert gm.connected_components(Adjacency.empty(3))[0] == 3
-        assert gm.delay_margin_s(0.0, 1.0) == math.inf
-        assert gm.delay_margin_s(2.0, 0.5) == pytest.approx(math.pi / 2)
-
-    def test_normalized_laplacian_of_the_path(self):
-        # Random-walk spectrum of P_n: 1 - cos(πk/(n-1)); P_4: λ_2 = 1/2, λ_max = 2.
-        g = _graph(4, [(0, 1), (1, 2), (2, 3)])
-        assert gm.algebraic_connectivity(g, kind="normalized") == pytest.approx(0.5, abs=1e-12)
-        assert gm.laplacian_lambda_max(g, kind="normalized") == pytest.approx(2.0, abs=1e-12)
-
-    def test_large_path_uses_the_sparse_solver(self):
-        n = gm.DENSE_MAX_N + 100
-        g = _graph(n, [(k, k + 1) for k in range(n - 1)])
-        assert gm.algebraic_connectivity(g) == pytest.approx(2 - 2 * math.cos(math.pi / n), rel=1e-6)
-        assert gm.laplacian_lambda_max(g) == pytest.approx(2 - 2 * math.cos(math.pi * (n - 1) / n), rel=1e-9)
-        assert math.isnan(gm.algebraic_connectivity(g, spectral_max_n=n - 1))
-        assert math.isnan(gm.laplacian_lambda_max(g, spectral_max_n=n - 1))
-
-    def test_sparse_spectrum_equals_dense(self):
-        rng = np.random.default_rng(5)
-        side = 13  # 169 vehicles: above DENSE_MAX_N, so eigsh
-        grid = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2) * 3.0
-        g = neighbor_sets(grid + rng.normal(0, 0.4, grid.shape), grid, LawParams.paper(4.0))
-        assert g.n > gm.DENSE_MAX_N and gm.connected_components(g)[0] == 1
-        for kind in ("combinatorial", "normalized"):
-            dense = np.linalg.eigvalsh(gm.laplacian(g, kind).toarray())
-            lambda_2, lambda_max = gm.laplacian_extremes(g, kind)
-            assert lambda_2 == pytest.approx(dense[1], rel=1e-8)
-            assert lambda_max == pytest.approx(dense[-1], rel=1e-8)
-
-    def test_edge_changes(self):
-        before = _graph(4, [(0, 1), (1, 2), (2, 3)])
-        after = _graph(4, [(0, 1), (3, 2), (0, 3)])
-        changes = gm.edge_changes(before, after)
-        assert changes.added.tolist() == [[0, 3]] and changes.broken.tolist() == [[1, 2]]
-        assert (changes.n_added, changes.n_broken) == (1, 1)
-        assert gm.edge_changes(after, after).n_added == 0
-
-    def test_errors_and_rms(self):
-        p = np.array([[3.0, 4.0], [1.0, 1.0]])
-        errors = gm.formation_errors(p, np.array([1.0, 1.0]), np.array([[-1.0, 0.0], [0.0, 0.0]]))
-        np.testing.assert_allclose(errors, [math.hypot(3, 3), 0.0])
-        assert gm.rms_error(errors) == pytest.approx(3.0)
-        assert gm.rms_error(np.array([3.0, np.nan])) == 3.0
-
-    def test_min_separation(self):
-        p = np.array([[0.0, 0.0], [5.0, 0.0], [5.0, 1.5], [20.0, 20.0]])
-        assert gm.min_separation(p) == (1.5, (1, 2))
-        assert gm.min_separation(p, valid=np.array([True, True, False, True])) == (5.0, (0, 1))
-        assert gm.min_separation(p[:1]) == (math.inf, (-1, -1))
-        rng = np.random.default_rng(11)
-        many = rng.uniform(0, 300, (500, 2))  # cKDTree path
-        diff = many[:, None] - many[None]
-        dist = np.hypot(diff[..., 0], diff[..., 1]) + np.diag(np.full(500, np.inf))
-        best, (i, j) = gm.min_separation(many)
-        assert best == pytest.approx(dist.min()) and dist[i, j] == pytest.approx(best) and i < j
 
 
 # --------------------------------------------------------------------------- closed loop
@@ -719,7 +726,7 @@ class TestClosedLoop:
         assert steady_rms(times, errors) < 0.5
         assert components[-len(components) // 3:].max() == 1
         # The formation graph of the triangle, 8.49 m links: 1-2, 1-6, 2-3, 2-4, 4-6, 5-6.
-        assert adjacency.undirected_pairs().tolist() == [[0, 1], [0, 5], [1, 2], [1, 3], [3, 5], [4, 5]]
+        assert adjacency.to_lists() == [[1, 5], [0, 2, 3], [1], [1, 5], [5], [0, 3, 4]]
 
     def test_six_uav_triangle_literal_law_tears_apart(self, runs):
         times, errors, components, _ = runs("6:paper")
@@ -734,7 +741,9 @@ class TestClosedLoop:
         ωn = 1 rad/s, ζ = 0.9 (kp = 1, kd = 1.8) the 4-UAV steady error is about 0.40 m, not 0.23."""
         kp, kd = 1.0, 1.8
         times, errors, _, adjacency = fly(P4_INITIAL, B4, L4, LawParams.default(D4), kp=kp, kd=kd)
-        a = adjacency.to_dense().astype(float)
+        a = np.zeros((4, 4))
+        for i, members in enumerate(adjacency.to_lists()):
+            a[i, members] = 1.0
         m = np.eye(4) - a / (a.sum(axis=1) + L4)[:, None]
         s = -1j * PAPER_CIRCLE.rate_rad_s
         per_vehicle = np.abs(np.linalg.solve((kp + s * kd) * m + s * s * np.eye(4), np.ones(4)))
@@ -747,7 +756,7 @@ class TestClosedLoop:
 
 def test_compiled_law_runs_when_no_cache_location_is_writable(tmp_path):
     """A read-only install with no writable home or NUMBA_CACHE_DIR: the ground station still
-    imports, compiles its kernel uncached, and gives the numpy path's bits."""
+    imports, compiles its kernels uncached, and gives the reference's bits."""
     import os
 
     code = (
@@ -757,13 +766,15 @@ def test_compiled_law_runs_when_no_cache_location_is_writable(tmp_path):
         "c._CacheLocator.ensure_cache_path = refuse\n"
         "import numpy as np\n"
         "import gcs.station\n"
-        "from gcs.formation import LawParams, formation_step\n"
+        "from gcs import formation_reference as reference\n"
+        "from gcs.formation import LawParams, formation_step, neighbor_sets\n"
         "p = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 2.0], [2.0, 2.0]])\n"
         "args = (p, np.zeros((4, 2)), np.zeros((4, 2)), np.array([True, False, False, False]),\n"
         "        np.zeros(2), np.zeros(2), LawParams.default(3.0))\n"
-        "a, b = formation_step(*args), formation_step(*args, method='naive')\n"
-        "assert a.targets.p_target_ne_m.tobytes() == b.targets.p_target_ne_m.tobytes()\n"
-        "assert a.metrics.rms_error_m == b.metrics.rms_error_m\n"
+        "a, b = formation_step(*args), reference.formation_step(*args)\n"
+        "assert a.targets.p_target_ne_m.tolist() == [list(t) for t in b.p_target_ne_m]\n"
+        "assert a.adjacency.to_lists() == b.neighbor_lists == neighbor_sets(p, p, args[-1]).to_lists()\n"
+        "assert a.metrics.rms_error_m > 0\n"
         "print('ok')\n")
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     env["PYTHONPATH"] = str(Path(__file__).resolve().parent.parent)
