@@ -1,4 +1,4 @@
-"""Benchmark: one cycle of the formation law with the spatial index against the O(N^2) computation.
+"""Benchmark: one cycle of the formation law as production runs it, against the plain reference.
 
     python -m tools.bench_formation [--sizes 10 100 250 1000] [--repeats 5] [--json out.json]
     python -m tools.bench_formation --station [--sizes 4 30 100 250]
@@ -8,13 +8,15 @@ jitter, random velocities, one leader per ~100 vehicles; the default law (hyster
 velocity feed-forward) with d = 4 m, so each vehicle has about four neighbours (the diagonals at
 4.24 m are mostly out). Every cycle starts from the previous cycle's adjacency, as in flight.
 
-Timed per cycle, both variants in the same run:
+Timed per cycle:
 
-  law:          neighbour sets (eq. 3 with hysteresis) + eq. 4 + velocity feed-forward;
-  law+metrics:  gcs.formation.formation_step with per-cycle metrics (errors, components, algebraic
-                connectivity, lambda_max, edge changes, minimum separation);
-
-  index: scipy cKDTree neighbour search;  naive: the (N, N) distance matrix.
+  cycle:      gcs.formation.formation_step with per-cycle metrics (errors, components, algebraic
+              connectivity, lambda_max, edge changes, minimum separation), as flights run it: one
+              compiled call up to FUSED_MAX_N vehicles, the k-d tree path above;
+  law:        the same without metrics (neighbour sets, eq. 4, feed-forward);
+  reference:  gcs.formation_reference.formation_step, the plain-Python law (the baseline);
+  search:     gcs.formation.neighbor_sets alone, against an O(N^2) numpy distance matrix written
+              here (the baseline for the neighbour search: what the k-d tree saves).
 
 --station times the ground station's whole formation step instead, GroundStation._formation as a
 flight runs it every setpoint cycle: r(t) and the biases at t, leader failover, the participating
@@ -23,12 +25,11 @@ sequence of snapshots (the fleet drifting a few cm around its places, data 0-60 
 graph steady as in the shipped scenarios' flights); N = 4 is scenarios/paper_4_circle.toml, other
 sizes are tools/fleet_scenario.py grids. Reported in microseconds of CPU time per cycle (the
 machine is shared: CPU time is what other load disturbs least), next to the law alone
-(formation_step with r(t) on the same snapshots) as flights run it and through the numpy code (the
-baseline: what every fleet ran before the compiled small-fleet path, gcs/formation_kernel.py).
+(formation_step with r(t) on the same snapshots) and the plain reference on them (the baseline).
 
 Each figure is the best of --repeats batches (the least disturbed by other load; the machine is
-shared, compare ratios rather than absolute times across machines). Before timing, both neighbour
-searches must give identical adjacency.
+shared, compare ratios rather than absolute times across machines). Before timing, production
+and the reference must give the same neighbour sets and targets.
 """
 from __future__ import annotations
 
@@ -41,8 +42,9 @@ from pathlib import Path
 
 import numpy as np
 
+from gcs import formation_reference
 from gcs.fleet import PX4, Fleet, VehicleTrack
-from gcs.formation import NAIVE_MAX_N, LawParams, formation_step, generate, neighbor_sets
+from gcs.formation import FUSED_MAX_N, LawParams, formation_step, neighbor_sets
 from gcs.mission import READY
 from gcs.references import Circle
 from gcs.scenario import from_dict, load
@@ -80,36 +82,64 @@ def best_ms_per_cycle(fn, cycles: int, repeats: int, clock=time.perf_counter) ->
     return best * 1e3
 
 
+def search_all_pairs(p_ne_m: np.ndarray, params: LawParams, previous) -> list[list[int]]:
+    """Eq. 3 with hysteresis from the full (N, N) distance matrix: the O(N^2) search, the baseline
+    for the neighbour search (every vehicle usable, as in these fleets)."""
+    dx = p_ne_m[:, None, 0] - p_ne_m[None, :, 0]
+    dy = p_ne_m[:, None, 1] - p_ne_m[None, :, 1]
+    dist = np.sqrt(dx * dx + dy * dy)
+    linked = dist <= params.sensing_range_m
+    if previous is not None and params.neighbor_mode == "hysteresis":
+        before = np.zeros_like(linked)
+        before[previous.dst, previous.src] = True
+        linked |= (dist <= params.sensing_range_m + params.hysteresis_margin_m) & (before | before.T)
+    np.fill_diagonal(linked, False)
+    return [np.flatnonzero(row).tolist() for row in linked]
+
+
+def _check_against_reference(cycle, ref, where: str) -> None:
+    n = len(ref.has_target)
+    if (cycle.adjacency.to_lists() != ref.neighbor_lists
+            or cycle.targets.p_target_ne_m.tobytes() != np.array(ref.p_target_ne_m, dtype=float).reshape(n, 2).tobytes()
+            or cycle.targets.v_target_ne_m_s.tobytes() != np.array(ref.v_target_ne_m_s, dtype=float).reshape(n, 2).tobytes()):
+        raise SystemExit(f"{where}: production and the plain reference differ")
+
+
+def _timed(fn, repeats: int, budget_s: float, clock=time.perf_counter, max_cycles: int = 2000) -> float:
+    t0 = time.perf_counter()
+    fn()  # warm-up, and sizing of the batch
+    once = time.perf_counter() - t0
+    cycles = max(1, min(max_cycles, int(budget_s / max(once, 1e-6))))
+    return best_ms_per_cycle(fn, cycles, repeats, clock)
+
+
 def bench_size(n: int, repeats: int, budget_s: float = 0.2) -> dict:
     p, v, biases, leaders, r, r_dot = make_fleet(n)
     params = LawParams.default(SENSING_RANGE_M)
-    previous = neighbor_sets(p, biases, params, method="kdtree")
-    kd = neighbor_sets(p, biases, params, previous, method="kdtree")
-    naive = neighbor_sets(p, biases, params, previous, method="naive")
-    if kd != naive:
-        raise SystemExit(f"N={n}: cKDTree and naive neighbour sets differ")
+    previous = neighbor_sets(p, biases, params)
+    args = (p, v, biases, leaders, r, r_dot, params)
+    cycle = formation_step(*args, previous_adjacency=previous)
+    previous_lists = previous.to_lists()
+    _check_against_reference(cycle, formation_reference.formation_step(*args, previous_lists=previous_lists),
+                             f"N={n}")
+    if search_all_pairs(p, params, previous) != cycle.adjacency.to_lists():
+        raise SystemExit(f"N={n}: the O(N^2) search and neighbor_sets differ")
 
-    def law(method: str):
-        def run():
-            adj = neighbor_sets(p, biases, params, previous, method=method)
-            generate(p, v, biases, leaders, r, r_dot, adj, params)
-        return run
-
-    def law_with_metrics(method: str):
-        def run():
-            formation_step(p, v, biases, leaders, r, r_dot, params, previous_adjacency=previous, method=method)
-        return run
-
-    row: dict = {"n": n, "mean_neighbors": float(kd.degree.mean()), "edges": kd.n_edges}
-    for name, make in (("law", law), ("law_metrics", law_with_metrics)):
-        for method in ("kdtree", "naive"):
-            fn = make(method)
-            t0 = time.perf_counter()
-            fn()  # warm-up, and sizing of the batch
-            once = time.perf_counter() - t0
-            cycles = max(1, min(2000, int(budget_s / max(once, 1e-6))))
-            row[f"{name}_{method}_ms"] = best_ms_per_cycle(fn, cycles, repeats)
-        row[f"{name}_ratio"] = row[f"{name}_naive_ms"] / row[f"{name}_kdtree_ms"]
+    timings = {
+        "cycle_ms": lambda: formation_step(*args, previous_adjacency=previous),
+        "law_ms": lambda: formation_step(*args, previous_adjacency=previous, with_metrics=False),
+        "reference_ms": lambda: formation_reference.formation_step(*args, previous_lists=previous_lists),
+        "search_ms": lambda: neighbor_sets(p, biases, params, previous),
+        "search_all_pairs_ms": lambda: search_all_pairs(p, params, previous),
+    }
+    row: dict = {"n": n, "path": "compiled" if n <= FUSED_MAX_N else "kdtree",
+                 "mean_neighbors": float(cycle.adjacency.degree.mean()), "edges": cycle.adjacency.n_edges}
+    for name, fn in timings.items():
+        # The reference takes up to seconds per cycle at N = 1000: fewer batches of it.
+        reps = min(repeats, 2) if name == "reference_ms" and n > 250 else repeats
+        row[name] = _timed(fn, reps, budget_s)
+    row["reference_ratio"] = row["reference_ms"] / row["cycle_ms"]
+    row["search_ratio"] = row["search_all_pairs_ms"] / row["search_ms"]
     return row
 
 
@@ -163,7 +193,7 @@ def bench_station(n: int, repeats: int, budget_s: float = 0.3) -> dict:
     station, clock, cycles = make_station(n)
     scenario = station.scenario
     biases, leaders, params, reference = scenario.biases, scenario.leaders, scenario.law, scenario.reference()
-    state = {"k": 0, "adjacency": None}
+    state = {"k": 0, "adjacency": None, "lists": None}
 
     def station_step():
         t, p, v, age = cycles[state["k"] % SNAPSHOTS]
@@ -171,27 +201,43 @@ def bench_station(n: int, repeats: int, budget_s: float = 0.3) -> dict:
         clock.now_s = t
         station._formation(p, v, age)
 
-    def law(method: str):
-        def run():
-            t, p, v, age = cycles[state["k"] % SNAPSHOTS]
-            state["k"] += 1
-            r, r_dot = reference.at(t)
-            state["adjacency"] = formation_step(p, v, biases, leaders, r, r_dot, params, method=method,
-                                                previous_adjacency=state["adjacency"], ages_s=age).adjacency
-        return run
+    def law():
+        t, p, v, age = cycles[state["k"] % SNAPSHOTS]
+        state["k"] += 1
+        r, r_dot = reference.at(t)
+        state["adjacency"] = formation_step(p, v, biases, leaders, r, r_dot, params,
+                                            previous_adjacency=state["adjacency"], ages_s=age).adjacency
 
-    # The numpy code's own choice of neighbour search ("auto" before the compiled small-fleet path).
-    numpy_method = "naive" if n <= NAIVE_MAX_N else "kdtree"
+    def law_reference():
+        t, p, v, age = cycles[state["k"] % SNAPSHOTS]
+        state["k"] += 1
+        r, r_dot = reference.at(t)
+        state["lists"] = formation_reference.formation_step(p, v, biases, leaders, r, r_dot, params,
+                                                            previous_lists=state["lists"], ages_s=age).neighbor_lists
+
+    # Both laws over the same snapshots from the same start: the same neighbour sets throughout.
+    for fn in (law, law_reference):
+        state.update(k=0, adjacency=None, lists=None)
+        fn()
+    t, p, v, age = cycles[0]
+    r, r_dot = reference.at(t)
+    _check_against_reference(formation_step(p, v, biases, leaders, r, r_dot, params, ages_s=age),
+                             formation_reference.formation_step(p, v, biases, leaders, r, r_dot, params, ages_s=age),
+                             f"station N={n}")
+
     row: dict = {"n": n}
-    for name, fn in (("law_numpy_us", law(numpy_method)), ("law_us", law("auto")), ("station_us", station_step)):
-        state["adjacency"] = None
-        for _ in range(SNAPSHOTS):  # warm-up: one pass over the snapshots (caches, first calls)
+    for name, fn in (("law_reference_us", law_reference), ("law_us", law), ("station_us", station_step)):
+        state.update(k=0, adjacency=None, lists=None)
+        warm_up = 20 if fn is law_reference else SNAPSHOTS  # one pass over the snapshots (caches, first calls)
+        for _ in range(warm_up):
             fn()
         t0 = time.perf_counter()
         fn()
         once = time.perf_counter() - t0
-        batch = max(SNAPSHOTS, min(20 * SNAPSHOTS, int(budget_s / max(once, 1e-7))))
+        low = 10 if fn is law_reference else SNAPSHOTS  # the reference is slow: short batches of it
+        batch = max(low, min(20 * SNAPSHOTS, int(budget_s / max(once, 1e-7))))
         row[name] = best_ms_per_cycle(fn, batch, repeats, time.process_time) * 1e3
+    row["reference_ratio"] = row["law_reference_us"] / row["law_us"]
     row["edges"] = station.adjacency.n_edges
     return row
 
@@ -200,11 +246,13 @@ def main_station(sizes: list[int], repeats: int, json_path: str | None) -> int:
     rows = [bench_station(n, repeats) for n in sizes]
     print(f"ground station formation step (GroundStation._formation), {SNAPSHOTS} drifting snapshots, "
           f"best of {repeats}; CPU us per cycle")
-    print(f"{'N':>6}{'edges':>7}{'law numpy':>11}{'law':>9}{'station step':>14}")
+    print(f"{'N':>6}{'edges':>7}{'reference':>11}{'law':>9}{'ratio':>8}{'station step':>14}")
     for r in rows:
-        print(f"{r['n']:>6}{r['edges']:>7}{r['law_numpy_us']:>11.1f}{r['law_us']:>9.1f}{r['station_us']:>14.1f}")
-    print("law: formation_step with metrics and r(t) (numpy: the numpy path, the baseline; else as flights run "
-          "it, compiled up to 64 vehicles); station step: all of _formation")
+        print(f"{r['n']:>6}{r['edges']:>7}{r['law_reference_us']:>11.1f}{r['law_us']:>9.1f}"
+              f"{r['reference_ratio']:>8.1f}{r['station_us']:>14.1f}")
+    print(f"law: formation_step with metrics and r(t) as flights run it (compiled up to {FUSED_MAX_N} vehicles, "
+          "k-d tree above); reference: the plain-Python law (no metrics), the baseline; ratio = reference / law; "
+          "station step: all of _formation")
     if json_path:
         with open(json_path, "w") as f:
             json.dump({"snapshots": SNAPSHOTS, "repeats": repeats, "results": rows}, f, indent=2)
@@ -225,21 +273,22 @@ def main(argv: list[str] | None = None) -> int:
     rows = [bench_size(n, args.repeats) for n in args.sizes or [10, 100, 250, 1000]]
     print(f"formation cycle, default law (hysteresis + feed-forward), d = {SENSING_RANGE_M:g} m, grid "
           f"{SPACING_M:g} m + {JITTER_M:g} m jitter, best of {args.repeats}; ms per cycle")
-    print(f"{'N':>6}{'nbrs':>6}{'law index':>11}{'law naive':>11}{'ratio':>8}"
-          f"{'+metrics index':>16}{'+metrics naive':>16}{'ratio':>8}")
+    print(f"{'N':>6}{'path':>10}{'nbrs':>6}{'cycle':>9}{'law':>9}{'reference':>11}{'ratio':>8}"
+          f"{'search':>9}{'O(N^2)':>9}{'ratio':>8}")
     for r in rows:
-        print(f"{r['n']:>6}{r['mean_neighbors']:>6.1f}{r['law_kdtree_ms']:>11.3f}{r['law_naive_ms']:>11.3f}"
-              f"{r['law_ratio']:>8.1f}{r['law_metrics_kdtree_ms']:>16.3f}{r['law_metrics_naive_ms']:>16.3f}"
-              f"{r['law_metrics_ratio']:>8.1f}")
-    print("law: neighbour sets + eq. 4 + feed-forward; +metrics: formation_step with per-cycle metrics;"
-          " ratio = naive / index")
+        print(f"{r['n']:>6}{r['path']:>10}{r['mean_neighbors']:>6.1f}{r['cycle_ms']:>9.3f}{r['law_ms']:>9.3f}"
+              f"{r['reference_ms']:>11.3f}{r['reference_ratio']:>8.0f}{r['search_ms']:>9.3f}"
+              f"{r['search_all_pairs_ms']:>9.3f}{r['search_ratio']:>8.1f}")
+    print("cycle: formation_step with metrics (production); law: without metrics; reference: the plain-Python "
+          "law, ratio = reference / cycle;\nsearch: neighbor_sets; O(N^2): the all-pairs numpy search, "
+          "ratio = O(N^2) / search")
     verdict = ""
     at_1000 = [r for r in rows if r["n"] == 1000]
     if at_1000:
-        ok = at_1000[0]["law_kdtree_ms"] <= TARGET_MS_AT_1000
+        ok = at_1000[0]["law_ms"] <= TARGET_MS_AT_1000
         verdict = "met" if ok else "MISSED"
-        print(f"target: law with the index <= {TARGET_MS_AT_1000} ms at N = 1000: {verdict} "
-              f"({at_1000[0]['law_kdtree_ms']:.3f} ms)")
+        print(f"target: the law (no metrics) <= {TARGET_MS_AT_1000} ms at N = 1000: {verdict} "
+              f"({at_1000[0]['law_ms']:.3f} ms)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"sensing_range_m": SENSING_RANGE_M, "spacing_m": SPACING_M, "jitter_m": JITTER_M,

@@ -6,9 +6,9 @@
                                                    the largest N that keeps them (baseline: the smallest N)
   2. batch            (tools/bench_batch.py)      `formation batch` real-time factor, 4 UAVs and N = 100
                                                    (baseline: the same flights with pymavlink's codec)
-  3. formation cycle  (tools/bench_formation.py)  the law per cycle against N (baseline: O(N^2) search);
-                                                   the station's whole step as flights run it, compiled
-                                                   up to 64 vehicles (baseline: the law's numpy path)
+  3. formation cycle  (tools/bench_formation.py)  the law per cycle against N as production runs it
+                                                   (baseline: the plain-Python reference law); the
+                                                   station's whole step as flights run it
   4. endpoint         (tools/bench_protocol.py)   our MAVLink endpoint (baseline: raw pymavlink)
      UDP receive      (tools/bench_udp.py)        ground-station CPU per datagram over real UDP, shared
                                                    and per-vehicle sockets (baseline: a raw pymavlink loop)
@@ -62,11 +62,11 @@ def summarise(results: dict) -> list[tuple[str, str, str]]:
                      f"{r['ours']['rtf']:.1f}x" + (f" ({r['ours']['rtf'] / base['rtf']:.2f})" if base else ""),
                      f"{r['target_rtf']:g}x" if r.get("target_rtf") else "-"))
     for r in results.get("formation", {}).get("results", []):
-        rows.append((f"formation cycle N={r['n']}, ms (x naive)",
-                     f"{r['law_metrics_kdtree_ms']:.3f} ({r['law_metrics_ratio']:.1f})", "-"))
+        rows.append((f"formation cycle N={r['n']}, ms (x reference)",
+                     f"{r['cycle_ms']:.3f} ({r['reference_ratio']:.0f})", "-"))
     for r in results.get("station", {}).get("results", []):
-        rows.append((f"formation step N={r['n']}: station us per cycle (law x numpy path)",
-                     f"{r['station_us']:.0f} ({r['law_numpy_us'] / r['law_us']:.1f})", "-"))
+        rows.append((f"formation step N={r['n']}: station us per cycle (law x reference)",
+                     f"{r['station_us']:.0f} ({r['reference_ratio']:.1f})", "-"))
     proto = results.get("protocol")
     if proto:
         rows.append(("endpoint round trip / raw pymavlink", f"{proto['round_trip']['ratio']:.2f}", ">= 0.65"))
