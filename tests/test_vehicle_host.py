@@ -12,6 +12,8 @@ from protocol.clock import VirtualScheduler
 from protocol.endpoint import Endpoint, EndpointConfig
 from protocol.netsim import VirtualNetwork
 from tests.helpers import free_consecutive_ports
+from vehicle_sim.autopilot import StateRows
+from vehicle_sim.fleet import Fleet
 from vehicle_sim.host import HostConfig, VehicleHost
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -43,6 +45,26 @@ def test_two_hosts_serve_one_fleet_with_distinct_ids():
     sched.run_until(2.0)
     assert sorted(gcs.peers) == [(1, 1), (2, 1), (3, 1), (4, 1)]
     assert gcs.peers[(3, 1)].address == ("127.0.0.1", layout.vehicle_port(2))
+
+
+def test_telemetry_reads_the_rows_its_host_converted_for_the_tick():
+    """StateRows: live reads between ticks; the host's one conversion during a tick (so every
+    provider of that tick sees the same numbers); every autopilot of a host reads the host's."""
+    f = Fleet(2, spawn_ned=[[0.0, 0.0, 0.0], [3.0, 0.0, -2.0]])
+    rows = StateRows(f.state)
+    assert rows.row(1) == f.state[1].tolist() and type(rows.row(1)[0]) is float
+    rows.rows = f.state.tolist()
+    f.p_ned[1] = [5.0, 5.0, -5.0]  # during the tick the conversion is what is read
+    assert rows.row(1)[:3] == [3.0, 0.0, -2.0]
+    rows.rows = None
+    assert rows.row(1)[:3] == [5.0, 5.0, -5.0]
+    sched = VirtualScheduler()
+    host = VehicleHost(HostConfig(count=3), sched)
+    assert all(ap._state_rows is host.state_rows for ap in host.autopilots)
+    host.start()
+    sched.run_until(0.05)
+    assert host.state_rows.rows is None  # only held while the endpoints are polled
+    assert host.autopilots[2].local_position_ned(sched.time()).x == 0.0
 
 
 def test_host_config_errors_are_clear():

@@ -40,13 +40,32 @@ STATUSTEXT_MAX = 50
 STATUSTEXTS_KEPT = 200
 
 
+class StateRows:
+    """The fleet's state as Python floats, for the telemetry providers (no numpy scalars).
+
+    A host converts the whole state once per tick for every provider (`rows = fleet.state.tolist()`
+    while its endpoints are polled, None otherwise); without that, a row is converted live, so a
+    write to the state between ticks is always seen."""
+
+    def __init__(self, state) -> None:
+        self._state = state
+        self.rows: list[list[float]] | None = None
+
+    def row(self, i: int) -> list[float]:
+        rows = self.rows
+        return rows[i] if rows is not None else self._state[i].tolist()
+
+
 class Autopilot:
-    """Vehicle `index` of `fleet`, speaking MAVLink through `endpoint`."""
+    """Vehicle `index` of `fleet`, speaking MAVLink through `endpoint`; its telemetry reads the state
+    through `state_rows` (the host's per-tick conversion; default: live reads)."""
 
     def __init__(self, index: int, fleet, endpoint: Endpoint, clock: Clock, profile_cls,
-                 geo_origin: GeoOrigin = GeoOrigin(), param_overrides: dict[str, float] | None = None) -> None:
+                 geo_origin: GeoOrigin = GeoOrigin(), param_overrides: dict[str, float] | None = None,
+                 state_rows: StateRows | None = None) -> None:
         self.i = index
         self.fleet = fleet
+        self._state_rows = state_rows if state_rows is not None else StateRows(fleet.state)
         self.ep = endpoint
         self.clock = clock
         self.boot_s = clock.time()
@@ -391,11 +410,9 @@ class Autopilot:
                    | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE)
         return mavlink.MAVLink_sys_status_message(sensors, sensors, sensors, 100, 16200, -1, -1, 0, 0, 0, 0, 0, 0)
 
-    # The streamed providers read the fleet's state row once, as Python floats (no numpy scalars):
-    # from the host's per-tick conversion when there is one, else from the live array.
+    # The streamed providers read the fleet's state row once, as Python floats (see StateRows).
     def _state_row(self) -> list[float]:
-        rows = self.fleet.tick_rows
-        return rows[self.i] if rows is not None else self.fleet.state[self.i].tolist()
+        return self._state_rows.row(self.i)
 
     def attitude(self, now: float):
         s = self._state_row()

@@ -1,13 +1,13 @@
 """A host for many simulated vehicles: one Fleet stepped together, one autopilot and one MAVLink
 endpoint per vehicle, on a virtual or a real-time scheduler.
 
-Tick order, written down once: at every control tick (default 100 Hz) the host (1) integrates the
-physics up to the tick's time in fixed steps (500 Hz by default; the fleet runs its position and
-attitude loops at their own rates inside those steps), then (2) runs every autopilot's update
-(land detection, behaviours, failsafes, setpoints into the fleet arrays), then (3) hands the frames
-of the vehicles' other components (camera, gimbal, companion) to their vehicle's endpoint, and (4)
-polls every endpoint's timers (telemetry streams, heartbeats) and flushes. Incoming MAVLink is handled as it
-arrives.
+The host's tick order, written down once: at every control tick (default 100 Hz) the host (1)
+integrates the physics up to the tick's time in fixed steps (500 Hz by default; inside them the
+fleet keeps its own order, controllers then physics, written in vehicle_sim.kernels.fleet_step),
+then (2) runs every autopilot's update (land detection, behaviours, failsafes, setpoints into the
+fleet arrays), then (3) hands the frames of the vehicles' other components (camera, gimbal,
+companion) to their vehicle's endpoint, and (4) polls every endpoint's timers (telemetry streams,
+heartbeats) and flushes. Incoming MAVLink is handled as it arrives.
 
 Several hosts can serve one fleet: each takes a contiguous block of vehicle indices
 (`first_index`), so sysids and ports stay those of the whole fleet's layout.
@@ -31,7 +31,7 @@ from protocol.signing import DEFAULT_ALLOW_UNSIGNED, KEY_LEN, Signing, message_i
 from protocol.ticktiming import TickStats
 
 from .ardupilot import ArduPilotProfile
-from .autopilot import Autopilot
+from .autopilot import Autopilot, StateRows
 from .components import SimComponent
 from .fleet import Fleet
 from .params import ControlGains, QuadParams
@@ -115,6 +115,7 @@ class VehicleHost:
             spawn = np.column_stack([spawn, np.zeros(len(spawn))])
         self.fleet = Fleet(config.count, params=config.quad, gains=config.gains, spawn_ned=spawn,
                            physics_rate_hz=config.physics_rate_hz)
+        self.state_rows = StateRows(self.fleet.state)  # the state as floats, once per tick (see _tick)
         profile = PROFILES[config.autopilot]
         self.endpoints: list[Endpoint] = []
         self.autopilots: list[Autopilot] = []
@@ -125,7 +126,7 @@ class VehicleHost:
                                          heartbeat_interval_s=None, mav_type=mavlink.MAV_TYPE_QUADROTOR,
                                          autopilot=profile.mav_autopilot,
                                          signing=self.signing.link() if self.signing else None), now)
-            ap = Autopilot(k, self.fleet, ep, scheduler, profile, config.geo_origin, config.params)
+            ap = Autopilot(k, self.fleet, ep, scheduler, profile, config.geo_origin, config.params, self.state_rows)
             ap.profile.update_period_s = 1.0 / config.control_rate_hz
             for name, hz in config.rates_hz.items():
                 ep.set_message_interval(getattr(mavlink, f"MAVLINK_MSG_ID_{name}"), 1e6 / hz if hz > 0 else -1, now)
@@ -201,7 +202,7 @@ class VehicleHost:
         for update, on_ground in zip(self._updates, fleet.on_ground.tolist()):  # bools converted once
             update(now, on_ground)
         # The telemetry providers read the state as floats converted once for the whole fleet.
-        fleet.tick_rows = fleet.state.tolist()
+        self.state_rows.rows = fleet.state.tolist()
         for ep, components in zip(self.endpoints, self.components):  # none unless configured
             for component in components:
                 for frame in component.poll(now):
@@ -210,7 +211,7 @@ class VehicleHost:
             for runner in self.runners:
                 runner.poll(now)
         finally:
-            fleet.tick_rows = None
+            self.state_rows.rows = None
         self.tick_stats.record(due_s, now, self.scheduler.time())
         self._schedule()
 
