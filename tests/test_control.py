@@ -1,5 +1,5 @@
-"""Cascaded controller and fleet: step responses, hover, limits, setpoint semantics, per-vehicle gains,
-arming, and the vectorised fleet against the plain per-vehicle reference."""
+"""Cascaded controller and fleet, on the compiled engine: step responses, hover, limits, setpoint
+semantics, per-vehicle gains, arming, and the fleet against the plain per-vehicle reference."""
 from __future__ import annotations
 
 import math
@@ -8,13 +8,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from vehicle_sim import control, dynamics
+from vehicle_sim import kernels
 from vehicle_sim.control import GainArrays
-from vehicle_sim.fleet import Fleet, ReferenceVehicle
+from vehicle_sim.fleet import Fleet
 from vehicle_sim.params import ControlGains, QuadParams
+from vehicle_sim.reference import ReferenceVehicle
 
 PARAMS = QuadParams()
 GAINS = ControlGains()
+PRM, GAIN_COLS, GAIN_ROW = kernels.pack_params(PARAMS), kernels.gain_columns(), GainArrays(1).matrix[0]
 
 
 def hovering_fleet(n: int, gains=GAINS, altitude_m: float = 10.0) -> Fleet:
@@ -147,11 +149,9 @@ def test_nan_position_and_velocity_holds_zero_velocity():
 
 
 def test_acceleration_feed_forward_enters_the_thrust_exactly():
-    gains = GainArrays(2)
-    zeros = np.zeros((2, 3))
-    sp_acc = np.array([[0.5, -0.25, 0.75], [np.nan, np.nan, np.nan]])
-    thrust, _ = control.position_control(zeros, zeros, zeros, zeros, np.full((2, 3), np.nan), sp_acc,
-                                         zeros, gains, PARAMS, 0.01, np.ones(2, dtype=bool))
+    zero, nan = (0.0, 0.0, 0.0), (math.nan,) * 3
+    thrust = [kernels.position_control_1(zero, zero, zero, zero, nan, sp_acc, zero, GAIN_ROW, GAIN_COLS, PRM,
+                                         0.01, True)[0] for sp_acc in [(0.5, -0.25, 0.75), nan]]
     m, g = PARAMS.mass_kg, PARAMS.gravity_m_s2
     np.testing.assert_allclose(thrust[0], [0.5 * m, -0.25 * m, (0.75 - g) * m], rtol=1e-14)
     np.testing.assert_allclose(thrust[1], [0.0, 0.0, -m * g], rtol=1e-14)
@@ -194,21 +194,24 @@ def test_yaw_setpoint_is_reached_and_nan_yaw_holds_yaw():
 
 def test_rate_control_cancels_the_gyroscopic_coupling_of_eq7():
     rng = np.random.default_rng(11)
-    n = 20
-    omega = rng.uniform(-4.0, 4.0, (n, 3))
-    torque, _ = control.rate_control(omega, omega, np.zeros((n, 3)), omega, GainArrays(n), PARAMS, 0.002,
-                                     np.ones(n, dtype=bool))
-    # On target (no error, no integrator, no angular acceleration) the torque must keep omega
-    # constant under eq. 7, whose cross-coupling terms are large at these rates.
-    np.testing.assert_allclose(dynamics.angular_accel_body(omega, torque, PARAMS), 0.0, atol=1e-12)
-    assert np.abs(torque).max() > 0.1
+    ix, iy, iz = PARAMS.inertia_xx_kg_m2, PARAMS.inertia_yy_kg_m2, PARAMS.inertia_zz_kg_m2
+    largest = 0.0
+    for omega in rng.uniform(-4.0, 4.0, (20, 3)).tolist():
+        torque, _ = kernels.rate_control_1(tuple(omega), tuple(omega), (0.0,) * 3, tuple(omega), GAIN_ROW,
+                                           GAIN_COLS, PRM, 0.002, True, (False,) * 3, (0.0,) * 3)
+        # On target (no error, no integrator, no angular acceleration) the torque must keep omega
+        # constant under eq. 7, whose cross-coupling terms are large at these rates.
+        p, q, r = omega
+        np.testing.assert_allclose([(torque[0] - (iz - iy) * q * r) / ix, (torque[1] - (ix - iz) * p * r) / iy,
+                                    (torque[2] - (iy - ix) * p * q) / iz], 0.0, atol=1e-12)
+        largest = max(largest, max(abs(t) for t in torque))
+    assert largest > 0.1
 
 
 def test_attitude_control_commands_rates_towards_the_setpoint():
-    gains = GainArrays(3)
-    q = control.quat_from_euler(np.zeros((3, 3)))
-    q_sp = control.quat_from_euler(np.array([[0.1, 0.0, 0.0], [0.0, -0.1, 0.0], [0.0, 0.0, 0.1]]))
-    rate_sp = control.attitude_control(q, q_sp, gains)
+    q = kernels.quat_from_euler_1(0.0, 0.0, 0.0)
+    rate_sp = np.array([kernels.attitude_control_1(q, kernels.quat_from_euler_1(*euler), GAIN_ROW, GAIN_COLS, PRM)
+                        for euler in [(0.1, 0.0, 0.0), (0.0, -0.1, 0.0), (0.0, 0.0, 0.1)]])
     # Roll/pitch: 2 sin(err/2) * P. Yaw (PX4 reduced attitude): only yaw_w of the yaw error is
     # taken, and the gain is divided by yaw_w to compensate.
     k, yaw_w = GAINS.roll_p_per_s, GAINS.yaw_weight
@@ -288,18 +291,17 @@ def test_spawn_and_rates_are_validated():
     np.testing.assert_array_equal(fleet.p_local_ned, 0.0)
 
 
-# --------------------------------------------------------------------------- vectorised == scalar
+# --------------------------------------------------------------------------- fleet == reference
 
 
-@pytest.mark.parametrize("engine", ["numba", "numpy"])
-def test_fleet_equals_the_per_vehicle_reference_in_closed_loop(engine):
+def test_fleet_equals_the_per_vehicle_reference_in_closed_loop():
     rng = np.random.default_rng(12)
     n = 7
     spawn = np.column_stack([rng.uniform(-20, 20, n), rng.uniform(-20, 20, n),
                              [0.0, 0.0, -3.0, -6.0, -10.0, -4.0, -8.0]])
     gains = [replace(GAINS, xy_pos_p_per_s=rng.uniform(1.0, 2.5), roll_rate_p_per_s=rng.uniform(20, 35),
                      tilt_max_air_deg=rng.uniform(20, 45)) for _ in range(n)]
-    fleet = Fleet(n, gains=gains, spawn_ned=spawn, spawn_yaw_rad=rng.uniform(-3, 3, n), engine=engine)
+    fleet = Fleet(n, gains=gains, spawn_ned=spawn, spawn_yaw_rad=rng.uniform(-3, 3, n))
     air = ~fleet.on_ground
     fleet.set_hover(air)
     fleet.euler_rad[air] += rng.uniform(-0.3, 0.3, (air.sum(), 3))

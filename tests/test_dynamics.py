@@ -1,4 +1,5 @@
-"""Rigid-body dynamics (paper eq. 5-8), RK4, ground contact, and the fleet against the scalar reference."""
+"""Rigid-body dynamics (paper eq. 5-8), RK4, ground contact and the mixer, on the compiled engine's
+kernels (vehicle_sim.kernels; tests/test_kernels.py holds them to the scalar reference)."""
 from __future__ import annotations
 
 import math
@@ -6,13 +7,53 @@ import math
 import numpy as np
 import pytest
 
-from vehicle_sim import dynamics
-from vehicle_sim.control import mix
+from vehicle_sim import dynamics, kernels
 from vehicle_sim.dynamics import EUL, OMG, ROT, V
 from vehicle_sim.params import QuadParams
 
 PARAMS = QuadParams()
 DT = 1.0 / 500.0
+FLIP = np.array([1.0, -1.0, -1.0])  # NED/FRD <-> the paper's NWU/FLU: a 180 deg turn about x
+
+
+def physics_step(x: np.ndarray, on_ground: np.ndarray, rotor_cmd_n: np.ndarray, params: QuadParams = PARAMS,
+                 dt: float = DT) -> tuple[np.ndarray, np.ndarray]:
+    """The engine's physics step for each row of an (N, 16) state: kernels.rk4_1, then
+    kernels.ground_contact_1. Returns new (state, on_ground)."""
+    prm = kernels.pack_params(params)
+    x_new, ground_new, work = np.empty_like(x), np.empty(len(x), dtype=bool), np.empty((6, 16))
+    for i in range(len(x)):
+        kernels.rk4_1(x[i].copy(), np.ascontiguousarray(rotor_cmd_n[i], dtype=float), prm, dt, x_new[i], work)
+        ground_new[i] = kernels.ground_contact_1(x_new[i], x[i], bool(on_ground[i]), prm)
+    return x_new, ground_new
+
+
+def state_derivative(x: np.ndarray, params: QuadParams = PARAMS) -> np.ndarray:
+    """kernels.derivative_1 for each row of an (N, 16) state (rotor commands = the rotors' thrusts)."""
+    prm = kernels.pack_params(params)
+    out = np.empty_like(x)
+    for i in range(len(x)):
+        kernels.derivative_1(x[i], np.ascontiguousarray(x[i, ROT]), prm, out[i])
+    return out
+
+
+def wrench(rotor_thrust_n: np.ndarray) -> np.ndarray:
+    """(N, 4) rotor thrusts -> (N, 4) [F_T, tau_phi, tau_theta, tau_psi] (eq. 5)."""
+    return rotor_thrust_n @ dynamics.thrust_matrices(PARAMS)[0].T
+
+
+def mix(thrust_n: float, torque_body_nm) -> np.ndarray:
+    """The engine's mixer (kernels.allocate_1): rotor thrusts (1, 4)."""
+    return np.array([kernels.allocate_1(float(thrust_n), tuple(float(t) for t in torque_body_nm),
+                                        kernels.pack_params(PARAMS))[0]])
+
+
+def rotation_ned_from_body(phi: float, theta: float, psi: float) -> np.ndarray:
+    """R = Rz(psi) Ry(theta) Rx(phi), body FRD -> world NED."""
+    rx = np.array([[1, 0, 0], [0, math.cos(phi), -math.sin(phi)], [0, math.sin(phi), math.cos(phi)]])
+    ry = np.array([[math.cos(theta), 0, math.sin(theta)], [0, 1, 0], [-math.sin(theta), 0, math.cos(theta)]])
+    rz = np.array([[math.cos(psi), -math.sin(psi), 0], [math.sin(psi), math.cos(psi), 0], [0, 0, 1]])
+    return rz @ ry @ rx
 
 
 def hover_state(n: int, params: QuadParams = PARAMS, z: float = -10.0) -> np.ndarray:
@@ -41,7 +82,7 @@ def test_hover_at_mg_stays_put_for_10_s():
     on_ground = np.zeros(1, dtype=bool)
     cmd = np.full((1, 4), PARAMS.hover_thrust_n / 4.0)
     for _ in range(5000):
-        x, on_ground = dynamics.physics_step(x, on_ground, cmd, PARAMS, DT)
+        x, on_ground = physics_step(x, on_ground, cmd)
     assert np.abs(x - x0).max() <= 1e-9
     assert not on_ground[0]
 
@@ -54,7 +95,7 @@ def test_free_fall_is_the_exact_parabola():
     zero = np.zeros((1, 4))
     worst = 0.0
     for k in range(1, 5001):
-        x, on_ground = dynamics.physics_step(x, on_ground, zero, PARAMS, DT)
+        x, on_ground = physics_step(x, on_ground, zero)
         t = k * DT
         worst = max(worst, abs(x[0, 2] - (-1000.0 + 0.5 * PARAMS.gravity_m_s2 * t * t)),
                     abs(x[0, 0] - (1.0 + 2.0 * t)), abs(x[0, 5] - PARAMS.gravity_m_s2 * t))
@@ -69,7 +110,7 @@ def test_torque_gives_the_eq7_angular_acceleration_with_cross_coupling():
     x[:, EUL] = rng.uniform(-0.6, 0.6, (n, 3))
     x[:, OMG] = rng.uniform(-5.0, 5.0, (n, 3))
     x[:, ROT] = rng.uniform(0.5, 6.5, (n, 4))
-    omega_dot = dynamics.state_derivative(x, x[:, ROT], PARAMS)[:, OMG]
+    omega_dot = state_derivative(x)[:, OMG]
 
     ix, iy, iz = PARAMS.inertia_xx_kg_m2, PARAMS.inertia_yy_kg_m2, PARAMS.inertia_zz_kg_m2
     m5 = paper_eq5(PARAMS)
@@ -93,15 +134,13 @@ def test_euler_rates_follow_eq8():
     omega = rng.uniform(-4.0, 4.0, (n, 3))
     x = hover_state(n)
     x[:, EUL], x[:, OMG] = euler, omega
-    got = dynamics.state_derivative(x, x[:, ROT], PARAMS)[:, EUL]
+    got = state_derivative(x)[:, EUL]
     for i in range(n):
         phi, theta, _ = euler[i]
         w = np.array([[1, math.sin(phi) * math.tan(theta), math.cos(phi) * math.tan(theta)],
                       [0, math.cos(phi), -math.sin(phi)],
                       [0, math.sin(phi) / math.cos(theta), math.cos(phi) / math.cos(theta)]])
         np.testing.assert_allclose(got[i], w @ omega[i], rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(np.einsum("nij,nj->ni", dynamics.euler_rate_matrix(euler), omega), got,
-                               rtol=1e-12, atol=1e-12)
 
 
 # --------------------------------------------------------------------------- eq. 5 and the mixer
@@ -118,8 +157,7 @@ def test_mix_matrix_is_eq5_and_implies_the_documented_rotor_layout():
     f = np.array([1.0, 2.0, 3.0, 4.5])
     torque = sum(np.cross(positions[i], [0.0, 0.0, -f[i]]) for i in range(4))
     torque[2] = PARAMS.moment_constant_m * (spin_reaction_sign @ f)
-    wrench = dynamics.wrench_from_rotor_thrusts(f[None, :], PARAMS)[0]
-    np.testing.assert_allclose(wrench, [f.sum(), *torque], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(wrench(f[None, :])[0], [f.sum(), *torque], rtol=0, atol=1e-12)
 
 
 def test_mixer_and_eq5_invert_each_other():
@@ -127,30 +165,30 @@ def test_mixer_and_eq5_invert_each_other():
     n = 500
     f_max = PARAMS.max_rotor_thrust_n
     rotor_thrust = rng.uniform(0.05 * f_max, 0.95 * f_max, (n, 4))
-    wrench = (rotor_thrust / PARAMS.k_thrust_n_per_rad2_s2) @ paper_eq5(PARAMS).T  # eq. 5 literally
-    mixed = mix(wrench[:, 0], wrench[:, 1:], PARAMS)
+    wrench_paper = (rotor_thrust / PARAMS.k_thrust_n_per_rad2_s2) @ paper_eq5(PARAMS).T  # eq. 5 literally
+    mixed = np.vstack([mix(w[0], w[1:]) for w in wrench_paper])
     np.testing.assert_allclose(mixed, rotor_thrust, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(dynamics.wrench_from_rotor_thrusts(mixed, PARAMS), wrench, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(wrench(mixed), wrench_paper, rtol=0, atol=1e-12)
 
 
 def test_mixer_sacrifices_yaw_then_collective_to_keep_roll_pitch():
     f_max = PARAMS.max_rotor_thrust_n
     hover = PARAMS.hover_thrust_n
     # An impossible yaw demand: roll, pitch and thrust delivered exactly, yaw reduced, rotors in range.
-    out = mix(np.array([hover]), np.array([[0.2, -0.1, 5.0]]), PARAMS)
+    out = mix(hover, [0.2, -0.1, 5.0])
     assert out.min() >= 0.0 and out.max() <= f_max
-    w = dynamics.wrench_from_rotor_thrusts(out, PARAMS)[0]
+    w = wrench(out)[0]
     np.testing.assert_allclose(w[:3], [hover, 0.2, -0.1], atol=1e-12)
     assert 0.0 < w[3] < 5.0
     # Near full thrust a large roll demand: roll kept, the collective gives way, yaw dropped.
-    out = mix(np.array([0.97 * 4 * f_max]), np.array([[1.0, 0.0, 0.3]]), PARAMS)
-    w = dynamics.wrench_from_rotor_thrusts(out, PARAMS)[0]
+    out = mix(0.97 * 4 * f_max, [1.0, 0.0, 0.3])
+    w = wrench(out)[0]
     assert out.max() == pytest.approx(f_max, abs=1e-12)
     assert w[1] == pytest.approx(1.0, abs=1e-12) and w[2] == pytest.approx(0.0, abs=1e-12)
     assert w[0] < 0.97 * 4 * f_max - 1.0
     # Roll and pitch beyond the rotors' reach: scaled down together, direction kept.
-    out = mix(np.array([hover]), np.array([[4.0, 2.0, 0.0]]), PARAMS)
-    w = dynamics.wrench_from_rotor_thrusts(out, PARAMS)[0]
+    out = mix(hover, [4.0, 2.0, 0.0])
+    w = wrench(out)[0]
     assert out.min() >= 0.0 and out.max() <= f_max
     assert w[1] / w[2] == pytest.approx(2.0, rel=1e-12) and w[1] < 4.0
 
@@ -163,11 +201,13 @@ def test_paper_eq6_in_its_frame_equals_ours_mapped():
     n = 300
     euler = np.column_stack([rng.uniform(-1.2, 1.2, n), rng.uniform(-1.2, 1.2, n), rng.uniform(-3.1, 3.1, n)])
     thrust = rng.uniform(0.0, 28.0, n)
-    ours_ned = dynamics.translational_accel_ned(euler, thrust, np.zeros((n, 3)), PARAMS)
-    ours_in_paper_frame = dynamics.paper_vector_from_ned(ours_ned)
+    x = hover_state(n)
+    x[:, EUL] = euler
+    x[:, ROT] = thrust[:, None] / 4.0  # equal rotors: the collective only, no torque
+    ours_in_paper_frame = state_derivative(x)[:, V] * FLIP
     m, g = PARAMS.mass_kg, PARAMS.gravity_m_s2
     for i in range(n):
-        phi, theta, psi = dynamics.paper_euler_from_ned(euler[i:i + 1])[0]
+        phi, theta, psi = euler[i] * FLIP
         f = thrust[i]
         x_dd = (math.sin(psi) * math.sin(phi) + math.cos(psi) * math.cos(phi) * math.sin(theta)) * f / m
         y_dd = (math.cos(phi) * math.sin(psi) * math.sin(theta) - math.cos(psi) * math.sin(phi)) * f / m
@@ -184,17 +224,20 @@ def test_eq7_and_eq8_keep_their_form_under_the_frame_map():
     x[:, EUL] = rng.uniform(-1.0, 1.0, (n, 3))
     x[:, OMG] = rng.uniform(-3.0, 3.0, (n, 3))
     x[:, ROT] = rng.uniform(1.0, 6.0, (n, 4))
-    d = dynamics.state_derivative(x, x[:, ROT], PARAMS)
-    flip = np.array([1.0, -1.0, -1.0])
-    paper_euler, paper_omega = x[:, EUL] * flip, x[:, OMG] * flip
-    paper_torque = dynamics.wrench_from_rotor_thrusts(x[:, ROT], PARAMS)[:, 1:] * flip
-    np.testing.assert_allclose(dynamics.euler_rates(paper_euler, paper_omega), d[:, EUL] * flip, atol=1e-12)
-    np.testing.assert_allclose(dynamics.angular_accel_body(paper_omega, paper_torque, PARAMS), d[:, OMG] * flip,
-                               atol=1e-12)
+    d = state_derivative(x)
+    # The same vehicle described in the paper's frame: angles, rates and torques mapped, thrust kept.
+    paper = x.copy()
+    paper[:, EUL], paper[:, OMG] = x[:, EUL] * FLIP, x[:, OMG] * FLIP
+    w = wrench(x[:, ROT])
+    w[:, 1:] *= FLIP
+    paper[:, ROT] = w @ dynamics.thrust_matrices(PARAMS)[1].T
+    d_paper = state_derivative(paper)
+    np.testing.assert_allclose(d_paper[:, EUL], d[:, EUL] * FLIP, atol=1e-12)
+    np.testing.assert_allclose(d_paper[:, OMG], d[:, OMG] * FLIP, atol=1e-12)
     # The rotation matrices are related by the same 180 deg turn about x: R' = T R T.
-    t = np.diag(flip)
-    np.testing.assert_allclose(dynamics.rotation_ned_from_body(paper_euler),
-                               t @ dynamics.rotation_ned_from_body(x[:, EUL]) @ t, atol=1e-12)
+    t = np.diag(FLIP)
+    for e, e_paper in zip(x[:, EUL], paper[:, EUL]):
+        np.testing.assert_allclose(rotation_ned_from_body(*e_paper), t @ rotation_ned_from_body(*e) @ t, atol=1e-12)
 
 
 # --------------------------------------------------------------------------- ground
@@ -207,7 +250,7 @@ def test_resting_vehicle_with_zero_thrust_stays_on_the_ground():
     x0 = x.copy()
     cmd = np.array([[0.0] * 4, [2.0, 2.5, 2.0, 1.5]])  # the second pushes, but less than its weight
     for _ in range(1000):
-        x, on_ground = dynamics.physics_step(x, on_ground, cmd, PARAMS, DT)
+        x, on_ground = physics_step(x, on_ground, cmd)
         assert on_ground.all()
     np.testing.assert_array_equal(x[:, :12], x0[:, :12])
 
@@ -215,7 +258,7 @@ def test_resting_vehicle_with_zero_thrust_stays_on_the_ground():
 def test_vehicle_cannot_sink_into_the_ground():
     x = np.zeros((1, dynamics.STATE_SIZE))
     x[0, 5] = 8.0  # moving down at 8 m/s, at the ground
-    x, on_ground = dynamics.physics_step(x, np.zeros(1, dtype=bool), np.zeros((1, 4)), PARAMS, DT)
+    x, on_ground = physics_step(x, np.zeros(1, dtype=bool), np.zeros((1, 4)))
     assert x[0, 2] == 0.0 and x[0, 5] == 0.0 and on_ground[0]
 
 
@@ -227,7 +270,7 @@ def test_dropped_vehicle_lands_and_reports_on_ground():
     on_ground = np.zeros(1, dtype=bool)
     z, grounded = [], []
     for _ in range(500):
-        x, on_ground = dynamics.physics_step(x, on_ground, np.zeros((1, 4)), PARAMS, DT)
+        x, on_ground = physics_step(x, on_ground, np.zeros((1, 4)))
         z.append(x[0, 2])
         grounded.append(on_ground[0])
     touchdown = grounded.index(True) * DT
@@ -244,34 +287,5 @@ def test_thrust_above_weight_lifts_off():
     x[0, ROT] = 1.1 * PARAMS.hover_thrust_n / 4.0
     on_ground = np.ones(1, dtype=bool)
     for _ in range(250):
-        x, on_ground = dynamics.physics_step(x, on_ground, x[:, ROT], PARAMS, DT)
+        x, on_ground = physics_step(x, on_ground, x[:, ROT])
     assert not on_ground[0] and x[0, 2] < -0.05
-
-
-# --------------------------------------------------------------------------- vectorised == scalar
-
-
-@pytest.mark.parametrize("params", [QuadParams(linear_drag_n_s_per_m=0.2),
-                                    QuadParams(motor_time_constant_s=0.0)], ids=["lag+drag", "no-lag"])
-def test_fleet_step_equals_the_single_vehicle_reference(params):
-    rng = np.random.default_rng(6)
-    n, steps = 7, 1000
-    x = hover_state(n, params)
-    x[:, 0:2] = rng.uniform(-50, 50, (n, 2))
-    x[:, 2] = [0.0, -0.3, -1.0, -5.0, -10.0, -20.0, 0.0]  # two on the ground, one about to touch
-    x[:, 3:6] = rng.uniform(-2.0, 2.0, (n, 3))
-    x[:, EUL] = rng.uniform(-0.3, 0.3, (n, 3))
-    x[:, OMG] = rng.uniform(-1.0, 1.0, (n, 3))
-    on_ground = x[:, 2] >= 0
-    x[on_ground, 3:12] = 0.0
-    refs = [(x[i].tolist(), bool(on_ground[i])) for i in range(n)]
-    hover_f = params.hover_thrust_n / 4.0
-    # On the ground pushing less than its weight; dropping onto it; flying; rotors stopped on the ground.
-    level = np.array([0.8, 0.5, 1.0, 1.0, 1.0, 1.0, 0.0])
-    for _ in range(steps):
-        cmd = hover_f * level[:, None] * (1.0 + 0.05 * rng.standard_normal((n, 4)))
-        x, on_ground = dynamics.physics_step(x, on_ground, cmd, params, DT)
-        refs = [dynamics.reference_step_single(s, g, c, params, DT) for (s, g), c in zip(refs, cmd.tolist())]
-    np.testing.assert_allclose(x, np.array([s for s, _ in refs]), rtol=0, atol=1e-12)
-    np.testing.assert_array_equal(on_ground, [g for _, g in refs])
-    assert on_ground[[0, 1, 6]].all() and not on_ground[2:6].any()  # both regimes are exercised

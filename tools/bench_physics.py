@@ -1,25 +1,25 @@
-"""Benchmark: the fleet's two engines against a per-vehicle Python loop of the same model.
+"""Benchmark: the fleet's compiled engine against a per-vehicle Python loop of the same model.
 
     python -m tools.bench_physics [--sizes 1 4 10 100 250] [--seconds 1.0] [--steps-per-call 5]
                                   [--repeats 3] [--json out.json]
 
 For each fleet size N the same flight (every vehicle hovering at 10 m, then given a 2 m position
-step in a seeded random direction and yaw) is run three ways in the same process:
+step in a seeded random direction and yaw) is run two ways in the same process:
 
-  numba:     Fleet(N, engine="numba").step(): the compiled per-vehicle kernels (vehicle_sim.kernels),
-             physics (RK4 at 500 Hz) plus the position loop (100 Hz) and attitude/rate loop and
-             mixer (500 Hz), all vehicles and steps of a call in one compiled function;
-  numpy:     Fleet(N, engine="numpy").step(): the same, numpy-vectorised over the fleet;
-  loop:      N vehicle_sim.fleet.ReferenceVehicle objects stepped one after another: the same
-             model, tick order and controller in plain scalar Python, one vehicle at a time.
+  engine:    Fleet(N).step(): the compiled per-vehicle kernels (vehicle_sim.kernels), physics (RK4
+             at 500 Hz) plus the position loop (100 Hz) and attitude/rate loop and mixer (500 Hz),
+             all vehicles and steps of a call in one compiled function;
+  loop:      N vehicle_sim.reference.ReferenceVehicle objects stepped one after another: the same
+             model, tick order and controller in plain scalar Python, one vehicle at a time (the
+             tests' oracle).
 
-The fleets are stepped `--steps-per-call` physics steps per Fleet.step call (default 5: what
+The fleet is stepped `--steps-per-call` physics steps per Fleet.step call (default 5: what
 vehicle_sim.host does at its 100 Hz tick with 500 Hz physics), so per-call overhead is included.
 
-Reported: vehicle-steps per second of each, their ratios (ratios are what to compare across
-machines: the machine is shared and noisy), and real-time factors at 500 Hz physics (simulated
-seconds per wall-clock second for the whole fleet). Each figure is the best of `--repeats`.
-Before timing, the three are run side by side and must agree (engines to 1e-12, loop to 1e-9).
+Reported: vehicle-steps per second of each, their ratio (ratios are what to compare across
+machines: the machine is shared and noisy), the engine's cost per vehicle-step, and real-time
+factors at 500 Hz physics (simulated seconds per wall-clock second for the whole fleet). Each figure
+is the best of `--repeats`. Before timing, the two are run side by side and must agree to 1e-9.
 """
 from __future__ import annotations
 
@@ -47,13 +47,13 @@ def load_kernels() -> dict:
             "cache_path": stats.cache_path}
 
 
-def make_fleet(n: int, engine: str, seed: int = 0):
+def make_fleet(n: int, seed: int = 0):
     from vehicle_sim.fleet import Fleet
 
     rng = np.random.default_rng(seed)
     side = int(np.ceil(np.sqrt(n)))
     grid = np.array([[5.0 * (i // side), 5.0 * (i % side), -10.0] for i in range(n)])
-    fleet = Fleet(n, spawn_ned=grid, physics_rate_hz=PHYSICS_RATE_HZ, engine=engine)
+    fleet = Fleet(n, spawn_ned=grid, physics_rate_hz=PHYSICS_RATE_HZ)
     fleet.set_hover(slice(None))
     fleet.armed[:] = True
     heading = rng.uniform(-np.pi, np.pi, n)
@@ -81,34 +81,33 @@ def run_steps(fleet, steps: int, per_call: int) -> None:
         fleet.step(steps % per_call)
 
 
-def check_same_model(n: int = 10, steps: int = 500) -> dict:
-    from vehicle_sim.fleet import ReferenceVehicle
+def check_same_model(n: int = 10, steps: int = 500) -> float:
+    """Largest state difference between the engine and the loop over `steps` (exits if > 1e-9)."""
+    from vehicle_sim.reference import ReferenceVehicle
 
-    fast, slow = make_fleet(n, "numba"), make_fleet(n, "numpy")
-    refs = [ReferenceVehicle.from_fleet(slow, i) for i in range(n)]
-    fast.step(steps)
-    slow.step(steps)
+    fleet = make_fleet(n)
+    refs = [ReferenceVehicle.from_fleet(fleet, i) for i in range(n)]
+    fleet.step(steps)
     for r in refs:
         r.step(steps)
-    engines = float(np.abs(fast.state - slow.state).max())
-    loop = float(np.abs(slow.state - np.array([r.state for r in refs])).max())
-    if engines > 1e-12 or loop > 1e-9:
-        raise SystemExit(f"engines differ by {engines:g}, numpy vs loop by {loop:g}: not the same model")
-    return {"numba_vs_numpy": engines, "numpy_vs_loop": loop}
+    diff = float(np.abs(fleet.state - np.array([r.state for r in refs])).max())
+    if not diff <= 1e-9:
+        raise SystemExit(f"engine and loop differ by {diff:g}: not the same model")
+    return diff
 
 
 def bench_size(n: int, fleet_steps: int, per_call: int, baseline_vehicle_steps: int, repeats: int) -> dict:
-    from vehicle_sim.fleet import ReferenceVehicle
+    from vehicle_sim.reference import ReferenceVehicle
 
     out = {"n": n, "fleet_steps": fleet_steps, "steps_per_call": per_call}
-    for engine in ("numba", "numpy"):
-        t = best_of(repeats, lambda fleet: run_steps(fleet, fleet_steps, per_call), lambda: make_fleet(n, engine))
-        out[f"{engine}_vehicle_steps_per_s"] = n * fleet_steps / t
-        out[f"{engine}_us_per_step"] = t / fleet_steps * 1e6
-        out[f"{engine}_real_time_factor"] = fleet_steps / t / PHYSICS_RATE_HZ
+    t = best_of(repeats, lambda fleet: run_steps(fleet, fleet_steps, per_call), lambda: make_fleet(n))
+    out["engine_vehicle_steps_per_s"] = n * fleet_steps / t
+    out["engine_us_per_step"] = t / fleet_steps * 1e6
+    out["engine_ns_per_vehicle_step"] = t / (n * fleet_steps) * 1e9
+    out["engine_real_time_factor"] = fleet_steps / t / PHYSICS_RATE_HZ
 
     base_steps = max(10, baseline_vehicle_steps // n)
-    fleet0 = make_fleet(n, "numpy")
+    fleet0 = make_fleet(n)
 
     def run_baseline(vehicles):
         for _ in range(base_steps):
@@ -119,9 +118,7 @@ def bench_size(n: int, fleet_steps: int, per_call: int, baseline_vehicle_steps: 
     out["baseline_steps"] = base_steps
     out["loop_vehicle_steps_per_s"] = n * base_steps / t_base
     out["loop_real_time_factor"] = base_steps / t_base / PHYSICS_RATE_HZ
-    out["numba_over_numpy"] = out["numba_vehicle_steps_per_s"] / out["numpy_vehicle_steps_per_s"]
-    out["numba_over_loop"] = out["numba_vehicle_steps_per_s"] / out["loop_vehicle_steps_per_s"]
-    out["numpy_over_loop"] = out["numpy_vehicle_steps_per_s"] / out["loop_vehicle_steps_per_s"]
+    out["engine_over_loop"] = out["engine_vehicle_steps_per_s"] / out["loop_vehicle_steps_per_s"]
     return out
 
 
@@ -147,21 +144,19 @@ def main(argv: list[str] | None = None) -> int:
           f"in {load['kernels_ready_s']:.2f} s (+ {load['numba_import_s']:.2f} s importing numba); "
           f"cache {load['cache_path'] if load['caching'] else 'disabled (no writable location)'}")
     print(f"physics {PHYSICS_RATE_HZ:.0f} Hz + position 100 Hz + attitude/rate 500 Hz, {args.steps_per_call} steps "
-          f"per call, best of {args.repeats}; max state difference numba-numpy {diff['numba_vs_numpy']:.1e}, "
-          f"numpy-loop {diff['numpy_vs_loop']:.1e}")
-    print(f"{'':>5}{'vehicle-steps/s':^36}{'ratios':^27}{'real-time factor':^30}{'us/step':^18}")
-    print(f"{'N':>5}{'numba':>12}{'numpy':>12}{'loop':>12}{'nb/np':>9}{'nb/loop':>9}{'np/loop':>9}"
-          f"{'numba':>10}{'numpy':>10}{'loop':>10}{'numba':>9}{'numpy':>9}")
+          f"per call, best of {args.repeats}; max state difference engine-loop {diff:.1e}")
+    print(f"{'':>5}{'vehicle-steps/s':^24}{'ratio':>9}{'real-time factor':^20}{'engine cost':^22}")
+    print(f"{'N':>5}{'engine':>12}{'loop':>12}{'eng/loop':>9}{'engine':>10}{'loop':>10}{'us/step':>11}"
+          f"{'ns/veh-step':>12}")
     for r in rows:
-        print(f"{r['n']:>5}{r['numba_vehicle_steps_per_s']:>12,.0f}{r['numpy_vehicle_steps_per_s']:>12,.0f}"
-              f"{r['loop_vehicle_steps_per_s']:>12,.0f}{r['numba_over_numpy']:>9.1f}{r['numba_over_loop']:>9.1f}"
-              f"{r['numpy_over_loop']:>9.2f}{r['numba_real_time_factor']:>10.1f}{r['numpy_real_time_factor']:>10.2f}"
-              f"{r['loop_real_time_factor']:>10.2f}{r['numba_us_per_step']:>9.1f}{r['numpy_us_per_step']:>9.1f}")
+        print(f"{r['n']:>5}{r['engine_vehicle_steps_per_s']:>12,.0f}{r['loop_vehicle_steps_per_s']:>12,.0f}"
+              f"{r['engine_over_loop']:>9.1f}{r['engine_real_time_factor']:>10.1f}{r['loop_real_time_factor']:>10.2f}"
+              f"{r['engine_us_per_step']:>11.1f}{r['engine_ns_per_vehicle_step']:>12.0f}")
     print("real-time factor: simulated seconds per wall second for the whole fleet at 500 Hz physics")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"physics_rate_hz": PHYSICS_RATE_HZ, "repeats": args.repeats, "kernels": load,
-                       "same_model_max_state_difference": diff, "results": rows}, f, indent=2)
+                       "engine_vs_loop_max_state_difference": diff, "results": rows}, f, indent=2)
     return 0
 
 

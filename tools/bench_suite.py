@@ -12,7 +12,7 @@
   4. endpoint         (tools/bench_protocol.py)   our MAVLink endpoint (baseline: raw pymavlink)
      UDP receive      (tools/bench_udp.py)        ground-station CPU per datagram over real UDP, shared
                                                    and per-vehicle sockets (baseline: a raw pymavlink loop)
-  5. fleet physics    (tools/bench_physics.py)    compiled fleet kernel (baselines: numpy, per-vehicle loop)
+  5. fleet physics    (tools/bench_physics.py)    compiled fleet kernel (baseline: the per-vehicle reference loop)
 
 Each part prints its own table; a summary with the targets follows, and --json writes everything.
 Default: about 4 minutes on a 2-core machine (200 s measured); --quick: about 2 (smaller fleets, shorter flights).
@@ -77,8 +77,8 @@ def summarise(results: dict) -> list[tuple[str, str, str]]:
                      ", ".join(f"{r['mode']} {r['cpu_us_per_datagram']:.1f} ({r['cpu_us_per_datagram'] / raw:.2f})"
                                for r in udp[1:]), "-"))
     for r in results.get("physics", {}).get("results", []):
-        rows.append((f"fleet physics N={r['n']}: vehicle-steps/s (x numpy, x loop)",
-                     f"{r['numba_vehicle_steps_per_s']:,.0f} ({r['numba_over_numpy']:.1f}, {r['numba_over_loop']:.1f})",
+        rows.append((f"fleet physics N={r['n']}: vehicle-steps/s (x loop)",
+                     f"{r['engine_vehicle_steps_per_s']:,.0f} ({r['engine_over_loop']:.1f})",
                      "-"))
     return rows
 
@@ -124,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
             results["udp"] = _part("ground-station receive over real UDP", bench_udp.main,
                                    ["--seconds", "3" if args.quick else "5"], tmp, "udp")
         if "physics" not in args.skip:
-            results["physics"] = _part("fleet physics against numpy and a per-vehicle loop", bench_physics.main,
+            results["physics"] = _part("fleet physics against a per-vehicle loop", bench_physics.main,
                                        ["--sizes", "1", "4", "100", "250", "--repeats", "3"], tmp, "physics")
     results["wall_s"] = time.perf_counter() - t0
     rows = summarise(results)

@@ -1,77 +1,73 @@
-"""The fleet's physics and controller compiled with numba: `Fleet(engine="numba")`, the default.
+"""The vehicles' engine: physics and controller compiled with numba, what `Fleet.step` runs.
 
-The same model, controller and tick order as the numpy engine (`vehicle_sim.dynamics`,
-`vehicle_sim.control`, `Fleet._step_numpy`), written as scalar kernels for ONE vehicle and a driver
-that loops over the vehicles and over the physics steps:
+Scalar kernels for ONE vehicle (the controller of vehicle_sim.control's cascade, the dynamics of
+vehicle_sim.dynamics) and a driver, `fleet_step`, that loops over the vehicles and over the
+physics steps; its docstring is where the tick order is written down. The oracle the tests hold
+these kernels to is vehicle_sim.reference (plain scalar Python, same model, laws and tick order).
 
-    fleet_step(n_steps, ...)      for each vehicle i, for each physics step k:
-        k % pos_div == 0:         position_control_1 -> attitude_setpoint_1 -> reset if disarmed
-        k % att_div == 0:         quat_from_euler_1 -> attitude_control_1 -> rate_control_1
-                                  -> allocate_1 -> rotors 0 and reset if disarmed
-        always:                   rk4_1 (eq. 6-8, motor lag, drag) -> wrap angles -> ground_contact_1
-                                  -> measured acceleration, largest tilt
-
-Vehicles are independent, so looping vehicles outermost gives the same numbers as the numpy
-engine's step-outermost order. Every expression mirrors the numpy engine's operation order (it is
-the oracle: tests/test_kernels.py compares the two to 1e-12); the remaining differences are the
-last bit of a few transcendental functions (numpy may use its own SIMD tan/acos/asin/atan2/hypot,
-numba calls the C library's).
-
-Data: the Fleet's own arrays, passed C-contiguous and written in place (state (N, 16), setpoints,
-controller memory, the (N, n_fields) gain matrix with `gain_columns()` naming the columns the kernels
-use), plus the airframe packed by `pack_params` into one float64 vector. Nothing airframe- or
-gain-layout-specific is compiled in as a constant, so the on-disk cache (`cache=True`) stays valid
-when params.py changes; it is invalidated by edits to this file.
-
-The thresholds written as literals in vehicle_sim.control (1e-5, 1e-4, 1e-12) are literals here
-too: change them in both places (tests/test_kernels.py would notice a mismatch).
+Data: the Fleet's own arrays, packed once into a `FleetArrays` named tuple when the Fleet is made
+and written in place (state (N, 16), setpoints, controller memory, the (N, n_fields) gain matrix
+with `gain_columns()` naming the columns the kernels use), plus the airframe and the controller's
+constants packed by `pack_params` into one float64 vector. Nothing airframe-, constant- or
+gain-layout-specific is compiled in, so the on-disk cache (`cache=True`) stays valid when params.py
+or control.py change; it is invalidated by edits to this file.
 
 Caching: numba stores the compiled code in $NUMBA_CACHE_DIR if set, else in `__pycache__` beside
 this file, else (read-only checkout) in the user cache directory (~/.cache/numba). If no location
 is writable the kernels are compiled in every process, uncached (`CACHING` is False and
-`CACHE_PROBLEM` says why). A cold cache costs a few seconds of compilation at the first import.
+`CACHE_PROBLEM` says why), decided once at import. A cold cache costs some seconds of compilation at
+the first import.
 """
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numba
 import numpy as np
 from numba import types
 
+from . import control
+from .dynamics import thrust_matrices
 from .params import ControlGains, QuadParams
 
 # --------------------------------------------------------------------------- decorators
 
-CACHING = True
-CACHE_PROBLEM: str | None = None
+
+def _cache_probe():  # a function of this file, to ask numba whether it can cache this file's code
+    return 0
+
+
+def _cache_problem() -> str | None:
+    """Why numba cannot cache this module's kernels (no writable cache location), or None."""
+    try:
+        numba.njit(cache=True)(_cache_probe)  # the cache locator is chosen here, not at the first call
+    except RuntimeError as exc:  # "cannot cache function ...: no locator available"
+        return str(exc)
+    return None
+
+
+CACHE_PROBLEM: str | None = _cache_problem()
+CACHING = CACHE_PROBLEM is None
 
 
 def _jit(*sig, **opts):
-    """numba.njit with caching when some cache location is writable, without it otherwise.
+    """numba.njit, cached when some cache location is writable (`CACHING`).
     Use bare (`@_jit`) or with a signature and options (`@_jit(SIG)`, `@_jit(inline="always")`)."""
     opts.setdefault("error_model", "numpy")  # x / 0 -> inf / nan as numpy, no exception checks
     if len(sig) == 1 and callable(sig[0]) and not isinstance(sig[0], types.Type):
         return _jit(**opts)(sig[0])
-
-    def wrap(fn):
-        global CACHING, CACHE_PROBLEM
-        if CACHING:
-            try:
-                return numba.njit(*sig, cache=True, **opts)(fn)
-            except RuntimeError as exc:  # "cannot cache function ...: no locator available"
-                CACHING, CACHE_PROBLEM = False, str(exc)
-        return numba.njit(*sig, **opts)(fn)
-    return wrap
+    return numba.njit(*sig, cache=CACHING, **opts)
 
 
 # --------------------------------------------------------------------------- packed parameters
 
 # Index of each airframe constant in the vector from pack_params.
-P_MASS, P_G, P_IX, P_IY, P_IZ, P_FMAX, P_TAU_M, P_DRAG, P_EPS, P_BRAKE, P_YAW_SAT_TOL = range(11)
-P_A = 11       # 16 entries: A (wrench = A @ rotor thrusts), row-major
-P_AINV = 27    # 16 entries: A^-1
-N_PARAMS = 43
+(P_MASS, P_G, P_IX, P_IY, P_IZ, P_FMAX, P_TAU_M, P_DRAG,  # the airframe
+ P_EPS, P_BRAKE, P_YAW_SAT_TOL, P_OPPOSITE_TOL, P_FULL_ATT_TOL, P_YAW_W_MIN, P_XY_EXCESS_SQ) = range(15)
+P_A = 15       # 16 entries: A (wrench = A @ rotor thrusts), row-major
+P_AINV = 31    # 16 entries: A^-1
+N_PARAMS = 47
 
 # The gains the kernels read, in the order of `gain_columns()`; G_* index that vector.
 GAIN_FIELDS = (
@@ -97,15 +93,14 @@ GAIN_FIELDS = (
 
 
 def pack_params(params: QuadParams) -> np.ndarray:
-    """The airframe (and the controller's shared constants) as the kernels' float64 vector."""
-    from . import control
-    from .dynamics import _thrust_matrices
-
-    a, a_inv = _thrust_matrices(params)
+    """The airframe and the controller's constants (vehicle_sim.control) as the kernels' float64 vector."""
+    a, a_inv = thrust_matrices(params)
     out = np.empty(N_PARAMS)
     out[:P_A] = (params.mass_kg, params.gravity_m_s2, params.inertia_xx_kg_m2, params.inertia_yy_kg_m2,
                  params.inertia_zz_kg_m2, params.max_rotor_thrust_n, params.motor_time_constant_s,
-                 params.linear_drag_n_s_per_m, control._EPS, control.BRAKE_FRACTION, control.YAW_SAT_TOL)
+                 params.linear_drag_n_s_per_m, control.EPS, control.BRAKE_FRACTION, control.YAW_SAT_TOL,
+                 control.OPPOSITE_TOL, control.FULL_ATTITUDE_TOL, control.YAW_WEIGHT_MIN,
+                 control.XY_EXCESS_SQ_MIN)
     out[P_A:P_AINV] = a.ravel()
     out[P_AINV:] = a_inv.ravel()
     return out
@@ -176,12 +171,14 @@ def quat_from_euler_1(phi, theta, psi):
 
 
 @_jit
-def _quat_two_vectors(src, dst):
+def _quat_two_vectors(src, dst, opposite_tol):
+    """Shortest rotation taking unit vector src onto dst (PX4 Quaternion(src, dst)); opposite vectors
+    turn about an axis orthogonal to src (PX4's choice of axis)."""
     c0 = src[1] * dst[2] - src[2] * dst[1]
     c1 = src[2] * dst[0] - src[0] * dst[2]
     c2 = src[0] * dst[1] - src[1] * dst[0]
     dot = src[0] * dst[0] + src[1] * dst[1] + src[2] * dst[2]
-    if math.sqrt(c0 * c0 + c1 * c1 + c2 * c2) < 1e-5 and dot < 0:
+    if math.sqrt(c0 * c0 + c1 * c1 + c2 * c2) < opposite_tol and dot < 0:
         a0, a1, a2 = abs(src[0]), abs(src[1]), abs(src[2])
         k = (0 if a0 < a2 else 2) if a0 < a1 else (1 if a1 < a2 else 2)
         e0 = 1.0 if k == 0 else 0.0
@@ -200,15 +197,29 @@ def _quat_two_vectors(src, dst):
 
 @_jit
 def _limit_xy(x, y, limit, eps):
-    """control._limit_norm_xy for one vector: (x, y) scaled to norm <= limit."""
+    """(x, y) scaled to norm <= limit."""
     scale = _min(1.0, limit / _max(math.hypot(x, y), eps))
     return x * scale, y * scale
 
 
 @_jit
 def position_control_1(p, v, a, sp_pos, sp_vel, sp_acc, vel_int, g, gc, prm, dt, integrate):
-    """control.position_control for one vehicle (local-frame p, tuples of 3; g: its gain row,
-    gc: gain_columns()). Returns (thrust force setpoint NED (3,), new velocity integrator (3,))."""
+    """The outer loop: position P + velocity feed-forward, the speed limits and the braking cap
+    (control.BRAKE_FRACTION) -> velocity setpoint; velocity PID (D on the measured acceleration `a`,
+    as PX4) + acceleration feed-forward -> acceleration setpoint; -> thrust force vector.
+
+    p and the setpoints are in the vehicle's local frame (tuples of 3); g: its gain row, gc:
+    gain_columns(); `integrate` false freezes the integrators (on the ground). Returns (thrust force
+    setpoint NED (3,), new velocity integrator (3,)).
+
+    Thrust from acceleration: m (a - g e3) exactly, then at least MPC_THR_MIN upward; vertical
+    thrust first, up to the maximum less a horizontal reserve (MPC_THR_XY_MARG); horizontal thrust
+    limited by the tilt limit and by what the maximum leaves, so vertical acceleration is kept when
+    saturated. Anti-windup by conditional integration: an axis whose output is saturated (thrust
+    limits, tilt or horizontal acceleration limit) does not integrate an error that pushes further
+    into the saturation. (PX4's horizontal back-calculation with gain 2/P instead drives the
+    integrator negative for as long as a large step saturates, and the vehicle then creeps for
+    seconds after arriving.)"""
     m, grav, eps = prm[P_MASS], prm[P_G], prm[P_EPS]
     # velocity_setpoint
     kp_xy, kp_z = g[gc[G_XY_P]], g[gc[G_Z_P]]
@@ -252,7 +263,7 @@ def position_control_1(p, v, a, sp_pos, sp_vel, sp_acc, vel_int, g, gc, prm, dt,
     f_z_wanted = m * (al2 - grav)
     stop_z = (th2 < f_z_wanted and ve2 > 0) or (th2 > f_z_wanted and ve2 < 0)
     ex, ey = acc0 - th0 / m, acc1 - th1 / m
-    stop_xy = (ex * ex + ey * ey > 1e-12) and (ve0 * ex + ve1 * ey > 0)
+    stop_xy = (ex * ex + ey * ey > prm[P_XY_EXCESS_SQ]) and (ve0 * ex + ve1 * ey > 0)
     run_xy = integrate and not stop_xy
     run_z = integrate and not stop_z
     vi0 = vel_int[0] + (ki_xy * ve0 * dt if run_xy else 0.0)
@@ -263,7 +274,11 @@ def position_control_1(p, v, a, sp_pos, sp_vel, sp_acc, vel_int, g, gc, prm, dt,
 
 @_jit
 def attitude_setpoint_1(thrust, sp_yaw, yaw_now, eps):
-    """control.attitude_setpoint for one vehicle: (q_sp (4,), collective thrust N)."""
+    """Thrust vector + yaw -> (attitude setpoint q_sp (4,), collective thrust N).
+
+    Body z is along -thrust; the ZYX Euler angles with the setpoint yaw that give that body z are
+    exactly PX4's bodyzToAttitude (body x in the vertical plane of the heading). A NaN sp_yaw holds
+    the current yaw."""
     t = math.sqrt(thrust[0] * thrust[0] + thrust[1] * thrust[1] + thrust[2] * thrust[2])
     if t < eps:
         b0, b1, b2 = 0.0, 0.0, 1.0
@@ -281,12 +296,17 @@ def attitude_setpoint_1(thrust, sp_yaw, yaw_now, eps):
 
 
 @_jit
-def attitude_control_1(q, q_sp, g, gc):
-    """control.attitude_control for one vehicle: body-rate setpoint (3,)."""
+def attitude_control_1(q, q_sp, g, gc, prm):
+    """PX4 AttitudeControl::update: attitude q, setpoint q_sp -> body-rate setpoint (3,).
+
+    Reduced attitude: first turn the thrust axis, then add the yaw error weighted by yaw_w (the yaw
+    gain divided by yaw_w to compensate)."""
+    yaw_w_min = prm[P_YAW_W_MIN]
     yaw_w = _clip(g[gc[G_YAW_W]], 0.0, 1.0)
-    yaw_p = g[gc[G_YAW_P]] / _max(yaw_w, 1e-4) if yaw_w > 1e-4 else g[gc[G_YAW_P]]
-    q_red = _quat_two_vectors(_dcm_z(q), _dcm_z(q_sp))
-    if abs(q_red[1]) > 1.0 - 1e-5 or abs(q_red[2]) > 1.0 - 1e-5:
+    yaw_p = g[gc[G_YAW_P]] / _max(yaw_w, yaw_w_min) if yaw_w > yaw_w_min else g[gc[G_YAW_P]]
+    q_red = _quat_two_vectors(_dcm_z(q), _dcm_z(q_sp), prm[P_OPPOSITE_TOL])
+    full_tol = prm[P_FULL_ATT_TOL]
+    if abs(q_red[1]) > 1.0 - full_tol or abs(q_red[2]) > 1.0 - full_tol:
         q_red = q_sp
     else:
         q_red = qmul_1(q_red, q)
@@ -309,7 +329,12 @@ def attitude_control_1(q, q_sp, g, gc):
 
 @_jit
 def rate_control_1(omega, rate_sp, rate_int, omega_prev, g, gc, prm, dt, integrate, sat_prev, torque_prev):
-    """control.rate_control for one vehicle: (torque setpoint (3,), new rate integrator (3,))."""
+    """Rate PID in angular acceleration, times inertia, plus omega x I omega (cancels eq. 7's
+    cross-coupling): (torque setpoint (3,) N m, new rate integrator (3,)).
+
+    The D term acts on the measured angular acceleration (finite difference of omega, as PX4).
+    Anti-windup as PX4: an axis the mixer saturated at the previous tick (`sat_prev`, with the
+    torque it was asked for) does not integrate further in that direction."""
     ix, iy, iz = prm[P_IX], prm[P_IY], prm[P_IZ]
     p, q, r = omega
     e0, e1, e2 = rate_sp[0] - p, rate_sp[1] - q, rate_sp[2] - r
@@ -341,7 +366,16 @@ def _yaw_groups(b0, b1, b2, b3, f_max, yaw_up):
 
 @_jit
 def allocate_1(thrust_n, torque, prm):
-    """control.allocate for one vehicle: (rotor thrusts (4,), (roll, pitch, yaw) saturated)."""
+    """The mixer: invert eq. 5 to rotor thrusts (4,) within [0, f_max], keeping roll/pitch first.
+
+    Priorities: roll/pitch torque > collective thrust > yaw torque. Any command the rotors can
+    deliver is eq. 5 inverted exactly. Otherwise the yaw torque is reduced first; the collective is
+    shifted only when no yaw reduction alone fits roll/pitch, and then by the least amount, with as
+    much yaw as that leaves; roll/pitch are scaled down (direction kept) only when their spread
+    across the rotors exceeds f_max. Small closed-form LP: with shift s and yaw part w >= 0 the pair
+    that yaw pushes up needs u = s + w in [p_lo, p_hi], the other v = s - w in [m_lo, m_hi]; the
+    smallest and largest feasible s come from the least and greatest points of that lattice.
+    Returns (rotor thrusts, (roll, pitch, yaw) torque not fully delivered)."""
     f_max, eps = prm[P_FMAX], prm[P_EPS]
     ai = P_AINV
     t0, t1, t2 = torque
@@ -381,7 +415,7 @@ def allocate_1(thrust_n, torque, prm):
 
 @_jit
 def derivative_1(x, cmd, prm, out):
-    """dynamics.state_derivative for one 16-vector x under clipped rotor commands cmd (4,) -> out."""
+    """d/dt of one 16-vector state x (eq. 5-8, motor lag, drag) under clipped rotor commands cmd (4,) -> out."""
     m, grav = prm[P_MASS], prm[P_G]
     ix, iy, iz = prm[P_IX], prm[P_IY], prm[P_IZ]
     tau_m, drag = prm[P_TAU_M], prm[P_DRAG]
@@ -422,8 +456,9 @@ def derivative_1(x, cmd, prm, out):
 
 @_jit
 def rk4_1(x_old, rotor_cmd, prm, dt, x_new, work):
-    """dynamics.rk4_step for one vehicle: x_old (16,), rotor commands (4,) -> x_new (16,).
-    `work` is scratch of shape (6, 16)."""
+    """One classical RK4 step of the free-flight dynamics (no ground), the rotor commands (4,) clipped
+    and held over dt: x_old (16,) -> x_new (16,); roll and yaw wrapped into [-pi, pi). `work` is
+    scratch of shape (6, 16)."""
     _rk4(x_old, rotor_cmd, prm, dt, x_new, work[0], work[1], work[2], work[3], work[4], work[5])
 
 
@@ -460,7 +495,7 @@ def _rk4(x_old, rotor_cmd, prm, dt, x_new, x0, xs, k1, k2, k3, cmd):
 
 @_jit
 def ground_contact_1(x_new, x_old, on_ground_old, prm):
-    """dynamics.ground_contact for one vehicle (x_new modified in place); returns on_ground."""
+    """The ground plane z_D = 0 (vehicle_sim.dynamics) applied to a step's result, in place; returns on_ground."""
     if not x_new[2] >= 0.0:
         return False
     thrust_n = x_new[12] + x_new[13] + x_new[14] + x_new[15]
@@ -478,94 +513,78 @@ def ground_contact_1(x_new, x_old, on_ground_old, prm):
 
 # --------------------------------------------------------------------------- the driver
 
+
+class FleetArrays(NamedTuple):
+    """Everything `fleet_step` reads and writes: the Fleet's own arrays (written in place) and its
+    fixed rates. Built once by the Fleet (vehicle_sim.fleet), which guarantees the shapes: the
+    kernels index these arrays unchecked."""
+
+    prm: np.ndarray            # (N_PARAMS,) pack_params(airframe)
+    gain_cols: np.ndarray      # (len(GAIN_FIELDS),) int64, gain_columns()
+    gains: np.ndarray          # (N, fields) GainArrays.matrix
+    spawn_ned: np.ndarray      # (N, 3) local frame origins
+    x: np.ndarray              # (N, 16) state (vehicle_sim.dynamics)
+    on_ground: np.ndarray      # (N,) bool
+    accel_ned: np.ndarray      # (N, 3) measured acceleration over the last step
+    max_tilt_deg: np.ndarray   # (N,)
+    rotor_cmd_n: np.ndarray    # (N, 4) mixer output
+    armed: np.ndarray          # (N,) bool
+    sp_pos_ned: np.ndarray     # (N, 3) setpoints, local frame, NaN = unused
+    sp_vel_ned: np.ndarray     # (N, 3)
+    sp_acc_ned: np.ndarray     # (N, 3)
+    sp_yaw_rad: np.ndarray     # (N,)
+    vel_int: np.ndarray        # (N, 3) controller memory (control.ControllerState)
+    rate_int: np.ndarray       # (N, 3)
+    omega_prev: np.ndarray     # (N, 3)
+    thrust_sp_ned: np.ndarray  # (N, 3)
+    thrust_sp_n: np.ndarray    # (N,)
+    q_sp: np.ndarray           # (N, 4)
+    rate_sp: np.ndarray        # (N, 3)
+    torque_sp: np.ndarray      # (N, 3)
+    saturated: np.ndarray      # (N, 3) bool
+    pos_div: int               # physics steps per position-loop tick
+    att_div: int               # physics steps per attitude-loop tick
+    dt: float                  # physics step, s
+    rate_hz: float             # physics rate, 1 / dt
+    pos_dt: float              # position-loop period, s
+    att_dt: float              # attitude-loop period, s
+
+
 _F1, _F2 = types.float64[::1], types.float64[:, ::1]
 _B1, _B2 = types.boolean[::1], types.boolean[:, ::1]
-DRIVER_SIGNATURE = types.int64(
-    types.int64, types.int64, types.int64, types.int64,      # n_steps, step_count, pos_div, att_div
-    types.float64, types.float64, types.float64, types.float64,  # dt, physics rate, pos dt, att dt
-    _F1, types.int64[::1], _F2,                               # params, gain columns, gain matrix
+FLEET_ARRAYS_TYPE = types.NamedTuple((
+    _F1, types.int64[::1], _F2,                               # prm, gain columns, gain matrix
     _F2, _F2, _B1, _F2, _F1, _F2,                              # spawn, x, on_ground, accel, max tilt, rotor cmd
     _B1, _F2, _F2, _F2, _F1,                                   # armed, sp pos, vel, acc, yaw
-    _F2, _F2, _F2, _F2, _F1, _F2, _F2, _F2, _B2,               # controller state (ControllerState order)
-)
+    _F2, _F2, _F2, _F2, _F1, _F2, _F2, _F2, _B2,               # controller memory
+    types.int64, types.int64, types.float64, types.float64, types.float64, types.float64,  # rates
+), FleetArrays)
 
 
-# The driver's array arguments in order (for error messages), with their expected row shapes.
-ARRAY_ARGUMENTS = ("params", "gain columns", "gains.matrix", "spawn_ned", "state", "on_ground", "accel_ned",
-                   "max_tilt_deg", "rotor_cmd_n", "armed", "sp_pos_ned", "sp_vel_ned", "sp_acc_ned",
-                   "sp_yaw_rad", "ctrl.vel_int_ned", "ctrl.rate_int_body", "ctrl.omega_prev_body_rad_s",
-                   "ctrl.thrust_sp_ned", "ctrl.thrust_sp_n", "ctrl.q_sp", "ctrl.rate_sp_body_rad_s",
-                   "ctrl.torque_sp_body_nm", "ctrl.mixer_saturated")
+@_jit(types.void(FLEET_ARRAYS_TYPE, types.int64, types.int64))
+def fleet_step(a, n_steps, step_count):
+    """Advance every vehicle of `a` (FleetArrays) by n_steps physics steps, in place.
 
+    The tick order, written down once (Fleet.step, reference.ReferenceVehicle.step and the host
+    refer here). At physics step k (counted from the Fleet's creation, dt = 1 / physics rate):
 
-@_jit
-def _check_shapes(n, prm, gc, gains, spawn, x, on_ground, accel, max_tilt, rotor_cmd, armed, sp_pos, sp_vel,
-                  sp_acc, sp_yaw, vel_int, rate_int, omega_prev, thrust_sp_ned, thrust_sp_n, q_sp, rate_sp,
-                  torque_sp, saturated):
-    if prm.shape[0] != N_PARAMS:
-        return 1
-    if gc.shape[0] != len(GAIN_FIELDS):
-        return 2
-    if gains.shape[0] != n:
-        return 3
-    for j in range(gc.shape[0]):
-        if gc[j] < 0 or gc[j] >= gains.shape[1]:
-            return 3
-    if spawn.shape[0] != n or spawn.shape[1] != 3:
-        return 4
-    if x.shape[1] != 16:
-        return 5
-    if on_ground.shape[0] != n:
-        return 6
-    if accel.shape[0] != n or accel.shape[1] != 3:
-        return 7
-    if max_tilt.shape[0] != n:
-        return 8
-    if rotor_cmd.shape[0] != n or rotor_cmd.shape[1] != 4:
-        return 9
-    if armed.shape[0] != n:
-        return 10
-    if sp_pos.shape[0] != n or sp_pos.shape[1] != 3:
-        return 11
-    if sp_vel.shape[0] != n or sp_vel.shape[1] != 3:
-        return 12
-    if sp_acc.shape[0] != n or sp_acc.shape[1] != 3:
-        return 13
-    if sp_yaw.shape[0] != n:
-        return 14
-    k = 15
-    for a in (vel_int, rate_int, omega_prev, thrust_sp_ned):
-        if a.shape[0] != n or a.shape[1] != 3:
-            return k
-        k += 1
-    if thrust_sp_n.shape[0] != n:
-        return 19
-    if q_sp.shape[0] != n or q_sp.shape[1] != 4:
-        return 20
-    if rate_sp.shape[0] != n or rate_sp.shape[1] != 3:
-        return 21
-    if torque_sp.shape[0] != n or torque_sp.shape[1] != 3:
-        return 22
-    if saturated.shape[0] != n or saturated.shape[1] != 3:
-        return 23
-    return 0
+        1. k % pos_div == 0, the position loop: position_control_1 -> attitude_setpoint_1 (thrust
+           vector and attitude setpoint from the current state); disarmed: integrators reset
+        2. k % att_div == 0, the attitude loop: quat_from_euler_1 -> attitude_control_1 ->
+           rate_control_1 -> allocate_1 -> rotor commands (0 when disarmed; integrators reset)
+        3. always, the physics: rk4_1 over dt with those rotor commands held (eq. 5-8, motor lag,
+           drag; angles wrapped) -> ground_contact_1 -> measured acceleration, largest tilt
 
-
-@_jit(DRIVER_SIGNATURE)
-def fleet_step(n_steps, step_count, pos_div, att_div, dt, rate_hz, pos_dt, att_dt, prm, gc, gains,
-               spawn, x, on_ground, accel, max_tilt, rotor_cmd, armed, sp_pos, sp_vel, sp_acc, sp_yaw,
-               vel_int, rate_int, omega_prev, thrust_sp_ned, thrust_sp_n, q_sp, rate_sp, torque_sp,
-               saturated):
-    """Fleet.step(n_steps) for all vehicles, in place on the Fleet's arrays.
-
-    Returns 0, or (without touching anything) 1 + the position in ARRAY_ARGUMENTS of the first array
-    whose shape does not fit the fleet: the arrays are indexed unchecked."""
-    n = x.shape[0]
-    bad = _check_shapes(n, prm, gc, gains, spawn, x, on_ground, accel, max_tilt, rotor_cmd, armed, sp_pos,
-                        sp_vel, sp_acc, sp_yaw, vel_int, rate_int, omega_prev, thrust_sp_ned, thrust_sp_n,
-                        q_sp, rate_sp, torque_sp, saturated)
-    if bad:
-        return bad
+    so the controllers always compute from the current state and the physics then integrates. The
+    loop rates divide the physics rate (decimation): the position loop runs on steps 0, d, 2d, ...
+    Vehicles are independent, so looping vehicles outermost gives the same numbers as stepping the
+    whole fleet one step at a time."""
+    prm, gc, gains, spawn, x = a.prm, a.gain_cols, a.gains, a.spawn_ned, a.x
+    on_ground, accel, max_tilt, rotor_cmd, armed = a.on_ground, a.accel_ned, a.max_tilt_deg, a.rotor_cmd_n, a.armed
+    sp_pos, sp_vel, sp_acc, sp_yaw = a.sp_pos_ned, a.sp_vel_ned, a.sp_acc_ned, a.sp_yaw_rad
+    vel_int, rate_int, omega_prev, thrust_sp_ned = a.vel_int, a.rate_int, a.omega_prev, a.thrust_sp_ned
+    thrust_sp_n, q_sp, rate_sp, torque_sp, saturated = a.thrust_sp_n, a.q_sp, a.rate_sp, a.torque_sp, a.saturated
+    pos_div, att_div, dt, rate_hz, pos_dt, att_dt = a.pos_div, a.att_div, a.dt, a.rate_hz, a.pos_dt, a.att_dt
     x_old = np.empty(16)
     x_new = np.empty(16)
     x0, xs, k1, k2, k3, cmd = np.empty(16), np.empty(16), np.empty(16), np.empty(16), np.empty(16), np.empty(4)
@@ -599,7 +618,7 @@ def fleet_step(n_steps, step_count, pos_div, att_div, dt, rate_hz, pos_dt, att_d
             if k % att_div == 0:
                 omega = (xi[9], xi[10], xi[11])
                 q = quat_from_euler_1(xi[6], xi[7], xi[8])
-                rs = attitude_control_1(q, (q_sp[i, 0], q_sp[i, 1], q_sp[i, 2], q_sp[i, 3]), g, gc)
+                rs = attitude_control_1(q, (q_sp[i, 0], q_sp[i, 1], q_sp[i, 2], q_sp[i, 3]), g, gc, prm)
                 torque, ri = rate_control_1(
                     omega, rs, (rate_int[i, 0], rate_int[i, 1], rate_int[i, 2]),
                     (omega_prev[i, 0], omega_prev[i, 1], omega_prev[i, 2]), g, gc, prm, att_dt, integrate,
@@ -630,4 +649,3 @@ def fleet_step(n_steps, step_count, pos_div, att_div, dt, rate_hz, pos_dt, att_d
             max_tilt[i] = _max(max_tilt[i], tilt)
             for j in range(16):
                 xi[j] = x_new[j]
-    return 0
