@@ -112,6 +112,7 @@ class Fleet:
             c.vel_int_ned, c.rate_int_body, c.omega_prev_body_rad_s, c.thrust_sp_ned, c.thrust_sp_n, c.q_sp,
             c.rate_sp_body_rad_s, c.torque_sp_body_nm, c.mixer_saturated,
             pos_div, att_div, self.dt_s, self.physics_rate_hz, pos_div * self.dt_s, att_div * self.dt_s)
+        self._packed = tuple(self._arrays)  # what fleet_step takes (see kernels.FleetArrays)
         self._fleet_step = kernels.fleet_step
         # Flat views of the setpoint arrays for write_setpoint_row (the arrays are never rebound).
         self._sp_views = tuple(memoryview(a.reshape(-1)) for a in
@@ -207,5 +208,5 @@ class Fleet:
         """Advance n fixed physics steps of 1 / physics_rate_hz (the tick order of kernels.fleet_step)."""
         n_steps = int(n_steps)
         if n_steps > 0:
-            self._fleet_step(self._arrays, n_steps, self.step_count)
+            self._fleet_step(self._packed, n_steps, self.step_count)
             self.step_count += n_steps

@@ -517,7 +517,9 @@ def ground_contact_1(x_new, x_old, on_ground_old, prm):
 class FleetArrays(NamedTuple):
     """Everything `fleet_step` reads and writes: the Fleet's own arrays (written in place) and its
     fixed rates. Built once by the Fleet (vehicle_sim.fleet), which guarantees the shapes: the
-    kernels index these arrays unchecked."""
+    kernels index these arrays unchecked. `fleet_step` takes it as a plain tuple,
+    `tuple(fleet_arrays)`: numba's dispatcher types a plain tuple in C but a named one in Python,
+    ~2.5 us more per call."""
 
     prm: np.ndarray            # (N_PARAMS,) pack_params(airframe)
     gain_cols: np.ndarray      # (len(GAIN_FIELDS),) int64, gain_columns()
@@ -552,18 +554,18 @@ class FleetArrays(NamedTuple):
 
 _F1, _F2 = types.float64[::1], types.float64[:, ::1]
 _B1, _B2 = types.boolean[::1], types.boolean[:, ::1]
-FLEET_ARRAYS_TYPE = types.NamedTuple((
+PACKED_TYPE = types.Tuple((
     _F1, types.int64[::1], _F2,                               # prm, gain columns, gain matrix
     _F2, _F2, _B1, _F2, _F1, _F2,                              # spawn, x, on_ground, accel, max tilt, rotor cmd
     _B1, _F2, _F2, _F2, _F1,                                   # armed, sp pos, vel, acc, yaw
     _F2, _F2, _F2, _F2, _F1, _F2, _F2, _F2, _B2,               # controller memory
     types.int64, types.int64, types.float64, types.float64, types.float64, types.float64,  # rates
-), FleetArrays)
+))  # the types of FleetArrays' fields, in their order
 
 
-@_jit(types.void(FLEET_ARRAYS_TYPE, types.int64, types.int64))
-def fleet_step(a, n_steps, step_count):
-    """Advance every vehicle of `a` (FleetArrays) by n_steps physics steps, in place.
+@_jit(types.void(PACKED_TYPE, types.int64, types.int64))
+def fleet_step(packed, n_steps, step_count):
+    """Advance every vehicle of `packed` (tuple(FleetArrays)) by n_steps physics steps, in place.
 
     The tick order, written down once (Fleet.step, reference.ReferenceVehicle.step and the host
     refer here). At physics step k (counted from the Fleet's creation, dt = 1 / physics rate):
@@ -579,6 +581,7 @@ def fleet_step(a, n_steps, step_count):
     loop rates divide the physics rate (decimation): the position loop runs on steps 0, d, 2d, ...
     Vehicles are independent, so looping vehicles outermost gives the same numbers as stepping the
     whole fleet one step at a time."""
+    a = FleetArrays(*packed)
     prm, gc, gains, spawn, x = a.prm, a.gain_cols, a.gains, a.spawn_ned, a.x
     on_ground, accel, max_tilt, rotor_cmd, armed = a.on_ground, a.accel_ned, a.max_tilt_deg, a.rotor_cmd_n, a.armed
     sp_pos, sp_vel, sp_acc, sp_yaw = a.sp_pos_ned, a.sp_vel_ned, a.sp_acc_ned, a.sp_yaw_rad
