@@ -49,7 +49,7 @@ from protocol.codec import mavlink
 from protocol.params import C_CAST, INT32, REAL32, ParamSpec
 
 from .autopilot import (FORCE_DISARM_MAGIC, NAV_ALTHOLD, NAV_EXTERNAL, NAV_HOLD, NAV_IDLE, NAV_LAND, NAV_RTL,
-                        NAV_TAKEOFF, NO_ACK)
+                        NO_ACK)
 from .profile_base import ProfileBase
 from .setpoints import Setpoint, in_local_frame, parse_local_ned_ardupilot
 
