@@ -58,27 +58,13 @@ class VirtualNetwork:
             raise ValueError(f"address {address} is already in use on this network")
         self.nodes[address] = self.nodes[target]
 
-    def detach(self, address: Address) -> None:
-        runner = self.nodes.pop(address, None)
-        if runner is not None:
-            runner.close()
-
-    def set_model(self, src: Address, dst: Address, model: Any) -> LinkPath:
-        """Put a fault model on the directed link src -> dst (replacing any earlier one)."""
-        path = self._make_path(src, dst, model)
-        self.paths[(src, dst)] = path
-        return path
-
     def path(self, src: Address, dst: Address) -> LinkPath:
         path = self.paths.get((src, dst))
         if path is None:
             model = self.model_factory(src, dst) if self.model_factory is not None else None
-            path = self.paths[(src, dst)] = self._make_path(src, dst, model)
+            rng = link_rng(self.seed, f"{_fmt(src)}->{_fmt(dst)}", "net") if model is not None else None
+            path = self.paths[(src, dst)] = LinkPath(self.scheduler, self._arrive, model, rng, self.pcap, self.epoch_s)
         return path
-
-    def _make_path(self, src: Address, dst: Address, model: Any) -> LinkPath:
-        rng = link_rng(self.seed, f"{_fmt(src)}->{_fmt(dst)}", "net") if model is not None else None
-        return LinkPath(self.scheduler, self._arrive, model, rng, self.pcap, self.epoch_s)
 
     def _send(self, src: Address, dst: Address, data: bytes) -> None:
         self.path(src, dst).push(data, src, dst)
