@@ -105,12 +105,15 @@ class FrameParser:
     `datagram_framing=True` (UDP): every datagram holds whole packets, so bytes left over at its end
     are a truncated frame and are dropped. `False` (TCP): a frame may continue in the next chunk.
     `verifier`: signing is on; it may be shared by many parsers (one per process).
+    `layouts`: the message types fastcodec decodes (`fastcodec.layouts_for(codec)`); pymavlink the rest.
     """
 
-    __slots__ = ("_mav", "datagram_framing", "accept_mavlink1", "drops", "_resyncing", "verifier", "_now")
+    __slots__ = ("_mav", "datagram_framing", "accept_mavlink1", "drops", "_resyncing", "verifier", "_now", "layouts")
 
-    def __init__(self, datagram_framing: bool = True, accept_mavlink1: bool = False, verifier=None) -> None:
+    def __init__(self, datagram_framing: bool = True, accept_mavlink1: bool = False, verifier=None,
+                 layouts: dict = fastcodec.LAYOUTS) -> None:
         self._mav = new_mav(0, 0)
+        self.layouts = layouts
         self.datagram_framing = datagram_framing
         self.accept_mavlink1 = accept_mavlink1
         self.drops: Counter[str] = Counter()
@@ -130,7 +133,7 @@ class FrameParser:
                 # Anything else, or a frame that fails its CRC, takes the general scan (which counts it).
                 n = len(data)
                 if n >= 12 and data[0] == MAGIC_V2 and data[2] <= 1 and n == data[1] + 12 + 13 * data[2]:
-                    layout = fastcodec.LAYOUTS.get(data[7] | data[8] << 8 | data[9] << 16)
+                    layout = self.layouts.get(data[7] | data[8] << 8 | data[9] << 16)
                     if layout is not None:
                         m = fastcodec.decode(data, layout)
                         if m is not None:
@@ -183,7 +186,7 @@ class FrameParser:
             if self._resyncing and not _plausible(data, i, size, v2, flags):
                 i += 1  # inside a damaged region: a cheap check before pymavlink's slower decode
                 continue
-            layout = fastcodec.LAYOUTS.get(int.from_bytes(data[i + 7:i + 10], "little")) if v2 else None
+            layout = self.layouts.get(int.from_bytes(data[i + 7:i + 10], "little")) if v2 else None
             if layout is not None:
                 m = fastcodec.decode(data[i:i + size], layout)
                 if m is None:

@@ -70,12 +70,16 @@ class EndpointConfig:
     """A protocol.signing.LinkSigner: sign every frame we send and verify every frame we receive
     (drops counted per address as 'unsigned', 'bad_signature', 'replayed', 'stale_timestamp').
     None: no signing."""
+    codec: str = "fast"
+    """Who packs and decodes the hot messages: "fast" (protocol.fastcodec) or "pymavlink" (all of
+    them through pymavlink, the baseline tools/bench_batch.py measures). The same bytes either way."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.system_id <= 255:
             raise ValueError(f"system_id must be 1..255, got {self.system_id}")
         if not 0 <= self.component_id <= 255:
             raise ValueError(f"component_id must be 0..255, got {self.component_id}")
+        fastcodec.layouts_for(self.codec)  # a clear error for an unknown choice
 
 
 class Endpoint:
@@ -105,6 +109,7 @@ class Endpoint:
         self._outbox: list[tuple[bytes, Address]] = []
         self._sign = config.signing.sign if config.signing is not None else None
         self._verifier = config.signing.verifier if config.signing is not None else None
+        self.layouts = fastcodec.layouts_for(config.codec)
         if config.heartbeat_interval_s is not None:
             self.streams.register(_ID_HEARTBEAT, self._default_heartbeat, config.heartbeat_interval_s, now)
 
@@ -122,7 +127,8 @@ class Endpoint:
         if parser is None:
             if len(self._parsers) >= MAX_SOURCES:
                 forget_oldest_source(self._parsers, self.addresses, set(self._routes.values()), self._forgotten)
-            parser = self._parsers[source] = FrameParser(datagram, self.config.accept_mavlink1, self._verifier)
+            parser = self._parsers[source] = FrameParser(datagram, self.config.accept_mavlink1, self._verifier,
+                                                         self.layouts)
             self.addresses[source] = AddressStats(drops=parser.drops)
         stats = self.addresses[source]
         stats.datagrams += 1
@@ -221,7 +227,7 @@ class Endpoint:
     def send(self, msg: mavlink.MAVLink_message, target_system: int | None = None) -> None:
         """Encode with our ids and next sequence number; queue for the target (or everyone)."""
         mav = self.mav
-        data = fastcodec.pack(msg, mav)
+        data = fastcodec.pack(msg, mav, self.layouts)
         if self._sign is not None:
             data = self._sign(data)  # protocol/signing.py: on the packed bytes
         mav.seq = (mav.seq + 1) & 0xFF

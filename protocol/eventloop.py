@@ -1,27 +1,20 @@
 """Which asyncio event loop runs a real-time process: the standard one, or uvloop (optional extra).
 
-`--event-loop uvloop` on `vehicle-sim`, `gcs` and `formation run` (or MAVFORMATION_EVENT_LOOP=uvloop,
-which `formation run` also passes to the vehicles it starts). uvloop's datagram transport costs
-less per packet; `formation bench --event-loop uvloop` measures what it buys on this machine.
+`--event-loop uvloop` on `vehicle-sim`, `gcs` and `formation run` (which passes it on to the vehicles
+it starts); the choice is the caller's argument, never read from the environment. uvloop's datagram
+transport costs less per packet; `formation bench --event-loop uvloop` measures what it buys here.
 """
 from __future__ import annotations
 
 import asyncio
 import gc
-import os
 from typing import Any, Coroutine
 
 CHOICES = ("asyncio", "uvloop")
-ENV = "MAVFORMATION_EVENT_LOOP"
 
 
-def default() -> str:
-    return os.environ.get(ENV, "asyncio") or "asyncio"
-
-
-def run(coro: Coroutine[Any, Any, Any], loop: str | None = None) -> Any:
+def run(coro: Coroutine[Any, Any, Any], loop: str = "asyncio") -> Any:
     """asyncio.run on the chosen loop; a clear error if uvloop is asked for but not installed."""
-    loop = loop or default()
     if loop not in CHOICES:
         coro.close()
         raise ValueError(f"event loop must be one of {', '.join(CHOICES)}, got {loop!r}")
@@ -36,8 +29,8 @@ def run(coro: Coroutine[Any, Any, Any], loop: str | None = None) -> Any:
 
 
 def add_argument(parser) -> None:
-    parser.add_argument("--event-loop", choices=CHOICES, default=None,
-                        help=f"asyncio event loop (default: ${ENV} or asyncio; uvloop is an optional extra)")
+    parser.add_argument("--event-loop", choices=CHOICES, default="asyncio",
+                        help="asyncio event loop (default asyncio; uvloop is an optional extra)")
 
 
 def freeze_heap() -> None:

@@ -10,10 +10,13 @@ other message goes through pymavlink unchanged. `tests/test_fastcodec.py` checks
 against pymavlink byte for byte and field for field.
 
 Packing here never signs: a signer works on the packed bytes (protocol/signing.py).
+
+The choice is per endpoint (`EndpointConfig.codec`): "fast" uses this module, "pymavlink" sends every
+message through pymavlink, the baseline `tools/bench_batch.py` measures this module against and a
+way to rule it out. Both put the same bytes on the wire.
 """
 from __future__ import annotations
 
-import os
 from operator import attrgetter
 from typing import Callable
 
@@ -58,18 +61,23 @@ def _scalar_only(cls) -> bool:
                     if k not in ("_header", "_msgbuf", "_payload", "_crc")))
 
 
-# MAVFORMATION_CODEC=pymavlink sends every message through pymavlink: the baseline the batch
-# benchmark measures this module against (tools/bench_batch.py), and a way to rule it out.
-_DISABLED = os.environ.get("MAVFORMATION_CODEC", "") == "pymavlink"
-LAYOUTS: dict[int, _Layout] = {} if _DISABLED else {
-    cls.id: _Layout(cls) for cls in mavlink.mavlink_map.values() if _scalar_only(cls)}
+LAYOUTS: dict[int, _Layout] = {cls.id: _Layout(cls) for cls in mavlink.mavlink_map.values() if _scalar_only(cls)}
 """Message ids this module handles, by id."""
 
+CODECS = ("fast", "pymavlink")
 
-def pack(msg: mavlink.MAVLink_message, mav: mavlink.MAVLink) -> bytes:
+
+def layouts_for(codec: str) -> dict[int, _Layout]:
+    """The layouts an endpoint with this codec choice packs and decodes here (none: pymavlink does all)."""
+    if codec not in CODECS:
+        raise ValueError(f"codec must be one of {', '.join(CODECS)}, got {codec!r}")
+    return LAYOUTS if codec == "fast" else {}
+
+
+def pack(msg: mavlink.MAVLink_message, mav: mavlink.MAVLink, layouts: dict[int, _Layout] = LAYOUTS) -> bytes:
     """The unsigned MAVLink 2 frame of `msg` with `mav`'s ids and current sequence number: the
-    bytes `msg.pack(mav)` produces (pymavlink itself packs the types this module does not cover)."""
-    layout = LAYOUTS.get(msg._header.msgId)
+    bytes `msg.pack(mav)` produces (pymavlink itself packs the types not in `layouts`)."""
+    layout = layouts.get(msg._header.msgId)
     if layout is None:
         return msg.pack(mav)
     payload = layout.struct.pack(*layout.get_wire_values(msg))

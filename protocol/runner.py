@@ -237,6 +237,7 @@ class SharedLinkRunner:
     def __init__(self, scheduler: Scheduler, transmit: Callable[[bytes, Address], None],
                  epoch_offset_s: float = 0.0) -> None:
         from .codec import FrameParser
+        from .fastcodec import LAYOUTS
         from .peers import AddressStats
 
         self._parser_cls = FrameParser
@@ -246,6 +247,7 @@ class SharedLinkRunner:
         self.epoch_offset_s = epoch_offset_s
         self.runners: dict[int, EndpointRunner] = {}
         self.verifier = None  # the endpoints' signature verifier: each frame is verified once, here
+        self.layouts = LAYOUTS  # and their codec choice (fastcodec.layouts_for): each frame is decoded once
         self.parsers: dict[Address, Any] = {}
         self.addresses: dict[Address, Any] = {}
         self.forgotten: Counter = Counter()  # drops of source addresses no longer kept
@@ -258,9 +260,13 @@ class SharedLinkRunner:
         verifier = signing.verifier if signing is not None else None
         if self.runners and verifier is not self.verifier:
             raise ValueError("every endpoint on a shared link must use the same signing (one Signing per process)")
+        if self.runners and endpoint.layouts is not self.layouts:
+            raise ValueError("every endpoint on a shared link must use the same codec")
         self.verifier = verifier
+        self.layouts = endpoint.layouts
         for parser in self.parsers.values():
             parser.verifier = verifier
+            parser.layouts = endpoint.layouts
         runner = EndpointRunner(endpoint, self.scheduler, self.transmit, on_messages, tlog, self.epoch_offset_s,
                                 timers)
         self.runners[endpoint.system_id] = runner
@@ -272,7 +278,7 @@ class SharedLinkRunner:
             if len(self.parsers) >= MAX_SOURCES:
                 live = {a for r in self.runners.values() for a in r.endpoint.destinations()}
                 forget_oldest_source(self.parsers, self.addresses, live, self.forgotten)
-            parser = self.parsers[source] = self._parser_cls(True, verifier=self.verifier)
+            parser = self.parsers[source] = self._parser_cls(True, verifier=self.verifier, layouts=self.layouts)
             self.addresses[source] = self._stats_cls(drops=parser.drops)
         stats = self.addresses[source]
         stats.datagrams += 1

@@ -2,12 +2,19 @@
 from __future__ import annotations
 
 import struct
+from dataclasses import replace
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from gcs.scenario import load
 from protocol import fastcodec
 from protocol.codec import FrameParser, mavlink, new_mav
+from protocol.endpoint import Endpoint, EndpointConfig
+from tools.batch import run_batch
+
+ROOT = Path(__file__).resolve().parent.parent
 
 FAST_CLASSES = sorted((layout.cls for layout in fastcodec.LAYOUTS.values()), key=lambda c: c.id)
 HOT = [mavlink.MAVLink_local_position_ned_message, mavlink.MAVLink_attitude_message,
@@ -108,3 +115,26 @@ def test_all_zero_fields_keep_one_payload_byte(cls):
     mav = new_mav(1, 1)
     frame = fastcodec.pack(msg, mav)
     assert frame[1] == 1 and frame == msg.pack(mav)
+
+
+def test_the_pymavlink_choice_packs_and_parses_everything_through_pymavlink():
+    assert fastcodec.layouts_for("fast") is fastcodec.LAYOUTS and fastcodec.layouts_for("pymavlink") == {}
+    with pytest.raises(ValueError, match="codec must be one of fast, pymavlink"):
+        EndpointConfig(1, 1, codec="fastest")
+    slow = Endpoint(EndpointConfig(255, 190, heartbeat_interval_s=None, codec="pymavlink"))
+    assert slow.layouts == {} and slow.receive_datagram(b"", ("gcs", 1), 0.0) == []
+    assert slow._parsers[("gcs", 1)].layouts == {}  # the parser it made for that source follows its choice
+
+
+def test_a_flight_is_the_same_bytes_whichever_codec_packs_and_parses_it(tmp_path):
+    """`formation batch --codec pymavlink` (the benchmark's baseline) flies the same flight: every
+    frame of the tlog identical, components (camera, gimbal: their own packing) included."""
+    scenario = load(ROOT / "scenarios" / "paper_4_circle.toml").with_overrides(duration_s=2.0)
+    scenario = scenario.with_overrides(mission=replace(scenario.mission, components=("camera", "gimbal")))
+    fast = run_batch(scenario, tmp_path / "fast")
+    slow = run_batch(scenario, tmp_path / "pymavlink", codec="pymavlink")
+    assert all(ep.layouts == {} for ep in slow.host.endpoints)
+    assert all(ep.layouts is fastcodec.LAYOUTS for ep in fast.host.endpoints)
+    assert fast.summary["ended"] == "completed"
+    tlog = (tmp_path / "fast" / "flight.tlog").read_bytes()
+    assert len(tlog) > 100_000 and tlog == (tmp_path / "pymavlink" / "flight.tlog").read_bytes()

@@ -64,7 +64,8 @@ def _model_factory(scenario: Scenario):
 def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool = True, pcap: bool = False,
               progress: Callable[[float, float, str], None] | None = None, chunk_s: float = 1.0,
               spawn_offsets: bool = True, vehicle_signing_key=SCENARIO_KEY, history: bool = True,
-              observe: Callable[["BatchResult"], None] | None = None, host_config: dict | None = None) -> BatchResult:
+              observe: Callable[["BatchResult"], None] | None = None, host_config: dict | None = None,
+              codec: str = "fast") -> BatchResult:
     """Fly `scenario` on the virtual clock; returns the summary (and the run directory if written).
 
     spawn_offsets=False makes the ground station place each vehicle's local frame from its GPS
@@ -73,7 +74,8 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
     must differ from the ground station's (a mismatched fleet); by default the scenario's.
     history=False keeps the recorder's memory bounded (no per-cycle series on the result).
     observe(result) is called after every chunk_s of virtual time with the run so far (summary
-    still empty): what a soak samples. host_config: extra HostConfig fields (e.g. physics_rate_hz)."""
+    still empty): what a soak samples. host_config: extra HostConfig fields (e.g. physics_rate_hz).
+    codec: every endpoint's MAVLink codec choice (protocol.endpoint.EndpointConfig.codec)."""
     wall0 = time.perf_counter()
     run_dir = make_run_dir(out, scenario.name, now_unix_s=DEFAULT_EPOCH_S) if (write or out) else None
     if run_dir:
@@ -94,7 +96,7 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
         host = VehicleHost(HostConfig(count=scenario.n, autopilot=scenario.mission.autopilot, spawn_ned=spawns,
                                       geo_origin=scenario.geo_origin, params=dict(scenario.vehicle_params),
                                       signing_key=key if vehicle_signing_key is SCENARIO_KEY else vehicle_signing_key,
-                                      allow_unsigned=allow, components=scenario.mission.components,
+                                      allow_unsigned=allow, components=scenario.mission.components, codec=codec,
                                       **(host_config or {})), sched, DEFAULT_EPOCH_S)
         host.attach_virtual(net, HOST, HOST)
         offsets = {v.sysid: spawns[k] for k, v in enumerate(scenario.vehicles)} if spawn_offsets else None
@@ -102,7 +104,7 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
         signing = Signing(key, sched, DEFAULT_EPOCH_S, allow) if key is not None else None
         for i in range(scenario.n):  # link id i for vehicle i's connection
             ep = Endpoint(EndpointConfig(scenario.gcs.system_id, scenario.gcs.component_id,
-                                         signing=signing.link() if signing else None))
+                                         signing=signing.link() if signing else None, codec=codec))
             runner = net.attach(ep, (HOST, layout.gcs_port(i)), tlog=tlog)
             runner.on_messages = fleet.runner_handler(runner)
         station = GroundStation(scenario, sched, fleet, lambda track: track.runner if track else None, recorder)

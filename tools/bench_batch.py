@@ -7,7 +7,7 @@ take-off and landing); other sizes are grid fleets (tools/fleet_scenario.py) wit
 formation. Every run is a full flight with MAVLink encoding and decoding of every message on the
 in-memory network and the run directory written (tlog, metrics, summary), as `formation batch`
 does it. Each run happens in a fresh process, twice: with the project's codec and with pymavlink
-doing all packing and parsing (MAVFORMATION_CODEC=pymavlink), the baseline in the same run.
+doing all packing and parsing (run_batch(codec="pymavlink")), the baseline in the same run.
 
 Reported: simulated seconds, the wall time of the flight (setup, flight and logs, after imports),
 the setup alone (fleet kernels loaded, links opened), and the real-time factor = simulated time /
@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -35,10 +34,10 @@ t_import = time.perf_counter()
 from gcs.scenario import from_dict, load
 from tools.batch import run_batch
 from tools.fleet_scenario import grid_scenario
-n, formation_s, out = int(sys.argv[1]), float(sys.argv[2]), sys.argv[3]
+n, formation_s, out, codec = int(sys.argv[1]), float(sys.argv[2]), sys.argv[3], sys.argv[4]
 scenario = load("scenarios/paper_4_circle.toml") if n == 4 else from_dict(grid_scenario(n, duration_s=formation_s))
 t0, cpu0 = time.perf_counter(), time.process_time()
-result = run_batch(scenario, out)
+result = run_batch(scenario, out, codec=codec)
 wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
 s = result.summary
 sim_s = result.station.scheduler.time()
@@ -50,15 +49,10 @@ print(json.dumps({"n": n, "sim_s": sim_s, "wall_s": wall, "rtf": sim_s / wall, "
 
 
 def run_one(n: int, formation_s: float, codec: str) -> dict:
-    env = dict(os.environ)
-    if codec == "pymavlink":
-        env["MAVFORMATION_CODEC"] = "pymavlink"
-    else:
-        env.pop("MAVFORMATION_CODEC", None)
     with tempfile.TemporaryDirectory(prefix="bench-batch-") as tmp:
         t0 = time.perf_counter()
-        proc = subprocess.run([sys.executable, "-c", _CHILD, str(n), str(formation_s), str(Path(tmp) / "run")],
-                              cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
+        child = [sys.executable, "-c", _CHILD, str(n), str(formation_s), str(Path(tmp) / "run"), codec]
+        proc = subprocess.run(child, cwd=ROOT, capture_output=True, text=True, timeout=1800)
         process_wall_s = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"batch run N={n} ({codec}) failed: {proc.stderr.strip()[-800:]}")
@@ -79,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     print("    N   sim s   wall s  setup s     RTF  RTF/CPU  RTF e2e  target   pymavlink RTF  speed-up  phase  formation RMS")
     for n in args.sizes:
-        ours = run_one(n, args.formation_s, "ours")
+        ours = run_one(n, args.formation_s, "fast")
         base = None if args.no_baseline else run_one(n, args.formation_s, "pymavlink")
         row = {"n": n, "ours": ours, "pymavlink_codec": base, "target_rtf": TARGETS.get(n)}
         rows.append(row)

@@ -31,6 +31,7 @@ from pathlib import Path
 
 from protocol import eventloop, layout
 from protocol.connstr import parse_connection
+from protocol.fastcodec import CODECS
 from protocol.lifeline import Lifeline
 from protocol.portcheck import describe_holder, udp_port_free
 from gcs.outcome import exit_status, outcome_line
@@ -128,7 +129,7 @@ def cmd_run(args) -> int:
     run_dir = make_run_dir(args.out, scenario.name)
     for warning in scenario.warnings:
         print(f"formation: warning: {warning}", file=sys.stderr)
-    loop_args = ["--event-loop", args.event_loop] if args.event_loop else []
+    loop_args = ["--event-loop", args.event_loop]
     sim_args = ["--vehicle-port", str(args.vehicle_port)] if args.vehicle_port else []
     sim_args += ["--gcs-port", str(args.gcs_port)] if args.gcs_port else []
     line = Lifeline()  # vehicle-sim stops when we are gone, kill -9 included
@@ -187,7 +188,7 @@ def cmd_batch(args) -> int:
 
             def progress(t, limit, phase):
                 bar.update(task, completed=t, total=limit, phase=phase)
-            result = run_batch(scenario, run_dir, pcap=args.pcap, progress=progress)
+            result = run_batch(scenario, run_dir, pcap=args.pcap, progress=progress, codec=args.codec)
     else:
         state = {"last": -1.0}
 
@@ -195,7 +196,7 @@ def cmd_batch(args) -> int:
             if t - state["last"] >= 20.0:
                 state["last"] = t
                 print(f"formation: batch t={t:6.0f} s  phase {phase}", flush=True)
-        result = run_batch(scenario, run_dir, pcap=args.pcap, progress=progress)
+        result = run_batch(scenario, run_dir, pcap=args.pcap, progress=progress, codec=args.codec)
     return _finish(result.summary, run_dir, not args.no_plots)
 
 
@@ -241,6 +242,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--pcap", action="store_true", help="also write flight.pcap")
         if name == "run":
             eventloop.add_argument(p)
+        else:
+            p.add_argument("--codec", choices=CODECS, default="fast",
+                           help="who packs and decodes the hot messages: protocol/fastcodec.py (fast) or "
+                                "pymavlink for all (the baseline; the same bytes)")
         p.add_argument("--no-plots", action="store_true", help="skip the figures")
         p.add_argument("--signing-key", metavar="FILE",
                        help="MAVLink 2 signing for vehicles and ground station with this key file")

@@ -24,13 +24,16 @@ GIMBAL_STATUS_PERIOD_S = 0.1  # a MAVLink gimbal device reports its attitude at 
 
 
 class SimComponent:
-    """One component of vehicle `system_id`. `poll(now)` returns the frames due (packed and signed)."""
+    """One component of vehicle `system_id`. `poll(now)` returns the frames due (packed and signed;
+    `layouts`: the codec choice of the vehicle's endpoint, fastcodec.layouts_for)."""
 
-    def __init__(self, kind: str, system_id: int, now: float, sign: Callable[[bytes], bytes] | None = None) -> None:
+    def __init__(self, kind: str, system_id: int, now: float, sign: Callable[[bytes], bytes] | None = None,
+                 layouts: dict = fastcodec.LAYOUTS) -> None:
         self.kind = KINDS[kind]
         self.name = kind
         self._mav = new_mav(system_id, self.kind.compid)
         self._sign = sign
+        self._layouts = layouts
         self._boot_s = now
         self.streams = StreamTable()
         self.streams.register(mavlink.MAVLINK_MSG_ID_HEARTBEAT, self._heartbeat, HEARTBEAT_PERIOD_S, now)
@@ -45,7 +48,7 @@ class SimComponent:
     def poll(self, now: float) -> list[bytes]:
         frames = []
         for stream in self.streams.due(now):
-            data = fastcodec.pack(stream.provider(now), self._mav)
+            data = fastcodec.pack(stream.provider(now), self._mav, self._layouts)
             if self._sign is not None:
                 data = self._sign(data)
             self._mav.seq = (self._mav.seq + 1) & 0xFF

@@ -75,6 +75,8 @@ class HostConfig:
     components: tuple[str, ...] = ()
     """Other MAVLink components on every vehicle ('camera', 'gimbal', 'companion'; vehicle_sim/components.py),
     forwarded over the vehicle's link."""
+    codec: str = "fast"
+    """The vehicles' MAVLink codec choice (protocol.endpoint.EndpointConfig.codec)."""
 
     def __post_init__(self) -> None:
         if self.count < 1:
@@ -124,7 +126,8 @@ class VehicleHost:
             ep = Endpoint(EndpointConfig(layout.system_id(index), mavlink.MAV_COMP_ID_AUTOPILOT1,
                                          heartbeat_interval_s=None, mav_type=mavlink.MAV_TYPE_QUADROTOR,
                                          autopilot=profile.mav_autopilot,
-                                         signing=self.signing.link() if self.signing else None), now)
+                                         signing=self.signing.link() if self.signing else None,
+                                         codec=config.codec), now)
             ap = Autopilot(k, self.fleet, ep, scheduler, profile, config.geo_origin, config.params)
             ap.profile.update_period_s = 1.0 / config.control_rate_hz
             for name, hz in config.rates_hz.items():
@@ -134,7 +137,7 @@ class VehicleHost:
             self.autopilots.append(ap)
         # Each vehicle's other components, sending through its endpoint (their frames signed on its link id).
         self.components: list[list[SimComponent]] = [
-            [SimComponent(kind, ep.system_id, now, ep.config.signing.sign if ep.config.signing else None)
+            [SimComponent(kind, ep.system_id, now, ep.config.signing.sign if ep.config.signing else None, ep.layouts)
              for kind in config.components] for ep in self.endpoints] if config.components else []
         self.runners: list = []
         self._updates = [ap.update for ap in self.autopilots]  # bound once, called every tick
