@@ -29,12 +29,13 @@ from .outcome import EXIT_ERROR, exit_status, outcome_line
 from .progress import ProgressPrinter, print_summary
 from .realtime import RealtimeRun, default_connections
 from .rundir import RunDirError, make_run_dir
-from .scenario import ScenarioError, load
+from .scenario import ScenarioError, load, locate
 
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="gcs", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("scenario", help="scenario file (TOML), e.g. scenarios/paper_4_circle.toml")
+    ap.add_argument("scenario", nargs="?", help="scenario file (TOML) or shipped name, e.g. paper_6_triangle "
+                                                "(default: the paper's 4-UAV circle, paper_4_circle)")
     ap.add_argument("--connect", action="append", metavar="CONN",
                     help="connection string: once for a shared link, or once per vehicle in sysid order "
                          "(default: udpin:0.0.0.0:14540+i per vehicle)")
@@ -57,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        scenario = load(args.scenario)
+        scenario = load(locate(args.scenario))
         if args.duration is not None:
             if args.duration <= 0:
                 raise ScenarioError("--duration: must be > 0")

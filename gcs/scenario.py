@@ -41,6 +41,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+import scenarios as shipped
 from protocol.components import parse_kinds
 from protocol.faults import build_link
 from protocol.geo import GeoOrigin
@@ -308,6 +309,21 @@ def load(path: str | Path) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML ({exc})") from None
     return from_dict(data, default_name=path.stem, base_dir=str(path.parent))
+
+
+def locate(name_or_path: str | Path | None = None) -> Path:
+    """The scenario file a command line names: an existing file, else a shipped scenario by name
+    (`paper_6_triangle`, `faults/outage_6s`; scenarios/__init__.py); None: the shipped default."""
+    if name_or_path is None:
+        return shipped.DIR / f"{shipped.DEFAULT}.toml"
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    found = shipped.path(str(name_or_path))
+    if found is None:
+        raise ScenarioError(f"{name_or_path}: no such file, and no shipped scenario of that name "
+                            f"(shipped: {', '.join(shipped.names())})")
+    return found
 
 
 def from_dict(data: Mapping[str, Any], default_name: str = "scenario", base_dir: str | None = None) -> Scenario:

@@ -38,7 +38,8 @@ def test_bad_input_exits_2_with_a_message(tmp_path):
     out = formation("batch", str(bad), "--out", str(tmp_path / "run"))
     assert out.returncode == 2 and "duration_s: expected a number, got str 'long'" in out.stderr
     out = formation("batch", "scenarios/none.toml")
-    assert out.returncode == 2 and "cannot read the scenario file" in out.stderr
+    assert out.returncode == 2 and "scenarios/none.toml: no such file, and no shipped scenario" in out.stderr
+    assert "faults/outage_6s, " in out.stderr and "paper_6_triangle" in out.stderr  # what ships
     out = formation("plot", str(tmp_path))
     assert out.returncode == 2 and "missing" in out.stderr
 

@@ -1,7 +1,12 @@
 """Scenario files: the paper's scenarios load; each kind of mistake is reported with its field."""
+from pathlib import Path
+
 import pytest
 
-from gcs.scenario import ScenarioError, from_dict, load
+import scenarios as shipped
+from gcs.scenario import ScenarioError, from_dict, load, locate
+
+ROOT = Path(__file__).resolve().parent.parent
 
 MINIMAL = {"vehicles": [{"spawn_ne_m": [0, 0], "bias_ne_m": [0, 0], "leader": True},
                         {"spawn_ne_m": [2, 0], "bias_ne_m": [2, 0]}]}
@@ -73,6 +78,20 @@ def test_sensing_range_leaving_a_vehicle_alone_is_a_warning():
     assert len(s.warnings) == 2
     assert "vehicles[1] (sysid 2): no neighbour within the sensing range 1.5 m" in s.warnings[1]
     assert "holds until one comes in range" in s.warnings[1]
+
+
+def test_a_command_line_names_a_file_or_a_shipped_scenario(tmp_path, monkeypatch):
+    assert locate() == ROOT / "scenarios" / "paper_4_circle.toml"
+    assert locate("faults/outage_6s") == locate("faults/outage_6s.toml") == ROOT / "scenarios/faults/outage_6s.toml"
+    assert "paper_6_triangle" in shipped.names() and len(shipped.names()) == len(list(shipped.DIR.rglob("*.toml")))
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "paper_6_triangle").write_text("")  # a file of that name, here: the file wins
+    assert locate("paper_6_triangle") == Path("paper_6_triangle")
+    assert load(locate("paper_4_wide")).name == "paper_4_wide"
+    for unknown in ("paper_9", "../pyproject", "scenarios/none.toml"):
+        with pytest.raises(ScenarioError, match=f"{unknown}: no such file, and no shipped scenario of that name "
+                                                r"\(shipped: faults/bursts, .*paper_6_triangle\)"):
+            locate(unknown)
 
 
 def test_bad_files(tmp_path):

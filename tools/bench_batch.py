@@ -31,11 +31,11 @@ TARGETS = {4: 100.0, 100: 5.0}
 _CHILD = r"""
 import json, sys, time
 t_import = time.perf_counter()
-from gcs.scenario import from_dict, load
+from gcs.scenario import from_dict, load, locate
 from tools.batch import run_batch
 from tools.fleet_scenario import grid_scenario
 n, formation_s, out, codec = int(sys.argv[1]), float(sys.argv[2]), sys.argv[3], sys.argv[4]
-scenario = load("scenarios/paper_4_circle.toml") if n == 4 else from_dict(grid_scenario(n, duration_s=formation_s))
+scenario = load(locate("paper_4_circle")) if n == 4 else from_dict(grid_scenario(n, duration_s=formation_s))
 t0, cpu0 = time.perf_counter(), time.process_time()
 result = run_batch(scenario, out, codec=codec)
 wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0

@@ -1,10 +1,10 @@
 """`formation`: the main command.
 
-    formation run SCENARIO      simulated vehicles in their own process + the ground station here,
+    formation run [SCENARIO]    simulated vehicles in their own process + the ground station here,
                                 real UDP on loopback, live dashboard; Ctrl-C, SIGTERM or a closed
                                 terminal lands (twice: stop now); refuses ports already in use
                                 (--vehicle-port/--gcs-port move them); its vehicles stop with it
-    formation batch SCENARIO    the same components in one process on the virtual clock, as fast
+    formation batch [SCENARIO]  the same components in one process on the virtual clock, as fast
                                 as the machine allows, progress bar; same run directory
     formation plot RUN_DIR      the paper's figures for a run
     formation bench             every benchmark against its baseline (--help for options)
@@ -13,7 +13,8 @@
     formation soak              20 vehicles, an hour of simulated flight under faults: memory growth,
                                 rate drift, errors, table sizes (JSON report)
 
-Common options: --out DIR (run directory, default runs/<scenario>-<UTC time>), --duration SECONDS
+SCENARIO: a scenario file, or the name of a shipped one (paper_6_triangle, faults/outage_6s; an
+unknown name lists them); default the paper's 4-UAV circle (paper_4_circle). Common options: --out DIR (run directory, default runs/<scenario>-<UTC time>), --duration SECONDS
 (formation phase, overrides the scenario), --seed N, --signing-key FILE (sign everything, vehicles
 and ground station; overrides the scenario's [signing] key_file). Exit status (gcs/outcome.py): 0 only
 when the formation was flown, 1 when it was not (aborted, or not held: one line says why), 2 on bad
@@ -38,14 +39,14 @@ from gcs.outcome import exit_status, outcome_line
 from gcs.progress import ProgressPrinter, print_summary
 from gcs.realtime import RealtimeRun, default_connections
 from gcs.rundir import RunDirError, make_run_dir
-from gcs.scenario import Scenario, ScenarioError, load
+from gcs.scenario import Scenario, ScenarioError, load, locate
 
 
-DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper_4_circle.toml"
+DEFAULT_SCENARIO = locate()  # the shipped paper_4_circle (package data: works outside a checkout too)
 
 
 def _scenario(args) -> Scenario:
-    scenario = load(args.scenario)
+    scenario = load(locate(args.scenario))
     changes = {}
     if args.duration is not None:
         if args.duration <= 0:
@@ -234,8 +235,9 @@ def build_parser() -> argparse.ArgumentParser:
     for name, fn, text in (("run", cmd_run, "fly in real time over UDP with the live dashboard"),
                            ("batch", cmd_batch, "fly on the virtual clock, as fast as possible")):
         p = sub.add_parser(name, help=text, description=text)
-        p.add_argument("scenario", nargs="?", default=str(DEFAULT_SCENARIO),
-                       help="scenario file (default: the paper's 4-UAV circle, scenarios/paper_4_circle.toml)")
+        p.add_argument("scenario", nargs="?",
+                       help="scenario file or shipped name, e.g. paper_6_triangle, faults/outage_6s "
+                            "(default: the paper's 4-UAV circle, paper_4_circle)")
         p.add_argument("--out", help="run directory (default runs/<scenario>-<UTC time>)")
         p.add_argument("--duration", type=float, help="formation phase length, s")
         p.add_argument("--seed", type=int, help="run seed (fault models); default the scenario's")

@@ -272,17 +272,17 @@ class GcsTarget:
 
     name = "gcs"
 
-    def __init__(self, seed: int, scenario_path: str, duration_s: float, tolerance_m: float = 1.0) -> None:
+    def __init__(self, seed: int, scenario_path: str | None, duration_s: float, tolerance_m: float = 1.0) -> None:
         from gcs.fleet import Fleet
         from gcs.runlog import RunRecorder
-        from gcs.scenario import load
+        from gcs.scenario import load, locate
         from gcs.station import GroundStation
         from protocol.clock import VirtualScheduler
         from protocol.endpoint import Endpoint, EndpointConfig
         from protocol.netsim import VirtualNetwork
         from vehicle_sim.host import HostConfig, VehicleHost
 
-        s = load(scenario_path).with_overrides(duration_s=duration_s, seed=seed)
+        s = load(locate(scenario_path)).with_overrides(duration_s=duration_s, seed=seed)
         self.scenario = s
         self.tolerance_m = tolerance_m
         self.sched = VirtualScheduler()
@@ -563,8 +563,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--rate", type=float, default=2000.0, help="hostile datagrams per virtual second")
     p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
-    p.add_argument("--scenario", default=str(Path(__file__).resolve().parent.parent / "scenarios" / "paper_4_circle.toml"),
-                   help="gcs target: the scenario to fly")
+    p.add_argument("--scenario",
+                   help="gcs target: the scenario to fly (a file or shipped name; default paper_4_circle)")
     p.add_argument("--tolerance-m", type=float, default=1.0)
     p.add_argument("--hang-s", type=float, default=1.0, help="one delivery longer than this is a hang")
     p.add_argument("--slow-ms", type=float, default=20.0, help="the slowest deliveries above this are saved")

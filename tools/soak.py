@@ -39,12 +39,11 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs.scenario import Scenario, ScenarioError, from_dict, load
+from gcs.scenario import Scenario, ScenarioError, from_dict, load, locate
 from protocol.codec import mavlink
 from protocol.faults import FaultConfigError, parse_shorthand
 
-ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_FAULTS = ROOT / "scenarios" / "faults" / "bursts.toml"
+DEFAULT_FAULTS = locate("faults/bursts")
 DEFAULT_EXTRA = "loss=0.02,delay_ms=5,jitter_ms=10"
 SPACING_M = 3.0
 # A stream's drift is judged only with this many messages in each compared quarter: below, the
@@ -90,7 +89,7 @@ def soak_scenario(n: int, duration_s: float, links: dict, seed: int = 1, rates: 
 
 def fault_links(preset: str | Path, extra: str) -> dict:
     """A preset's [links] with the --extra shorthand merged into links.default."""
-    links = load(preset).links
+    links = load(locate(preset)).links
     default = {**links.get("default", {}), **parse_shorthand(extra, "--extra")}
     return {"default": default, "vehicle": links.get("vehicle", {})}
 
@@ -321,7 +320,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicles", type=int, default=20, help="fleet size (default 20)")
     p.add_argument("--duration", type=float, default=3600.0, help="formation flight, simulated s (default 3600)")
     p.add_argument("--faults", default=str(DEFAULT_FAULTS), help="fault preset whose [links] to use "
-                   "(default scenarios/faults/bursts.toml)")
+                   "(a file or shipped name; default faults/bursts)")
     p.add_argument("--extra", default=DEFAULT_EXTRA, help=f"link shorthand added to links.default "
                    f"(default {DEFAULT_EXTRA!r}; '' for none)")
     p.add_argument("--sample-s", type=float, default=60.0, help="sample every this many simulated s (default 60)")

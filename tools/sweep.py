@@ -77,7 +77,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from gcs.rundir import make_run_dir
-from gcs.scenario import ScenarioError, from_dict
+from gcs.scenario import ScenarioError, from_dict, locate
 
 KEY_FORMAT = 1
 RECORD_FORMAT = 1
@@ -925,7 +925,7 @@ def cmd_sweep(args) -> int:
             extra_lines = vlines_to_extra(args.vline)
         except ValueError as exc:
             raise SweepError(str(exc)) from None
-    sweep = Sweep.from_file(args.scenario, args.param, args.seeds, duration_s=args.duration, base_seed=args.seed)
+    sweep = Sweep.from_file(locate(args.scenario), args.param, args.seeds, duration_s=args.duration, base_seed=args.seed)
     out = Path(args.out) if args.out else sweep.default_out()
     print(f"formation: sweep of {sweep.name}: {sweep.describe()} -> {out}", flush=True)
     if args.dry_run:
