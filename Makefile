@@ -5,12 +5,20 @@ PY     := $(VENV)/bin/python
 
 .PHONY: run batch test bench system-deps clean
 
-SCENARIO ?= scenarios/paper_4_circle.toml
+SCENARIO ?= paper_4_circle
+# tests/test_mavproxy.py's MAVProxy, without its dependencies (pyproject.toml's test extra says why).
+MAVPROXY := MAVProxy>=1.8.75,<1.9
 
-$(VENV)/.installed: pyproject.toml
+# `make run` needs only the product; `make test` adds the test extra and MAVProxy on top.
+$(VENV)/.installed-run: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e .
+	touch $@
+
+$(VENV)/.installed: $(VENV)/.installed-run Makefile
 	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q --no-deps '$(MAVPROXY)'
 	touch $@
 
 # tshark decodes the pcap files our recorder writes and dumpcap captures live flights on lo (tests
@@ -25,17 +33,17 @@ system-deps:
 	  else echo "tshark/dumpcap missing: run 'sudo make system-deps' (apt-get install tshark)"; exit 1; fi; }
 
 # The main job: the paper's 4-UAV formation, simulated vehicles + ground station over real UDP.
-run: $(VENV)/.installed
+run: $(VENV)/.installed-run
 	$(VENV)/bin/formation run $(SCENARIO)
 
-batch: $(VENV)/.installed
+batch: $(VENV)/.installed-run
 	$(VENV)/bin/formation batch $(SCENARIO)
 
 test: $(VENV)/.installed system-deps
 	$(PY) -m pytest -q
 
 # Every benchmark against its baseline, ~4 minutes (tools/bench_suite.py; `formation bench --help`).
-bench: $(VENV)/.installed
+bench: $(VENV)/.installed-run
 	$(VENV)/bin/formation bench
 
 clean:
