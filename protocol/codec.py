@@ -27,6 +27,7 @@ streams (TCP) go through pymavlink's own stream parser.
 from __future__ import annotations
 
 from collections import Counter
+from typing import Mapping
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -111,7 +112,7 @@ class FrameParser:
     __slots__ = ("_mav", "datagram_framing", "accept_mavlink1", "drops", "_resyncing", "verifier", "_now", "layouts")
 
     def __init__(self, datagram_framing: bool = True, accept_mavlink1: bool = False, verifier=None,
-                 layouts: dict = fastcodec.LAYOUTS) -> None:
+                 layouts: Mapping = fastcodec.LAYOUTS) -> None:
         self._mav = new_mav(0, 0)
         self.layouts = layouts
         self.datagram_framing = datagram_framing

@@ -18,7 +18,8 @@ way to rule it out. Both put the same bytes on the wire.
 from __future__ import annotations
 
 from operator import attrgetter
-from typing import Callable
+from types import MappingProxyType
+from typing import Callable, Mapping
 
 from fastcrc.crc16 import mcrf4xx
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -65,16 +66,18 @@ LAYOUTS: dict[int, _Layout] = {cls.id: _Layout(cls) for cls in mavlink.mavlink_m
 """Message ids this module handles, by id."""
 
 CODECS = ("fast", "pymavlink")
+_NO_LAYOUTS: Mapping[int, _Layout] = MappingProxyType({})
 
 
-def layouts_for(codec: str) -> dict[int, _Layout]:
-    """The layouts an endpoint with this codec choice packs and decodes here (none: pymavlink does all)."""
+def layouts_for(codec: str) -> Mapping[int, _Layout]:
+    """The layouts an endpoint with this codec choice packs and decodes here (none: pymavlink does all).
+    One object per choice, so that endpoints sharing a link can be checked to agree."""
     if codec not in CODECS:
         raise ValueError(f"codec must be one of {', '.join(CODECS)}, got {codec!r}")
-    return LAYOUTS if codec == "fast" else {}
+    return LAYOUTS if codec == "fast" else _NO_LAYOUTS
 
 
-def pack(msg: mavlink.MAVLink_message, mav: mavlink.MAVLink, layouts: dict[int, _Layout] = LAYOUTS) -> bytes:
+def pack(msg: mavlink.MAVLink_message, mav: mavlink.MAVLink, layouts: Mapping[int, _Layout] = LAYOUTS) -> bytes:
     """The unsigned MAVLink 2 frame of `msg` with `mav`'s ids and current sequence number: the
     bytes `msg.pack(mav)` produces (pymavlink itself packs the types not in `layouts`)."""
     layout = layouts.get(msg._header.msgId)

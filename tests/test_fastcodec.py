@@ -11,7 +11,9 @@ from hypothesis import given, settings, strategies as st
 from gcs.scenario import load
 from protocol import fastcodec
 from protocol.codec import FrameParser, mavlink, new_mav
+from protocol.clock import VirtualScheduler
 from protocol.endpoint import Endpoint, EndpointConfig
+from protocol.runner import SharedLinkRunner
 from tools.batch import run_batch
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -124,6 +126,16 @@ def test_the_pymavlink_choice_packs_and_parses_everything_through_pymavlink():
     slow = Endpoint(EndpointConfig(255, 190, heartbeat_interval_s=None, codec="pymavlink"))
     assert slow.layouts == {} and slow.receive_datagram(b"", ("gcs", 1), 0.0) == []
     assert slow._parsers[("gcs", 1)].layouts == {}  # the parser it made for that source follows its choice
+
+
+def test_endpoints_on_a_shared_link_share_one_codec_choice():
+    shared = SharedLinkRunner(VirtualScheduler(), lambda data, dst: None)
+    for sysid in (1, 2):
+        shared.add(Endpoint(EndpointConfig(sysid, 1, heartbeat_interval_s=None, codec="pymavlink")))
+    shared.deliver(b"\xfd", ("gcs", 1))
+    assert shared.parsers[("gcs", 1)].layouts == {}
+    with pytest.raises(ValueError, match="same codec"):
+        shared.add(Endpoint(EndpointConfig(3, 1, heartbeat_interval_s=None)))
 
 
 def test_a_flight_is_the_same_bytes_whichever_codec_packs_and_parses_it(tmp_path):

@@ -12,7 +12,7 @@ reads "disarmed, mode 0" once a second.
 """
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Mapping
 
 from protocol import fastcodec
 from protocol.codec import mavlink, new_mav
@@ -28,7 +28,7 @@ class SimComponent:
     `layouts`: the codec choice of the vehicle's endpoint, fastcodec.layouts_for)."""
 
     def __init__(self, kind: str, system_id: int, now: float, sign: Callable[[bytes], bytes] | None = None,
-                 layouts: dict = fastcodec.LAYOUTS) -> None:
+                 layouts: Mapping = fastcodec.LAYOUTS) -> None:
         self.kind = KINDS[kind]
         self.name = kind
         self._mav = new_mav(system_id, self.kind.compid)
