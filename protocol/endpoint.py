@@ -72,7 +72,7 @@ class EndpointConfig:
     None: no signing."""
     codec: str = "fast"
     """Who packs and decodes the hot messages: "fast" (protocol.fastcodec) or "pymavlink" (all of
-    them through pymavlink, the baseline tools/bench_batch.py measures). The same bytes either way."""
+    them through pymavlink, the baseline tools/bench/batch.py measures). The same bytes either way."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.system_id <= 255:

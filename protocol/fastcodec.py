@@ -12,7 +12,7 @@ against pymavlink byte for byte and field for field.
 Packing here never signs: a signer works on the packed bytes (protocol/signing.py).
 
 The choice is per endpoint (`EndpointConfig.codec`): "fast" uses this module, "pymavlink" sends every
-message through pymavlink, the baseline `tools/bench_batch.py` measures this module against and a
+message through pymavlink, the baseline `tools/bench/batch.py` measures this module against and a
 way to rule it out. Both put the same bytes on the wire.
 """
 from __future__ import annotations

@@ -12,8 +12,8 @@ from gcs.scenario import from_dict
 from protocol.codec import mavlink, new_mav
 from protocol.recording import TlogWriter
 from protocol.ticktiming import TickStats
-from tools import bench_fleet, bench_suite, bench_udp
-from tools.fleet_scenario import grid_scenario, to_toml
+from tools.bench import fleet as bench_fleet, suite as bench_suite, udp as bench_udp
+from tools.bench.fleet_scenario import grid_scenario, to_toml
 
 from tests.helpers import free_consecutive_ports
 
@@ -100,6 +100,7 @@ def test_pass_rules():
     assert not bench_fleet._passes(_result(gcs_cycle={"late_fraction": 0.0, "duration_ms": {"p95": 10.5}}))
     assert not bench_fleet._passes(_result(host_ticks={"late_fraction": 0.02}))
     assert not bench_fleet._passes(_result(host_ticks={"late_fraction": None}))
+    assert bench_fleet._passes(_result(host_ticks={"late_fraction": 0.0}))  # no late tick at all is a pass
 
 
 def test_suite_summary_names_the_largest_fleet_held():
