@@ -97,11 +97,12 @@ class RunSession:
         if key is not None:
             self.signing = Signing(key, scheduler, epoch_unix_s, s.allow_unsigned)
 
-    def endpoint(self) -> Endpoint:
-        """A new link's endpoint: the scenario's [gcs] ids; with signing the next link id."""
+    def endpoint(self, codec: str = "fast") -> Endpoint:
+        """A new link's endpoint: the scenario's [gcs] ids; with signing the next link id; `codec`:
+        EndpointConfig.codec."""
         gcs = self.scenario.gcs
         return Endpoint(EndpointConfig(gcs.system_id, gcs.component_id,
-                                       signing=self.signing.link() if self.signing else None))
+                                       signing=self.signing.link() if self.signing else None, codec=codec))
 
     def make_station(self, scheduler, fleet, runner_of: Callable, hooks: Iterable[Callable] = ()) -> GroundStation:
         """The GroundStation recording this run; its on_cycle: the signing monitor, `hooks`, the flusher."""

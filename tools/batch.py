@@ -59,7 +59,8 @@ def _model_factory(scenario: Scenario):
 def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool = True, pcap: bool = False,
               progress: Callable[[float, float, str], None] | None = None, chunk_s: float = 1.0,
               spawn_offsets: bool = True, vehicle_signing_key=SCENARIO_KEY, history: bool = True,
-              observe: Callable[["BatchResult"], None] | None = None, host_config: dict | None = None) -> BatchResult:
+              observe: Callable[["BatchResult"], None] | None = None, host_config: dict | None = None,
+              codec: str = "fast") -> BatchResult:
     """Fly `scenario` on the virtual clock; returns the summary (and the run directory if written).
 
     spawn_offsets=False makes the ground station place each vehicle's local frame from its GPS
@@ -69,6 +70,7 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
     history=False keeps the recorder's memory bounded (no per-cycle series on the result).
     observe(result) is called after every chunk_s of virtual time with the run so far (summary
     still empty): what a soak samples. host_config: extra HostConfig fields (e.g. physics_rate_hz).
+    codec: every endpoint's MAVLink codec choice (protocol.endpoint.EndpointConfig.codec).
 
     An exception in flight still closes the logs and writes summary.json (ended "error"), then
     propagates. The logs, signing, station and summary are the RunSession's (gcs/session.py)."""
@@ -86,14 +88,14 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
                                       geo_origin=scenario.geo_origin, params=dict(scenario.vehicle_params),
                                       signing_key=key if vehicle_signing_key is SCENARIO_KEY else vehicle_signing_key,
                                       allow_unsigned=scenario.signing.allow_unsigned,
-                                      components=scenario.mission.components,
+                                      components=scenario.mission.components, codec=codec,
                                       **(host_config or {})), sched, DEFAULT_EPOCH_S)
         host.attach_virtual(net, HOST, HOST)
         offsets = {v.sysid: spawns[k] for k, v in enumerate(scenario.vehicles)} if spawn_offsets else None
         fleet = Fleet(sched, scenario.geo_origin, offsets)
         session.begin(sched, DEFAULT_EPOCH_S)  # the ground station's own timestamp source and link ids
         for i in range(scenario.n):  # link id i for vehicle i's connection
-            runner = net.attach(session.endpoint(), (HOST, layout.gcs_port(i)), tlog=session.tlog)
+            runner = net.attach(session.endpoint(codec), (HOST, layout.gcs_port(i)), tlog=session.tlog)
             runner.on_messages = fleet.runner_handler(runner)
         station = session.make_station(sched, fleet, lambda track: track.runner if track else None)
         setup_s = time.perf_counter() - wall0

@@ -1,10 +1,10 @@
 """`formation`: the main command.
 
-    formation run SCENARIO      simulated vehicles in their own process + the ground station here,
+    formation run [SCENARIO]    simulated vehicles in their own process + the ground station here,
                                 real UDP on loopback, live dashboard; Ctrl-C, SIGTERM or a closed
                                 terminal lands (twice: stop now); refuses ports already in use
                                 (--vehicle-port/--gcs-port move them); its vehicles stop with it
-    formation batch SCENARIO    the same components in one process on the virtual clock, as fast
+    formation batch [SCENARIO]  the same components in one process on the virtual clock, as fast
                                 as the machine allows, progress bar; same run directory
     formation plot RUN_DIR      the paper's figures for a run
     formation bench             every benchmark against its baseline (--help for options)
@@ -13,7 +13,8 @@
     formation soak              20 vehicles, an hour of simulated flight under faults: memory growth,
                                 rate drift, errors, table sizes (JSON report)
 
-Common options: --out DIR (run directory, default runs/<scenario>-<UTC time>), --duration SECONDS
+SCENARIO: a scenario file, or the name of a shipped one (paper_6_triangle, faults/outage_6s; an
+unknown name lists them); default the paper's 4-UAV circle (paper_4_circle). Common options: --out DIR (run directory, default runs/<scenario>-<UTC time>), --duration SECONDS
 (formation phase, overrides the scenario), --seed N, --signing-key FILE (sign everything, vehicles
 and ground station; overrides the scenario's [signing] key_file). Exit status (gcs/outcome.py): 0 only
 when the formation was flown, 1 when it was not (aborted, or not held: one line says why), 2 on bad
@@ -33,20 +34,21 @@ from pathlib import Path
 
 from protocol import eventloop, layout
 from protocol.connstr import parse_connection
+from protocol.fastcodec import CODECS
 from protocol.lifeline import Lifeline
 from protocol.portcheck import describe_holder, udp_port_free
 from gcs.outcome import EXIT_ERROR, exit_status, outcome_line
 from gcs.progress import ProgressPrinter, print_summary
 from gcs.realtime import RealtimeRun, default_connections
 from gcs.rundir import RunDirError, make_run_dir
-from gcs.scenario import Scenario, ScenarioError, load
+from gcs.scenario import Scenario, ScenarioError, load, locate
 
 
-DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper_4_circle.toml"
+DEFAULT_SCENARIO = locate()  # the shipped paper_4_circle (package data: works outside a checkout too)
 
 
 def _scenario(args) -> Scenario:
-    scenario = load(args.scenario)
+    scenario = load(locate(args.scenario))
     changes = {}
     if args.duration is not None:
         if args.duration <= 0:
@@ -130,7 +132,7 @@ def cmd_run(args) -> int:
     run_dir = make_run_dir(args.out, scenario.name)
     for warning in scenario.warnings:
         print(f"formation: warning: {warning}", file=sys.stderr)
-    loop_args = ["--event-loop", args.event_loop] if args.event_loop else []
+    loop_args = ["--event-loop", args.event_loop]
     sim_args = ["--vehicle-port", str(args.vehicle_port)] if args.vehicle_port else []
     sim_args += ["--gcs-port", str(args.gcs_port)] if args.gcs_port else []
     line = Lifeline()  # vehicle-sim stops when we are gone, kill -9 included
@@ -205,7 +207,7 @@ def _run_batch(scenario: Scenario, run_dir: Path, args, progress):
     """run_batch's result, or None after an unexpected error (said here, as `gcs` says it)."""
     from tools.batch import run_batch
     try:
-        return run_batch(scenario, run_dir, pcap=args.pcap, progress=progress)
+        return run_batch(scenario, run_dir, pcap=args.pcap, progress=progress, codec=args.codec)
     except (ScenarioError, RunDirError, OSError):
         raise  # bad input, or a run directory that cannot take the logs (main says so: exit 2)
     except Exception:  # the logs are closed and summary.json says "error" (gcs/session.py)
@@ -273,14 +275,19 @@ def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
     for name, fn, text in (("run", cmd_run, "fly in real time over UDP with the live dashboard"),
                            ("batch", cmd_batch, "fly on the virtual clock, as fast as possible")):
         p = sub.add_parser(name, help=text, description=text)
-        p.add_argument("scenario", nargs="?", default=str(DEFAULT_SCENARIO),
-                       help="scenario file (default: the paper's 4-UAV circle, scenarios/paper_4_circle.toml)")
+        p.add_argument("scenario", nargs="?",
+                       help="scenario file or shipped name, e.g. paper_6_triangle, faults/outage_6s "
+                            "(default: the paper's 4-UAV circle, paper_4_circle)")
         p.add_argument("--out", help="run directory (default runs/<scenario>-<UTC time>)")
         p.add_argument("--duration", type=float, help="formation phase length, s")
         p.add_argument("--seed", type=int, help="run seed (fault models); default the scenario's")
         p.add_argument("--pcap", action="store_true", help="also write flight.pcap")
         if name == "run":
             eventloop.add_argument(p)
+        else:
+            p.add_argument("--codec", choices=CODECS, default="fast",
+                           help="who packs and decodes the hot messages: protocol/fastcodec.py (fast) or "
+                                "pymavlink for all (the baseline; the same bytes)")
         p.add_argument("--no-plots", action="store_true", help="skip the figures")
         p.add_argument("--signing-key", metavar="FILE",
                        help="MAVLink 2 signing for vehicles and ground station with this key file")

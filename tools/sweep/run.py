@@ -69,7 +69,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from gcs.rundir import make_run_dir
-from gcs.scenario import from_dict
+from gcs.scenario import from_dict, locate
 from protocol.atomicfile import json_plain, write_json
 
 from .executors import check_executor, open_executor
@@ -354,7 +354,7 @@ def cmd_sweep(args) -> int:
             extra_lines = vlines_to_extra(args.vline)
         except ValueError as exc:
             raise SweepError(str(exc)) from None
-    sweep = Sweep.from_file(args.scenario, args.param, args.seeds, duration_s=args.duration, base_seed=args.seed)
+    sweep = Sweep.from_file(locate(args.scenario), args.param, args.seeds, duration_s=args.duration, base_seed=args.seed)
     out = Path(args.out) if args.out else sweep.default_out()
     print(f"formation: sweep of {sweep.name}: {sweep.describe()} -> {out}", flush=True)
     if args.dry_run:
