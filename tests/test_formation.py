@@ -5,7 +5,6 @@ Graph metrics have their own file, tests/test_graph_metrics.py.
 """
 from __future__ import annotations
 
-import ast
 import math
 import struct
 import subprocess
@@ -572,54 +571,6 @@ def test_bias_rates_feed_forward_is_the_derivative_of_eq4():
     numeric = (eq4(t + h).p_target_ne_m - eq4(t - h).p_target_ne_m) / (2 * h)
     np.testing.assert_allclose(eq4(t).v_target_ne_m_s, numeric, atol=1e-6)
     assert np.abs(schedule.at(t)[1]).max() > 0.1  # the rates really matter here
-
-
-REPO = Path(__file__).resolve().parent.parent
-
-
-def _imports_formation_reference(path: Path, root: Path = REPO) -> list[int]:
-    """Lines of `path` that import gcs.formation_reference, in any spelling (absolute or relative)."""
-    hits = []
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
-        if isinstance(node, ast.Import):
-            names = [alias.name for alias in node.names]
-        elif isinstance(node, ast.ImportFrom):
-            module = node.module or ""
-            if node.level:  # relative: resolve against the file's package
-                package = list(path.parent.relative_to(root).parts)
-                module = ".".join(package[:len(package) - node.level + 1] + ([module] if module else []))
-            names = [module] + [f"{module}.{alias.name}" for alias in node.names]
-        else:
-            continue
-        if any(name == "gcs.formation_reference" or name.startswith("gcs.formation_reference.") for name in names):
-            hits.append(node.lineno)
-    return hits
-
-
-def test_no_product_module_imports_the_reference(tmp_path):
-    offenders = {}
-    for package in ("gcs", "vehicle_sim", "protocol"):
-        for path in sorted((REPO / package).rglob("*.py")):
-            if path.name != "formation_reference.py" and (lines := _imports_formation_reference(path)):
-                offenders[str(path.relative_to(REPO))] = lines
-    assert not offenders, f"product modules import the test reference: {offenders}"
-    # The check sees every spelling: this file's import, and relative ones inside the package.
-    assert _imports_formation_reference(Path(__file__))
-    (tmp_path / "gcs").mkdir()
-    for k, text in enumerate(("from . import formation_reference\n", "from .formation_reference import eq4\n",
-                              "import gcs.formation_reference as r\n", "def f():\n    from gcs import formation_reference\n")):
-        probe = tmp_path / "gcs" / f"probe_{k}.py"
-        probe.write_text(text)
-        assert _imports_formation_reference(probe, tmp_path), text
-    (tmp_path / "gcs" / "clean.py").write_text("from . import formation, formation_kernel\nimport gcs.references\n")
-    assert not _imports_formation_reference(tmp_path / "gcs" / "clean.py", tmp_path)
-
-
-def test_package_does_not_import_vehicle_sim():
-    code = ("import sys, gcs.formation, gcs.references, gcs.biases, gcs.graph_metrics; "
-            "bad = [m for m in sys.modules if m.split('.')[0] == 'vehicle_sim']; "
-            "assert not bad, bad")
-    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parent.parent)
 
 
 # --------------------------------------------------------------------------- closed loop

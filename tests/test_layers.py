@@ -12,6 +12,8 @@ PACKAGES = ("protocol", "vehicle_sim", "gcs", "tools")
 # Beside the product, not part of it: nothing outside each folder imports it (formation_cli loads the
 # CLI verbs' modules by name, tools.formation_cli.LAZY_VERBS).
 SIDE_PACKAGES = ("tools.bench", "tools.fuzz", "tools.studies")
+# The plain references the tests hold production to (and the benchmarks' baselines): never the product's.
+ORACLES = ("vehicle_sim.reference", "gcs.formation_reference")
 
 
 def _module_name(path: Path) -> str:
@@ -28,36 +30,36 @@ def _modules() -> dict[str, Path]:
 MODULES = _modules()
 
 
-def _resolve(module: str, node: ast.ImportFrom) -> list[str]:
-    """Absolute names of the project modules an ImportFrom brings in."""
-    if node.level:
-        package = module.split(".") if MODULES[module].name == "__init__.py" else module.split(".")[:-1]
-        base = ".".join(package[:len(package) - node.level + 1] + ([node.module] if node.module else []))
-    else:
-        base = node.module or ""
-    names = [f"{base}.{a.name}" for a in node.names if f"{base}.{a.name}" in MODULES]
-    return names or [base]
-
-
-def imports(module: str) -> tuple[set[str], set[str]]:
-    """(imports at module level, imports inside functions) of one project module, project modules only."""
-    tree = ast.parse(MODULES[module].read_text(), str(MODULES[module]))
+def read_imports(path: Path, module: str) -> tuple[set[str], set[str]]:
+    """(imports at module level, imports inside functions) of the file `path` holding `module`: every
+    name an import statement can bring in, relative imports resolved (`from pkg import name` counts
+    pkg and pkg.name), limited to this project's packages."""
+    package = module.split(".") if path.name == "__init__.py" else module.split(".")[:-1]
     top: set[str] = set()
     lazy: set[str] = set()
 
+    def names_of(node: ast.AST) -> list[str]:
+        if isinstance(node, ast.Import):
+            return [a.name for a in node.names]
+        if isinstance(node, ast.ImportFrom):
+            base = (".".join(package[:len(package) - node.level + 1] + ([node.module] if node.module else []))
+                    if node.level else node.module or "")
+            return [base] + [f"{base}.{a.name}" for a in node.names]
+        return []
+
     def visit(node: ast.AST, inside_function: bool) -> None:
         for child in ast.iter_child_nodes(node):
-            nested = inside_function or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda))
-            names: list[str] = []
-            if isinstance(child, ast.Import):
-                names = [a.name for a in child.names]
-            elif isinstance(child, ast.ImportFrom):
-                names = _resolve(module, child)
-            found = {n for n in names if n.split(".")[0] in PACKAGES}
+            found = {n for n in names_of(child) if n.split(".")[0] in PACKAGES}
             (lazy if inside_function else top).update(found)
-            visit(child, nested)
-    visit(tree, False)
+            visit(child, inside_function or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)))
+    visit(ast.parse(path.read_text(), str(path)), False)
     return top, lazy
+
+
+def imports(module: str) -> tuple[set[str], set[str]]:
+    """read_imports of one of the project's modules, project modules only."""
+    top, lazy = read_imports(MODULES[module], module)
+    return top & MODULES.keys(), lazy & MODULES.keys()
 
 
 def _all_imports(module: str) -> set[str]:
@@ -85,6 +87,25 @@ def test_the_layers_import_only_downwards():
 def test_the_product_does_not_import_benchmarks_fuzzers_or_studies(side):
     wrong = sorted((m, t) for m in MODULES if not _in(m, side) for t in _all_imports(m) if _in(t, side))
     assert not wrong, f"{side} is imported from outside it: {wrong}"
+
+
+@pytest.mark.parametrize("oracle", ORACLES)
+def test_no_product_module_imports_a_reference(oracle):
+    wrong = sorted((m, t) for m in MODULES if m != oracle and not _in(m, "tools.bench")
+                   for t in _all_imports(m) if _in(t, oracle))
+    assert oracle in MODULES and not wrong, f"the product imports the oracle {oracle}: {wrong}"
+
+
+@pytest.mark.parametrize("text", ["from . import formation_reference\n", "from .formation_reference import eq4\n",
+                                  "import gcs.formation_reference as r\n",
+                                  "def f():\n    from gcs import formation_reference\n"])
+def test_every_spelling_of_an_import_is_seen(tmp_path, text):
+    probe = tmp_path / "probe.py"
+    probe.write_text(text)
+    top, lazy = read_imports(probe, "gcs.probe")
+    assert "gcs.formation_reference" in top | lazy
+    probe.write_text("from . import formation, formation_kernel\nimport gcs.references\n")
+    assert not {n for n in set.union(*read_imports(probe, "gcs.probe")) if _in(n, "gcs.formation_reference")}
 
 
 def test_the_cli_names_modules_that_exist():
