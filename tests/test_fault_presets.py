@@ -1,6 +1,5 @@
 """The ready-made fault scenarios (scenarios/faults/): each produces the behaviour the vehicles'
 failsafe parameters promise, and the formation's outcome is checked."""
-import pytest
 
 from gcs.scenario import load
 from tools.batch import run_batch

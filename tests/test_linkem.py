@@ -13,14 +13,12 @@ proxy listens with `udpin:127.0.0.1:0` and sends to the vehicle with `udpout:127
 from __future__ import annotations
 
 import asyncio
-import functools
 import math
 import random
 import re
 import signal
 import socket
 import statistics
-import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path

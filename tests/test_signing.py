@@ -25,7 +25,7 @@ from protocol.codec import DROP_REASONS, mavlink, new_mav
 from protocol.endpoint import ROUTE_HOLD_S, Endpoint, EndpointConfig
 from protocol.netsim import DEFAULT_EPOCH_S, VirtualNetwork
 from protocol.signing import (MAVLINK_EPOCH_UNIX_S, NEW_STREAM_WINDOW_TICKS, KeyFileError, Signing,
-                              SignatureVerifier, SigningTimestamp, accepted_unsigned, create_key_file,
+                              SigningTimestamp, accepted_unsigned, create_key_file,
                               load_key_file, sign_frame, signature_fields)
 from tests.helpers import Sender, command_long_msg, free_consecutive_ports, heartbeat_msg
 from tests.simrig import SimRig

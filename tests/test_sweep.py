@@ -4,7 +4,6 @@ spawned worker processes) and the Dask executor on a LocalCluster. Flights use a
 a 5 s formation phase at 1 m altitude (a fraction of a second each)."""
 from __future__ import annotations
 
-import concurrent.futures as cf
 import csv
 import json
 import math

@@ -11,8 +11,6 @@ address it learned from the vehicle's packets.
 from __future__ import annotations
 
 import asyncio
-import functools
-import os
 import socket
 import time
 from dataclasses import dataclass

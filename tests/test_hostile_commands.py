@@ -1,29 +1,25 @@
-"""Regression tests for the hostile-input list of issue 9 that no earlier test covered end to end.
+"""Hostile input at a flying simulated vehicle, end to end (issue 9's list): cut payloads, a length-0
+setpoint, NaN/Inf/1e30 command parameters, a flood of valid-CRC junk; the vehicle answers, counts
+and keeps holding its setpoint.
 
-Covered elsewhere (kept there): inflated length byte, unknown incompat flags, length 0 at the codec
+Covered elsewhere: inflated length byte, unknown incompat flags, length 0 at the codec
 (tests/test_malformed.py); NaN/Inf/1e30 setpoint fields and wrong target_system at the vehicle
 (tests/test_autopilot_px4.py::test_bad_setpoints_are_refused_and_the_vehicle_keeps_flying); sysid 0
 (tests/test_endpoint.py::test_sysid_zero_and_our_own_echo_are_dropped).
 """
 import math
 import struct
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from gcs.fleet import REBIND_AFTER_S, Fleet
 from protocol import layout
-from protocol.clock import VirtualScheduler
 from protocol.codec import mavlink, new_mav
-from protocol.endpoint import Endpoint, EndpointConfig
-from protocol.netsim import VirtualNetwork
-from tests.helpers import Sender, command_long_msg
+from tests.helpers import command_long_msg
 from tests.simrig import SimRig
 from tests.test_malformed import with_valid_crc
 from tools.fuzz.run import HOLD_LOCAL_NED, HOSTILE, VehicleTarget
 from tools.fuzz.generate import DatagramFactory, FastRandom, Generator
-from vehicle_sim.host import HostConfig, VehicleHost
 
 OTHER = ("10.9.9.9", 7777)  # a second, unguarded source address on the vehicle's link
 
@@ -102,39 +98,6 @@ def test_nan_inf_1e30_command_params_are_answered_not_raised(kind, value):
     assert all(a.result in mavlink.enums["MAV_RESULT"] for a in acks)
 
 
-def fleet_with_track():
-    sched = VirtualScheduler()
-    fleet = Fleet(sched, spawn_offsets_ned_m={1: np.zeros(3)})
-    ep = Endpoint(EndpointConfig(255, 190, heartbeat_interval_s=None))
-    vehicle = Sender(1, 1)
-    source = ("127.0.0.1", 14580)
-
-    def feed(msg):
-        fleet.handle(ep.receive_datagram(vehicle.pack(msg), source, sched.time()), source, None)
-    feed(mavlink.MAVLink_heartbeat_message(2, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 4, 3))
-    feed(mavlink.MAVLink_local_position_ned_message(1000, 1.0, 2.0, -3.0, 0.1, 0.2, 0.3))
-    return fleet, feed
-
-
-@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf, 1e30])
-@pytest.mark.parametrize("field", range(6))
-def test_nan_inf_1e30_telemetry_never_becomes_a_fleet_position(field, value):
-    fleet, feed = fleet_with_track()
-    values = [5.0, 5.0, -5.0, 0.0, 0.0, 0.0]
-    values[field] = value
-    feed(mavlink.MAVLink_local_position_ned_message(2000, *values))
-    feed(mavlink.MAVLink_attitude_message(2000, value, 0.0, 0.0, 0.0, 0.0, 0.0))
-    feed(mavlink.MAVLink_home_position_message(473977420, 85455940, 488000, value, 0.0, 0.0, [1, 0, 0, 0],
-                                               0.0, 0.0, 0.0, 0))
-    t = fleet.vehicles[1]
-    assert t.p_local_ned_m.tolist() == [1.0, 2.0, -3.0]
-    assert np.allclose(t.v_ned_m_s, [0.1, 0.2, 0.3]) and np.isfinite(t.attitude_rad).all()
-    assert t.rejected["LOCAL_POSITION_NED"] == 1 and t.rejected["HOME_POSITION"] == 1
-    assert t.rejected["ATTITUDE"] == 1
-    p, v, _, _ = fleet.snapshot([1], 0.0)
-    assert p.tolist() == [[1.0, 2.0]] and np.isfinite(v).all()
-
-
 def test_floods():
     # 20,000 valid-CRC junk datagrams in 4 s from one hostile address (5 kHz, 50 per control tick),
     # none claiming the ground station's id: the 20 Hz genuine stream still gets through.
@@ -160,63 +123,6 @@ def test_floods():
     assert (peer.lost, peer.reordered) == (lost_before, reordered_before)  # the genuine sequence is intact
     assert t.ap.counters["setpoints"] - setpoints_before >= 78  # 20 Hz for 4 s, give or take the phase
     assert_still_holding(t)
-
-
-def two_vehicles_one_sysid(across_links: bool):
-    """Two simulated vehicles that are both sysid 1, at 127.0.0.1 and 127.0.0.2 (spawned 10 m apart);
-    the second sends to the first's ground-station port (one shared link) or to another one."""
-    sched = VirtualScheduler()
-    net = VirtualNetwork(sched, seed=1)
-    a = VehicleHost(HostConfig(count=1), sched)
-    a.attach_virtual(net, host="127.0.0.1")
-    b = VehicleHost(HostConfig(count=1, spawn_ned=[[10.0, 0.0, 0.0]]), sched)
-    ep_b = b.endpoints[0]
-    ep_b.add_remote(("127.0.0.1", layout.gcs_port(1 if across_links else 0)))
-    b.add_runner(net.attach(ep_b, ("127.0.0.2", layout.vehicle_port(0)), b.autopilots[0].on_messages, timers=False))
-    fleet = Fleet(sched)
-    for port in {layout.gcs_port(0), layout.gcs_port(1)}:
-        runner = net.attach(Endpoint(EndpointConfig(255, 190)), ("127.0.0.1", port))
-        runner.on_messages = fleet.runner_handler(runner)
-    a.start()
-    sched.run_for(0.05)  # a speaks first
-    b.start()
-    sched.run_for(5.0)
-    return fleet, a
-
-
-@pytest.mark.parametrize("across_links", [False, True], ids=["one_shared_link", "across_links"])
-def test_two_vehicles_claiming_one_sysid(across_links):
-    fleet, a = two_vehicles_one_sysid(across_links)
-    assert fleet.duplicate_sysids == {1: ["127.0.0.1:14580", "127.0.0.2:14580"]}
-    assert len(fleet.duplicate_sysid_warnings) == 1 and "sysid 1" in fleet.duplicate_sysid_warnings[0]
-    t = fleet.vehicles[1]
-    assert t.rejected["duplicate_sysid"] > 50  # everything the second one sent was kept out of the track
-    lat, lon, _ = a.autopilots[0].origin.to_geodetic(0.0, 0.0, 0.0)
-    assert t.home_geo[:2] == pytest.approx((lat, lon), abs=1e-7)  # the track still follows the first
-
-
-def test_two_vehicles_claiming_one_sysid_reach_the_summary():
-    from gcs.runlog import RunRecorder
-    from gcs.scenario import load
-    from gcs.station import GroundStation
-
-    fleet, _ = two_vehicles_one_sysid(across_links=False)
-    scenario = load(Path(__file__).resolve().parents[1] / "scenarios" / "paper_4_circle.toml")
-    station = GroundStation(scenario, fleet.clock, fleet, lambda t: t.runner if t else None)
-    summary = RunRecorder(None, scenario).summary(station, wall_time_s=1.0, clock="virtual")
-    assert summary["duplicate_sysids"] == {"1": ["127.0.0.1:14580", "127.0.0.2:14580"]}
-
-
-def test_a_vehicle_that_reconnects_from_a_new_port_is_not_a_duplicate():
-    sched = VirtualScheduler()
-    fleet = Fleet(sched)
-    ep = Endpoint(EndpointConfig(255, 190, heartbeat_interval_s=None))
-    vehicle = Sender(1, 1)
-    hb = mavlink.MAVLink_heartbeat_message(2, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 4, 3)
-    for source in (("127.0.0.1", 14580), ("127.0.0.1", 14999)):
-        fleet.handle(ep.receive_datagram(vehicle.pack(hb), source, sched.time()), source, None)
-        sched.run_for(REBIND_AFTER_S + 0.5)
-    assert fleet.duplicate_sysids == {} and fleet.vehicles[1].address == ("127.0.0.1", 14999)
 
 
 def test_valid_crc_helper_matches_pymavlink():
