@@ -18,11 +18,11 @@ A follower with no neighbours has no defined target: `has_target` is False, it s
 
 `LawParams.paper()` is the literal law. `LawParams.default()` adds hysteresis on the neighbour set and
 a velocity feed-forward: with realistic position-loop gains the literal law tears the paper's own
-formations apart (tests/test_formation.py pins both findings in closed loop).
+formations apart (tests/gcs/test_formation.py pins both findings in closed loop).
 
 Two paths, chosen by fleet size only: up to FUSED_MAX_N vehicles one compiled call per cycle
 (gcs/formation_kernel.py), above it scipy's cKDTree for eq. 3 and the compiled eq. 4. Both are held
-to the plain-Python gcs/formation_reference.py, bit for bit (tests/test_formation.py).
+to the plain-Python gcs/formation_reference.py, bit for bit (tests/gcs/test_formation.py).
 """
 from __future__ import annotations
 

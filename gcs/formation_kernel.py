@@ -14,7 +14,7 @@ give the bits of the plain reference (gcs/formation_reference.py) and of gcs.gra
   RMS                 numpy's pairwise summation of the squares (`block_sum`), then / count
   min separation      hypot over the pairs i < j in row-major order, first strict minimum (np.argmin)
 
-tests/test_formation.py holds them to the reference and to graph_metrics bit for bit on random fleets.
+tests/gcs/test_formation.py holds them to the reference and to graph_metrics bit for bit on random fleets.
 
 The kernels are compiled with explicit signatures when this module is imported (or loaded from
 numba's on-disk cache, `__pycache__` beside this file), so no compilation lands in a flight's cycle.

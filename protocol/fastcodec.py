@@ -6,7 +6,7 @@ this module replaces is pymavlink's generic per-call work (a header object per p
 bytearray copy, a second header object and zero-padding bookkeeping per decode), which dominated
 the profile of large fleets and fast batch runs. Only messages whose fields are all scalars take
 this path (no arrays, no strings: the telemetry, setpoint, command and heartbeat traffic); every
-other message goes through pymavlink unchanged. `tests/test_fastcodec.py` checks both directions
+other message goes through pymavlink unchanged. `tests/protocol/test_fastcodec.py` checks both directions
 against pymavlink byte for byte and field for field.
 
 Packing here never signs: a signer works on the packed bytes (protocol/signing.py).

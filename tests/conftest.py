@@ -36,3 +36,16 @@ def read_with_mavutil():
         os.environ.pop("MAVLINK20", None)
     else:
         os.environ["MAVLINK20"] = saved_env
+
+
+# Markers by folder (tests/<layer>/): `pytest -m "not system"` leaves out the real-time, tshark, MAVProxy,
+# MAVSDK and install tests; `pytest -m gcs` runs one layer.
+LAYERS = ("protocol", "vehicle_sim", "gcs", "tools", "system")
+
+
+def pytest_collection_modifyitems(config, items):
+    tests_dir = Path(__file__).resolve().parent
+    for item in items:
+        parts = Path(item.fspath).resolve().relative_to(tests_dir).parts
+        if len(parts) > 1 and parts[0] in LAYERS:
+            item.add_marker(parts[0])

@@ -1,4 +1,4 @@
-"""A link fault-model plug-in with a bug that shows after a while (tests/test_nothing_lost.py):
+"""A link fault-model plug-in with a bug that shows after a while (tests/system/test_shutdown_keeps_logs.py):
 user code that raises mid-flight inside the ground station's send path, a real error path."""
 
 

@@ -24,7 +24,7 @@ Mapping to the paper's frame. The paper writes eq. 6 with z up (world NWU, body 
 "Z'' = -g + cos(theta) cos(phi) F_T / m"). Both frame pairs differ by a 180 deg turn about x:
 X = x_N, Y = -y_E, Z = -z_D; phi' = phi, theta' = -theta, psi' = -psi; (p', q', r') = (p, -q, -r);
 (tau_phi', tau_theta', tau_psi') = (tau_phi, -tau_theta, -tau_psi). Eq. 6 mapped this way is exactly
-our NED form (tests/test_dynamics.py evaluates the paper's expressions literally and compares); eq. 7
+our NED form (tests/vehicle_sim/test_dynamics.py evaluates the paper's expressions literally and compares); eq. 7
 and eq. 8 keep their form under the map (q r, p r, p q and the W entries pick up even numbers of sign
 flips), so they are used as printed, in FRD.
 

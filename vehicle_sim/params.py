@@ -87,7 +87,7 @@ def _gain(default: float, px4: str) -> float:
 class ControlGains:
     """Gains and limits of the cascaded controller, one set per vehicle (the fleet holds arrays).
 
-    Tuned for the iris (see tests/test_control.py for the step-response requirements they meet):
+    Tuned for the iris (see tests/vehicle_sim/test_control.py for the step-response requirements they meet):
     faster position/velocity loops than PX4's defaults (a 2 m step settles in under 3 s), attitude
     and rate loops kept well above them in bandwidth.
     """

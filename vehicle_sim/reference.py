@@ -5,7 +5,7 @@ module, and tools/bench/physics.py uses `ReferenceVehicle` as its per-vehicle ba
 same model (vehicle_sim.dynamics), the same laws (vehicle_sim.control describes the cascade and
 holds the constants both use) and the same tick order (written down once, in
 vehicle_sim.kernels.fleet_step), written for reading: lists and floats, no numpy in the loop, no
-compilation. No product module imports it (tests/test_reference.py checks).
+compilation. No product module imports it (tests/test_layers.py checks).
 """
 from __future__ import annotations
 

@@ -439,7 +439,7 @@ def run(target, datagrams: int, seed: int, rate_hz: float, hang_s: float = 1.0, 
     rng = FastRandom(np.random.default_rng(seed))
     if target.name == "gcs":
         # Forged telemetry from a genuine vehicle's sysid is indistinguishable from the real thing
-        # without signing: the hostile frames never claim those ids (duplicate ids: tests/test_regressions.py).
+        # without signing: the hostile frames never claim those ids (duplicate ids: tests/gcs/test_hostile_telemetry.py).
         gen = Generator(rng, 255, (), "gcs", near_ned=(0.0, 0.0, -5.0), protected=tuple(target.scenario.sysids))
     else:
         gen = Generator(rng, getattr(target, "sysid", 1), (255,), "vehicle", near_ned=HOLD_LOCAL_NED)
