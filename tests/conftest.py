@@ -1,4 +1,5 @@
 import os
+import signal
 import sys
 
 import pytest
@@ -6,6 +7,13 @@ from pathlib import Path
 
 # Tests import the repository's packages and tests.helpers without installation tricks.
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+# A shell starts a background job (`make test &`, a CI runner without job control) with SIGINT ignored,
+# and every child inherits that: the vehicle-sim and gcs processes these tests stop with SIGINT, as an
+# operator's Ctrl-C, would then rightly ignore it (protocol/eventloop.stop_signals respects an ignored
+# signal, as nohup asks). A handler is reset at exec, so the children start with the default again.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture
