@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 .PHONY: run batch test bench system-deps clean
 
 SCENARIO ?= paper_4_circle
-# tests/test_mavproxy.py's MAVProxy, without its dependencies (pyproject.toml's test extra says why).
+# tests/system/test_mavproxy.py's MAVProxy, without its dependencies (pyproject.toml's test extra says why).
 MAVPROXY := MAVProxy>=1.8.75,<1.9
 
 # `make run` needs only the product; `make test` adds the test extra and MAVProxy on top.

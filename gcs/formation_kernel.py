@@ -118,7 +118,7 @@ _EQ4_SIGNATURE = types.Tuple((types.intp[:], types.float64[:, :], types.float64[
 def eq4(p, v, biases, leaders, r, r_dot, ages, use_ages, dst, src, rates, use_rates, stale_after_s, extrapolate,
         feedforward):
     """gcs.formation.generate over the directed pairs (dst[k] <- src[k]): (count, p_target, v_target,
-    has_target). Sums run over the pairs in their order, per vehicle, from 0.0, as np.bincount does."""
+    has_target). Sums run over the pairs in their order, per vehicle, from 0.0, as gcs/formation_reference.eq4 does."""
     n = p.shape[0]
     count = np.zeros(n, np.intp)
     sums = np.zeros((n, 4))  # Σx, Σy, Σvx, Σvy

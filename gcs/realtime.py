@@ -86,7 +86,6 @@ class RealtimeRun:
         fleet = Fleet(loop, s.geo_origin, offsets)
         finished = self._finished = asyncio.Event()
         session.on_stop = finished.set
-        summary: dict = {}
         previous_handler = loop.get_exception_handler()
         loop.set_exception_handler(self._loop_exception)
         try:

@@ -52,20 +52,18 @@ class RunSession:
 
     def __init__(self, scenario: Scenario, run_dir: Path | None, *, clock: str, pcap: bool = False,
                  history: bool = True, flush_every_s: float | None = None,
-                 say: Callable[[str], None] | None = None,
-                 wall_clock: Callable[[], float] = time.perf_counter, wall_start_s: float | None = None) -> None:
+                 say: Callable[[str], None] | None = None, wall_start_s: float | None = None) -> None:
         """clock: the summary's "clock" ("real-time", "virtual"). history: RunRecorder's (per-cycle
         series kept in memory). flush_every_s: hand the logs to the OS this often (run time), so that
         a crash or kill -9 loses at most that; None: when a buffer fills, and at the end (what the
         virtual clock wants: the same bytes, without a flush per simulated second).
-        say: where a failing log is announced (one line), if anywhere. wall_clock/wall_start_s: what
-        wall_time_s and realtime_factor are measured with, and from (default: now)."""
+        say: where a failing log is announced (one line), if anywhere. wall_start_s: the
+        time.perf_counter() that wall_time_s and realtime_factor count from (default: now)."""
         self.scenario = scenario
         self.run_dir = run_dir
         self.clock = clock
         self.say = say
-        self.wall_clock = wall_clock
-        self.wall_start_s = wall_clock() if wall_start_s is None else wall_start_s
+        self.wall_start_s = time.perf_counter() if wall_start_s is None else wall_start_s
         if run_dir:
             check_free_space(run_dir, scenario, pcap)  # before any link opens, so before any arming
         self.guard = LogGuard(self._log_failed)
@@ -155,7 +153,7 @@ class RunSession:
             station.stop()
             flush_all(self.recorder, self.tlog, self.pcap)  # a failing last write is in the summary below
             try:
-                summary = self.recorder.summary(station, wall_time_s=self.wall_clock() - self.wall_start_s,
+                summary = self.recorder.summary(station, wall_time_s=time.perf_counter() - self.wall_start_s,
                                                 clock=self.clock, links=link_totals(links) if links else None)
                 summary["signing"] = signing_summary(self.signing, vehicles_signing)
             except Exception:  # a broken summary must not keep the logs from closing
@@ -164,8 +162,6 @@ class RunSession:
             summary["ended"] = self.ended(signals)
             if signals:
                 summary["interrupted"] = len(signals)
-            if self.guard.failures:
-                summary["log_errors"] = self.guard.report()
             if self.error:
                 summary["error"] = self.error.strip().splitlines()[-1]
         if close_links is not None:

@@ -109,8 +109,8 @@ def test_every_spelling_of_an_import_is_seen(tmp_path, text):
 
 
 def test_the_cli_names_modules_that_exist():
-    from tools.formation_cli import LAZY_VERBS
-    assert {module for module, _ in LAZY_VERBS.values()} <= set(MODULES)
+    from tools.formation_cli import LAZY_VERBS, OWN_PARSER_VERBS
+    assert {module for module, _ in [*LAZY_VERBS.values(), *OWN_PARSER_VERBS.values()]} <= set(MODULES)
 
 
 def test_no_import_circle():
@@ -150,6 +150,6 @@ def test_no_import_circle():
 
 
 def test_the_checker_sees_module_level_and_lazy_imports():
-    """The rules above would pass on a checker that saw nothing: it must see this file's own imports."""
+    """The rules above would pass on a checker that saw nothing: it must see formation_cli's imports."""
     top, lazy = imports("tools.formation_cli")
     assert "gcs.outcome" in top and "tools.batch" in lazy

@@ -44,9 +44,6 @@ from gcs.rundir import RunDirError, make_run_dir
 from gcs.scenario import Scenario, ScenarioError, load, locate
 
 
-DEFAULT_SCENARIO = locate()  # the shipped paper_4_circle (package data: works outside a checkout too)
-
-
 def _scenario(args) -> Scenario:
     scenario = load(locate(args.scenario))
     changes = {}
@@ -163,14 +160,14 @@ def cmd_run(args) -> int:
         else:
             summary = eventloop.run(run.run(), args.event_loop)
     finally:
-        vehicles.send_signal(signal.SIGINT)
+        vehicles.send_signal(signal.SIGTERM)  # not SIGINT: a background job starts with it ignored
         try:
             _, err = vehicles.communicate(timeout=10)
         except subprocess.TimeoutExpired:
             vehicles.kill()
             _, err = vehicles.communicate()
         line.cut()
-        if vehicles.returncode not in (0, -signal.SIGINT) and err:
+        if vehicles.returncode not in (0, -signal.SIGTERM) and err:
             print(f"formation: vehicle-sim: {err.strip()}", file=sys.stderr)
     return _finish(summary, run_dir, not args.no_plots)
 
@@ -250,6 +247,9 @@ LAZY_VERBS = {
     "dissector": ("tools.wireshark", "write the Wireshark MAVLink dissector and print capture/decode commands for the fleet's ports"),
     "soak": ("tools.soak", "fly many vehicles for a long simulated time under faults: memory, rates, errors"),
     "fuzz": ("tools.fuzz.run", "fire mutated MAVLink at a flying simulated vehicle or the ground station"),
+}
+# Verbs with a parser of their own (every option and --help belongs to the module's main).
+OWN_PARSER_VERBS = {
     "bench": ("tools.bench.suite", "run every benchmark against its baseline (see formation bench --help)"),
 }
 
@@ -261,10 +261,7 @@ def _lazy_verb(sub, name: str) -> None:
         module.add_subparser(sub)
         return
     p = sub.add_parser(name, help=help_text, description=f"{help_text} ({module_name.replace('.', '/')}.py)")
-    if name == "sweep":
-        module.add_arguments(p, str(DEFAULT_SCENARIO))
-    else:
-        module.add_arguments(p)
+    module.add_arguments(p)
 
 
 def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
@@ -312,13 +309,15 @@ def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
             _lazy_verb(sub, name)
         else:  # listed in --help; its module (and its options) only when it is the verb given
             sub.add_parser(name, help=help_text, add_help=False)
+    for name, (_, help_text) in OWN_PARSER_VERBS.items():
+        sub.add_parser(name, help=help_text, add_help=False)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["bench"]:  # its own parser: every option (and --help) belongs to the suite
-        return importlib.import_module(LAZY_VERBS["bench"][0]).main(argv[1:])
+    if argv and argv[0] in OWN_PARSER_VERBS:
+        return importlib.import_module(OWN_PARSER_VERBS[argv[0]][0]).main(argv[1:])
     args = build_parser(argv[0] if argv else None).parse_args(argv)
     try:
         return args.fn(args)

@@ -43,7 +43,7 @@ from gcs.scenario import Scenario, ScenarioError, from_dict, load, locate
 from protocol.codec import mavlink
 from protocol.faults import FaultConfigError, parse_shorthand
 
-DEFAULT_FAULTS = locate("faults/bursts")
+DEFAULT_FAULTS = "faults/bursts"  # a shipped scenario (fault_links locates it); the report names it so
 DEFAULT_EXTRA = "loss=0.02,delay_ms=5,jitter_ms=10"
 SPACING_M = 3.0
 # A stream's drift is judged only with this many messages in each compared quarter: below, the

@@ -27,8 +27,8 @@ from .params import ControlGains, QuadParams
 
 def decimation(physics_rate_hz: float, rate_hz: float, name: str) -> int:
     """Physics steps per tick of a loop running at rate_hz (which must divide the physics rate)."""
-    div = physics_rate_hz / rate_hz
-    if rate_hz <= 0 or abs(div - round(div)) > 1e-9 or round(div) < 1:
+    div = physics_rate_hz / rate_hz if rate_hz > 0 else 0.0  # 0 Hz or less: refused below, not a ZeroDivisionError
+    if abs(div - round(div)) > 1e-9 or round(div) < 1:
         raise ValueError(f"{name} ({rate_hz} Hz) must divide physics_rate_hz ({physics_rate_hz} Hz) "
                          f"into a whole number of physics steps")
     return int(round(div))

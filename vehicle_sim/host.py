@@ -33,7 +33,7 @@ from protocol.ticktiming import TickStats
 from .ardupilot import ArduPilotProfile
 from .autopilot import Autopilot, StateRows
 from .components import SimComponent
-from .fleet import Fleet
+from .fleet import Fleet, decimation
 from .params import ControlGains, QuadParams
 from .px4 import PX4Profile
 
@@ -97,9 +97,7 @@ class HostConfig:
             raise ValueError(f"signing_key must be {KEY_LEN} bytes, got {len(self.signing_key)}")
         message_ids(self.allow_unsigned, "allow_unsigned")
         parse_kinds(self.components)
-        ratio = self.physics_rate_hz / self.control_rate_hz
-        if abs(ratio - round(ratio)) > 1e-9 or ratio < 1:
-            raise ValueError("physics_rate_hz must be a whole multiple of control_rate_hz")
+        decimation(self.physics_rate_hz, self.control_rate_hz, "control_rate_hz")
 
 
 class VehicleHost:
@@ -142,7 +140,7 @@ class VehicleHost:
              for kind in config.components] for ep in self.endpoints] if config.components else []
         self.runners: list = []
         self._updates = [ap.update for ap in self.autopilots]  # bound once, called every tick
-        self._steps_per_tick = int(round(config.physics_rate_hz / config.control_rate_hz))
+        self._steps_per_tick = decimation(config.physics_rate_hz, config.control_rate_hz, "control_rate_hz")
         self._tick_s = 1.0 / config.control_rate_hz
         self._start_s = now
         self._ticks = 0

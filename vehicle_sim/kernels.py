@@ -221,7 +221,7 @@ def position_control_1(p, v, a, sp_pos, sp_vel, sp_acc, vel_int, g, gc, prm, dt,
     integrator negative for as long as a large step saturates, and the vehicle then creeps for
     seconds after arriving.)"""
     m, grav, eps = prm[P_MASS], prm[P_G], prm[P_EPS]
-    # velocity_setpoint
+    # velocity setpoint
     kp_xy, kp_z = g[gc[G_XY_P]], g[gc[G_Z_P]]
     e0 = sp_pos[0] - p[0] if math.isfinite(sp_pos[0]) else 0.0
     e1 = sp_pos[1] - p[1] if math.isfinite(sp_pos[1]) else 0.0
@@ -246,7 +246,7 @@ def position_control_1(p, v, a, sp_pos, sp_vel, sp_acc, vel_int, g, gc, prm, dt,
     acc2 = kv_z * ve2 + vel_int[2] - kd_z * a[2] + _fin(sp_acc[2])
     al0, al1 = _limit_xy(acc0, acc1, acc_hor, eps)
     al2 = acc2
-    # thrust_from_acceleration
+    # thrust from acceleration
     t_full = 4.0 * prm[P_FMAX]
     t_max = g[gc[G_THR_MAX]] * t_full
     t_min = g[gc[G_THR_MIN]] * t_full

@@ -191,8 +191,6 @@ def test_commands_and_setpoints_go_to_the_autopilot_only(flight_with_components)
     assert {"COMMAND_LONG", "SET_POSITION_TARGET_LOCAL_NED"} <= {t for t, _ in sent_targets}
 
 
-
-
 def test_a_long_statustext_in_chunks_is_kept_whole():
     # PX4 and ArduPilot (and our profiles) send a text longer than 50 characters in chunks with one id.
     feed = Feed()

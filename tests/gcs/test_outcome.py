@@ -154,8 +154,6 @@ def test_telemetry_the_vehicles_do_not_stream_is_requested_until_it_arrives(tmp_
     assert all("requesting telemetry" in text for _, text in first.values())
 
 
-
-
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_lost_acks_do_not_stop_a_takeoff_the_vehicles_show_done(autopilot):
     # A radio that loses the answers, not the commands: from the takeoff on, every

@@ -1,6 +1,6 @@
 """gcs/session.py on the virtual clock, driven directly (no vehicles: the station waits for them)
 or through run_batch: how a run ends when a log, the summary file or the flight itself fails.
-The end-to-end tests (test_nothing_lost, test_gcs_realtime) cover the same paths with vehicles."""
+The end-to-end tests (tests/system/test_shutdown_keeps_logs.py, test_gcs_realtime.py) cover the same paths with vehicles."""
 from __future__ import annotations
 
 import csv

@@ -610,12 +610,6 @@ def test_vehicle_refuses_commands_signed_with_the_wrong_key():
 # ----------------------------------------------------------------------------- real UDP, pymavlink peer
 
 
-
-
-
-
-
-
 def test_the_ground_station_believes_no_vehicle_state_from_frames_accepted_unsigned():
     """The ground station's side: with HEARTBEAT allow-listed (a user's choice), an unsigned
     heartbeat claiming a vehicle's autopilot discovers nothing, and after the genuine vehicle went

@@ -53,7 +53,7 @@ def test_the_installed_package_imports_from_its_site_not_the_checkout(installed)
 
 
 def test_batch_without_a_scenario_flies_the_shipped_default(installed):
-    site, _, work = installed
+    _, _, work = installed
     out = formation(installed, "batch", "--duration", "5", "--no-plots", "--out", str(work / "run"))
     assert out.returncode == 0, out.stderr[-2000:]
     summary = json.loads((work / "run" / "summary.json").read_text())

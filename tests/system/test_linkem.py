@@ -47,7 +47,6 @@ BATCH = 25              # datagrams sent before waiting for the proxy to have re
 # --------------------------------------------------------------------------------------------- helpers
 
 
-
 async def wait_until(condition: Callable[[], bool], what: str, timeout_s: float = WAIT_S) -> None:
     """Wait for `condition` (checked every millisecond or so); fail naming `what` after `timeout_s`."""
     loop = asyncio.get_running_loop()

@@ -46,7 +46,6 @@ ATTITUDE_ID = mavlink.MAVLINK_MSG_ID_ATTITUDE
 # --------------------------------------------------------------------------------------------- helpers
 
 
-
 def gcs_config(**kw: Any) -> EndpointConfig:
     kw.setdefault("heartbeat_interval_s", HB_S)
     return EndpointConfig(*GCS_ID, **kw)  # mav_type GCS, autopilot INVALID are the defaults

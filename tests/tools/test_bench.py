@@ -16,7 +16,6 @@ from tools.bench import fleet as bench_fleet, suite as bench_suite
 from tools.bench.fleet_scenario import grid_scenario, to_toml
 
 
-
 def test_grid_scenario_survives_toml_and_loads_as_a_scenario():
     table = grid_scenario(10, duration_s=12.0, connect=[f"udpin:127.0.0.1:{23000 + i}" for i in range(10)])
     scenario = from_dict(tomllib.loads(to_toml(table)))
@@ -124,8 +123,6 @@ def test_tick_stats_count_missed_slots_and_percentiles():
     assert d["duration_ms"]["p99"] == pytest.approx(4.1, abs=0.11) and d["duration_ms"]["max"] == pytest.approx(4.0)
     assert d["lateness_ms"]["max"] == pytest.approx(15.0)
     assert math.isnan(TickStats(0.01).lateness.percentile_s(95))
-
-
 
 
 def test_tick_stats_keep_when_the_late_runs_were_due():

@@ -43,8 +43,6 @@ def test_bad_input_exits_2_with_a_message(tmp_path):
     assert out.returncode == 2 and "missing" in out.stderr
 
 
-
-
 def test_an_aborted_run_says_there_is_nothing_to_plot(tmp_path):
     # Takeoff to 5 m cannot complete in 1 s: the batch aborts before any formation cycle.
     scenario = tmp_path / "no_takeoff.toml"

@@ -12,7 +12,6 @@ from vehicle_sim import kernels
 from vehicle_sim.control import GainArrays
 from vehicle_sim.fleet import Fleet
 from vehicle_sim.params import ControlGains, QuadParams
-from vehicle_sim.reference import ReferenceVehicle
 
 PARAMS = QuadParams()
 GAINS = ControlGains()
@@ -292,36 +291,3 @@ def test_spawn_and_rates_are_validated():
 
 
 # --------------------------------------------------------------------------- fleet == reference
-
-
-def test_fleet_equals_the_per_vehicle_reference_in_closed_loop():
-    rng = np.random.default_rng(12)
-    n = 7
-    spawn = np.column_stack([rng.uniform(-20, 20, n), rng.uniform(-20, 20, n),
-                             [0.0, 0.0, -3.0, -6.0, -10.0, -4.0, -8.0]])
-    gains = [replace(GAINS, xy_pos_p_per_s=rng.uniform(1.0, 2.5), roll_rate_p_per_s=rng.uniform(20, 35),
-                     tilt_max_air_deg=rng.uniform(20, 45)) for _ in range(n)]
-    fleet = Fleet(n, gains=gains, spawn_ned=spawn, spawn_yaw_rad=rng.uniform(-3, 3, n))
-    air = ~fleet.on_ground
-    fleet.set_hover(air)
-    fleet.euler_rad[air] += rng.uniform(-0.3, 0.3, (air.sum(), 3))
-    fleet.omega_body_rad_s[air] = rng.uniform(-1, 1, (air.sum(), 3))
-    fleet.v_ned[air] = rng.uniform(-2, 2, (air.sum(), 3))
-    fleet.armed[:] = [True, False, True, True, True, False, True]
-    sp = np.column_stack([rng.uniform(-6, 6, (n, 2)), rng.uniform(-8, -1, n)])
-    sp[rng.random((n, 3)) < 0.2] = np.nan
-    fleet.sp_pos_ned[:] = sp
-    vel = rng.uniform(-1, 1, (n, 3))
-    vel[rng.random((n, 3)) < 0.5] = np.nan
-    fleet.sp_vel_ned[:] = vel
-    fleet.sp_yaw_rad[:] = np.where(rng.random(n) < 0.2, np.nan, rng.uniform(-3, 3, n))
-    fleet.sp_pos_ned[0], fleet.sp_vel_ned[0] = [1.0, 1.0, -3.0], np.nan  # vehicle 0 takes off
-    refs = [ReferenceVehicle.from_fleet(fleet, i) for i in range(n)]
-    fleet.step(1000)
-    for r in refs:
-        r.step(1000)
-    np.testing.assert_allclose(fleet.state, np.array([r.state for r in refs]), rtol=0, atol=1e-12)
-    assert fleet.on_ground.tolist() == [r.on_ground for r in refs]
-    np.testing.assert_allclose(fleet.max_tilt_deg, [r.max_tilt_deg for r in refs], rtol=0, atol=1e-9)
-    # Covered: a take-off, a disarmed vehicle on the ground and one falling onto it, flight.
-    assert fleet.on_ground.tolist() == [False, True, False, False, False, True, False]

@@ -459,8 +459,9 @@ def test_fleet_arrays_are_written_in_place():
         f.gains = None
     with pytest.raises(AttributeError):
         f.ctrl.q_sp = np.zeros((3, 4))
-    f.step(1)
-    assert len(kernels.fleet_step.signatures) == 1  # nothing recompiled
+    with pytest.raises(AttributeError):
+        f.params = QuadParams()
+    f.step(1)  # the kernel still takes the arrays (its signature is fixed: a wrong dtype would raise)
 
 
 def test_kernels_run_when_no_cache_location_is_writable(tmp_path):

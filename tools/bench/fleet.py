@@ -200,7 +200,7 @@ def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | No
         gcs.wait()
     gcs_err = gcs.stderr.read()
     for p in sims:
-        p.send_signal(subprocess.signal.SIGINT)
+        p.send_signal(subprocess.signal.SIGTERM)  # a background job ignores SIGINT
     host_stats, sim_errors = [], []
     for k, p in enumerate(sims):
         try:
@@ -209,7 +209,7 @@ def run_size(n: int, shards: int = 1, formation_s: float = 15.0, keep: Path | No
             p.kill()
             _, err = p.communicate()
         lines[k].cut()
-        if p.returncode not in (0, -subprocess.signal.SIGINT) and err.strip():
+        if p.returncode not in (0, -subprocess.signal.SIGTERM) and err.strip():
             sim_errors.append(err.strip()[-400:])
         path = tmp / f"host{k}.json"
         host_stats.append(json.loads(path.read_text()) if path.exists() else {})

@@ -38,7 +38,6 @@ import json
 import math
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -47,7 +46,7 @@ from gcs.fleet import PX4, Fleet, VehicleTrack
 from gcs.formation import FUSED_MAX_N, LawParams, formation_step, neighbor_sets
 from gcs.mission import READY
 from gcs.references import Circle
-from gcs.scenario import from_dict, load
+from gcs.scenario import from_dict, load, locate
 from gcs.station import GroundStation
 from protocol import modes
 from protocol.codec import mavlink
@@ -147,7 +146,6 @@ def bench_size(n: int, repeats: int, budget_s: float = 0.2) -> dict:
 
 
 SNAPSHOTS = 200  # distinct cycles fed to the station, in a loop
-PAPER_SCENARIO = "scenarios/paper_4_circle.toml"
 
 
 class _SetClock:
@@ -163,8 +161,7 @@ class _SetClock:
 def make_station(n: int, seed: int = 0):
     """A GroundStation in its formation phase with n armed OFFBOARD tracks, and SNAPSHOTS
     (t, p, v, age) cycles to feed it."""
-    scenario = (load(Path(__file__).resolve().parents[2] / PAPER_SCENARIO) if n == 4
-                else from_dict(grid_scenario(n)))
+    scenario = load(locate()) if n == 4 else from_dict(grid_scenario(n))  # 4: the shipped paper circle
     clock = _SetClock()
     fleet = Fleet(clock)
     station = GroundStation(scenario, clock, fleet, lambda track: None)
@@ -215,15 +212,15 @@ def bench_station(n: int, repeats: int, budget_s: float = 0.3) -> dict:
         state["lists"] = formation_reference.formation_step(p, v, biases, leaders, r, r_dot, params,
                                                             previous_lists=state["lists"], ages_s=age).neighbor_lists
 
-    # Both laws over the same snapshots from the same start: the same neighbour sets throughout.
-    for fn in (law, law_reference):
-        state.update(k=0, adjacency=None, lists=None)
-        fn()
-    t, p, v, age = cycles[0]
-    r, r_dot = reference.at(t)
-    _check_against_reference(formation_step(p, v, biases, leaders, r, r_dot, params, ages_s=age),
-                             formation_reference.formation_step(p, v, biases, leaders, r, r_dot, params, ages_s=age),
-                             f"station N={n}")
+    # Both laws over every snapshot from the same start, hysteresis carried: the same cycles throughout.
+    adjacency, lists = None, None
+    for k, (t, p, v, age) in enumerate(cycles):
+        r, r_dot = reference.at(t)
+        cycle = formation_step(p, v, biases, leaders, r, r_dot, params, previous_adjacency=adjacency, ages_s=age)
+        ref = formation_reference.formation_step(p, v, biases, leaders, r, r_dot, params, previous_lists=lists,
+                                                 ages_s=age)
+        _check_against_reference(cycle, ref, f"station N={n}, cycle {k}")
+        adjacency, lists = cycle.adjacency, ref.neighbor_lists
 
     row: dict = {"n": n}
     for name, fn in (("law_reference_us", law_reference), ("law_us", law), ("station_us", station_step)):

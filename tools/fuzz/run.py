@@ -53,12 +53,12 @@ from protocol import layout
 from protocol.codec import mavlink
 from protocol.modes import PX4_OFFBOARD
 from tools.fuzz.generate import DatagramFactory, FastRandom, Generator
+from vehicle_sim.autopilot import FORCE_DISARM_MAGIC
 
 HOSTILE = ("10.66.6.6", 6666)
 HOLD_LOCAL_NED = (1.0, -1.0, -5.0)
 SETPOINT_HZ = 20.0
 ARDUPILOT_GUIDED = 4
-FORCE_DISARM = 21196
 MAX_TRACEBACKS = 20
 MAX_SLOW_KEPT = 10
 
@@ -78,7 +78,7 @@ def obeyable(m, victim: int, param_names, autopilot: str = "px4") -> bool:
         if c in (mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, mavlink.MAV_CMD_NAV_TAKEOFF):
             return True  # PX4 switches to AUTO.TAKEOFF in flight too
         if c == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:  # PX4 rounds both (lroundf), ArduPilot wants them exact
-            return _finite(m.param1, m.param2) and abs(m.param1) < 0.5 and abs(m.param2 - FORCE_DISARM) <= 0.5
+            return _finite(m.param1, m.param2) and abs(m.param1) < 0.5 and abs(m.param2 - FORCE_DISARM_MAGIC) <= 0.5
         if c == mavlink.MAV_CMD_DO_SET_MODE:
             # param3 (PX4's sub mode) may be anything: ArduPilot ignores it
             return _finite(m.param1, m.param2) and (int(m.param1) & 1) == 1
@@ -598,7 +598,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m tools.fuzz.run", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(p)
-    return p.parse_args(argv).fn(p.parse_args(argv))
+    args = p.parse_args(argv)
+    return args.fn(args)
 
 
 if __name__ == "__main__":

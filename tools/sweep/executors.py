@@ -11,7 +11,6 @@ from typing import Callable
 from .grid import SweepError
 
 
-
 # ------------------------------------------------------------------------------------ executors
 class InlineExecutor(cf.Executor):
     """Runs each task when it is submitted, in this process ("serial")."""
@@ -77,13 +76,7 @@ def open_executor(spec: str | cf.Executor, workers: int | None, n_tasks: int) ->
                                parallel=n)
     if isinstance(spec, str) and spec.startswith("dask://"):
         address = spec[len("dask://"):]
-        if not re.match(r"^[^:/\s]+:\d+$", address):
-            raise SweepError(f"--executor {spec}: expected dask://HOST:PORT")
-        try:
-            from dask.distributed import Client
-        except ImportError:
-            raise SweepError(f"--executor {spec}: needs Dask's distributed scheduler, which is not installed "
-                             "(pip install \"dask[distributed]\")") from None
+        from dask.distributed import Client  # check_executor made sure it is there
         try:
             client = Client(f"tcp://{address}", timeout="10s", set_as_default=False)
         except (OSError, TimeoutError) as exc:
@@ -98,6 +91,6 @@ def open_executor(spec: str | cf.Executor, workers: int | None, n_tasks: int) ->
                 client.close()
         return _ExecutorHandle(ex, f"Dask scheduler tcp://{address} ({n} worker{'s' if n != 1 else ''})", close,
                                parallel=max(1, n))
-    raise SweepError(f"--executor {spec!r}: expected local, serial or dask://HOST:PORT")
+    raise AssertionError(f"unreachable: check_executor rejects {spec!r}")
 
 

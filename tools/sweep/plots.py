@@ -3,7 +3,7 @@
     python -m tools.sweep.plots SWEEP_DIR [--out DIR] [--x PARAM] [--y PARAM] [--vline PARAM=VALUE[:LABEL]]
 
 `plot_sweep(source, out_dir=None, *, x=None, y=None, extra_lines=None) -> list[Path]`; source is a sweep
-directory, its results.json, the dict in it, or a `tools.sweep.SweepResult`. Default out: SWEEP_DIR/plots.
+directory, its results.json, the dict in it, or a `tools.sweep.run.SweepResult`. Default out: SWEEP_DIR/plots.
 
 Two or more swept parameters: heat maps over (x, y) of
     heatmap_rms.png          mean steady-state formation RMS error over the seeds

@@ -78,8 +78,6 @@ from .tables import (DEFAULT_LOST_RMS_M, LOST_DEFINITION, aggregate, aggregate_c
                      load_record, row_columns, row_of, write_csv)
 
 
-
-
 # ------------------------------------------------------------------------------------ one run
 def run_task(task: dict) -> dict:
     """Fly one variant (in a worker process, a Dask worker, or here); returns its record.
@@ -96,7 +94,6 @@ def run_task(task: dict) -> dict:
               "task_cpu_s": round(time.process_time() - cpu0, 4),
               "finished_unix_s": round(time.time(), 3)}
     return json.loads(json.dumps(record, default=json_plain))
-
 
 
 def _extra_metrics(result) -> dict:
@@ -121,8 +118,6 @@ def _extra_metrics(result) -> dict:
     except (AttributeError, ValueError, TypeError):
         pass
     return out
-
-
 
 
 # ------------------------------------------------------------------------------------ the sweep
@@ -199,7 +194,6 @@ def run_sweep(sweep: Sweep, out: str | Path | None = None, *, executor: str | cf
             pending: dict[cf.Future, Variant] = {}
             queue = iter(todo)
 
-            fn = run_task
 
             def fill() -> None:   # at most handle.window tasks in flight (1: serial, run as submitted)
                 while len(pending) < handle.window and (v := next(queue, None)) is not None:
@@ -207,7 +201,7 @@ def run_sweep(sweep: Sweep, out: str | Path | None = None, *, executor: str | cf
                             "name": sweep.default_name, "base_dir": sweep.base_dir,
                             "keep_dir": str((runs_dir / v.key).resolve()) if keep_runs else None}
                     try:
-                        pending[handle.executor.submit(fn, task)] = v
+                        pending[handle.executor.submit(run_task, task)] = v
                     except RuntimeError as exc:   # e.g. BrokenProcessPool: a worker died
                         for u in [v, *queue]:
                             failed.append({"key": u.key, "params": u.params, "seed": u.seed,
@@ -315,10 +309,9 @@ def _hms(seconds: float) -> str:
 
 
 # ------------------------------------------------------------------------------------ command line
-def add_arguments(p: argparse.ArgumentParser, default_scenario: str | None = None) -> None:
+def add_arguments(p: argparse.ArgumentParser) -> None:
     """The `formation sweep` options (tools/formation_cli.py adds the subparser)."""
-    p.add_argument("scenario", nargs="?", default=default_scenario,
-                   help="scenario file" + (" (default: the paper's 4-UAV circle)" if default_scenario else ""))
+    p.add_argument("scenario", nargs="?", help="scenario file or shipped name (default: the paper's 4-UAV circle)")
     p.add_argument("--param", action="append", default=[], metavar="PATH=V1,V2,...",
                    help="a swept scenario field by dotted path (links.default.loss=0,0.1; law.feedforward=none,"
                         "neighbors; links.vehicle.2.loss=0.1,0.2; duration_s=60,120); repeat for a full grid")
@@ -341,8 +334,6 @@ def add_arguments(p: argparse.ArgumentParser, default_scenario: str | None = Non
 
 
 def cmd_sweep(args) -> int:
-    if args.scenario is None:
-        raise SweepError("a scenario file is needed")
     if args.workers is not None and args.workers < 1:
         raise SweepError("--workers: must be >= 1")
     if not (args.lost_rms > 0):

@@ -13,7 +13,6 @@ from protocol.atomicfile import atomic_path
 from .grid import canonical, show_value
 
 
-
 DEFAULT_LOST_RMS_M = 1.0
 
 METRIC_COLUMNS = ["formation_rms_error_m", "max_vehicle_rms_error_m", "steady_max_error_m", "convergence_time_s",
@@ -34,13 +33,10 @@ LOST_DEFINITION = ("formation_lost = mission phase != 'done' (aborted) OR no ste
                    "RMS error > {lost_rms_m:g} m")
 
 
-
-
-
 # ------------------------------------------------------------------------------------ tables
 def formation_lost(summary: Mapping, final_components: int | None, lost_rms_m: float = DEFAULT_LOST_RMS_M
                    ) -> tuple[bool, str]:
-    """(lost, reason): see the module docstring for the definition."""
+    """(lost, reason): the rules of LOST_DEFINITION; the reason is the first that matches."""
     mission = summary.get("mission") or {}
     phase = mission.get("phase")
     if phase != "done":
@@ -149,8 +145,6 @@ def write_csv(path: Path, columns: list[str], rows: Iterable[Mapping]) -> None:
         w.writerow(columns)
         for r in rows:
             w.writerow([_cell(r.get(c)) for c in columns])
-
-
 
 
 def load_record(path: Path, key: str | None = None) -> dict | None:
