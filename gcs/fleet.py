@@ -41,6 +41,7 @@ from protocol.codec import mavlink
 from protocol.components import is_autopilot, type_name
 from protocol.geo import GeoOrigin
 from protocol.signing import accepted_unsigned
+from protocol.timesync import ClockEstimator
 
 PX4, ARDUPILOT, UNKNOWN = "px4", "ardupilot", "unknown"
 REBIND_AFTER_S = 3.0
@@ -48,6 +49,8 @@ MAX_LOCAL_M = 1e5  # beyond 100 km of its own origin a reported position is garb
 MAX_SPEED_M_S = 1e3
 STATUSTEXT_CHUNK_CHARS = 50  # STATUSTEXT.text's length: a chunk this long is not the last
 MAX_CHUNKED_TEXTS = 8  # texts being reassembled per vehicle
+STAMP_HALF_MS_S = 0.0005  # time_boot_ms truncates: a sample was taken within the millisecond after its stamp
+TIMESYNC_REQUESTS_KEPT = 64  # our requests whose answers are still accepted (a minute at 1 Hz)
 MAX_COMPONENTS = 1024  # component records kept: spoofed sysids/compids must not grow memory without end
 
 
@@ -111,6 +114,7 @@ class VehicleTrack:
     home_geo: tuple[float, float, float] | None = None
     global_geo: tuple[float, float, float] | None = None
     rtt_s: float = math.nan  # last TIMESYNC round trip
+    clock: ClockEstimator = field(default_factory=ClockEstimator)  # its clock's offset, the link's latencies
     position_time_boot_ms: int = 0  # the vehicle's clock on the newest LOCAL_POSITION_NED
     # The shortest step of that clock between two positions received since the mission last looked:
     # the interval the vehicle sends at (loss makes some steps longer, never the shortest).
@@ -175,6 +179,13 @@ class VehicleTrack:
     def telemetry_age_s(self, now: float) -> float:
         return now - self.last_position_s
 
+    def position_taken_s(self) -> float | None:
+        """When the newest position was taken, on our clock (from its time_boot_ms and the estimated
+        clock offset); None before the first TIMESYNC answer or the first position."""
+        if self.clock.offset_s is None or self.last_position_s == -math.inf:
+            return None
+        return self.clock.to_local(self.position_time_boot_ms * 1e-3 + STAMP_HALF_MS_S)
+
     def link_stats(self):
         """The endpoint's record of this vehicle (packets, loss from sequence gaps)."""
         if self.runner is None:
@@ -192,11 +203,13 @@ class Fleet:
         self.spawn_offsets = {k: np.asarray(v, float) for k, v in (spawn_offsets_ned_m or {}).items()}
         self.vehicles: dict[int, VehicleTrack] = {}
         self.on_new_vehicle: Callable[[VehicleTrack], None] | None = None
+        self.on_param_value: Callable[[VehicleTrack, Any], None] | None = None  # a vehicle's PARAM_VALUE
         self.duplicate_sysid_warnings: list[str] = []
         self.duplicate_sysids: dict[int, list[str]] = {}  # sysid -> every address that claimed it
         self.components: dict[int, dict[int, ComponentTrack]] = {}  # sysid -> compid -> a non-autopilot component
         self.components_not_kept = 0  # heard beyond MAX_COMPONENTS
         self._component_count = 0
+        self._timesync_sent: dict[int, float] = {}  # ts1 (ns) of our recent TIMESYNC requests -> our send time
         self._handlers = {
             "HEARTBEAT": self._heartbeat,
             "LOCAL_POSITION_NED": self._local_position,
@@ -207,6 +220,7 @@ class Fleet:
             "GPS_GLOBAL_ORIGIN": self._gps_origin,
             "STATUSTEXT": self._statustext,
             "TIMESYNC": self._timesync,
+            "PARAM_VALUE": self._param_value,
         }
         # Per message class: (handler or None, is a HEARTBEAT), so that the receive path makes no
         # get_type() calls; objects of other classes go by get_type() (see _dispatch_of).
@@ -324,6 +338,7 @@ class Fleet:
         if 0 < step_ms < t.position_step_ms:
             t.position_step_ms = step_ms
         t.position_time_boot_ms = time_boot_ms
+        t.clock.add_stamp(time_boot_ms * 1e-3, now)
         t.position_local_ned_m = (x, y, z)
         t.velocity_ned_m_s = (vx, vy, vz)
         t.last_position_s = now
@@ -384,9 +399,26 @@ class Fleet:
         t.statustexts.append((now, m.severity, text))
         t.statustexts_received += 1
 
+    def _param_value(self, t: VehicleTrack, m, now) -> None:
+        if self.on_param_value is not None:
+            self.on_param_value(t, m)
+
+    def timesync_sent(self, ts1_ns: int, now: float) -> None:
+        """We sent a TIMESYNC request stamped ts1_ns at `now`: its answers feed the clock estimates."""
+        sent = self._timesync_sent
+        sent[ts1_ns] = now
+        if len(sent) > TIMESYNC_REQUESTS_KEPT:
+            del sent[next(iter(sent))]
+
     def _timesync(self, t: VehicleTrack, m, now) -> None:
-        if m.tc1 != 0:  # the vehicle's answer to our request: ts1 is our send time
-            t.rtt_s = now - m.ts1 * 1e-9
+        if m.tc1 == 0:
+            return  # a request (ArduPilot asks too): its answer would only serve the vehicle
+        sent_s = self._timesync_sent.get(m.ts1)
+        if sent_s is None:  # an answer to another station's request, or a stray: not our round trip
+            t.clock.rejected += 1
+            return
+        t.rtt_s = now - sent_s
+        t.clock.add_exchange(sent_s, m.tc1 * 1e-9, now)
 
     # ------------------------------------------------------------------ views for the formation law
     def tracks(self, sysids) -> list[VehicleTrack | None]:
@@ -419,6 +451,30 @@ class Fleet:
         n = len(p_rows)
         return (np.array(p_rows, float).reshape(n, 2), np.array(v_rows, float).reshape(n, 2),
                 np.array(z_list, float), np.array(age_list, float))
+
+    def timing(self, sysids, now: float) -> tuple[np.ndarray, np.ndarray]:
+        """Per vehicle of `sysids`: the age of its newest position (now minus the instant it was
+        taken, from its time_boot_ms stamp and its clock's estimated offset) and the time from that
+        instant to when a setpoint sent now acts on it (age + uplink, protocol/timesync.py: free of
+        the link's asymmetry). Before its clock is known: the receive age, twice (no uplink known);
+        no position: inf and inf."""
+        inf, vehicles = math.inf, self.vehicles
+        ages, horizons = [], []
+        for sysid in sysids:
+            t = vehicles.get(sysid)
+            if t is None or t.last_position_s == -inf:
+                ages.append(inf)
+                horizons.append(inf)
+                continue
+            taken_s = t.position_taken_s()
+            if taken_s is None:
+                age = now - t.last_position_s
+                ages.append(age)
+                horizons.append(age)
+                continue
+            ages.append(max(0.0, now - taken_s))
+            horizons.append(max(0.0, t.clock.horizon_s(taken_s + t.clock.offset_s, now)))
+        return np.array(ages, float), np.array(horizons, float)
 
 
 def _plausible(limit: float, *values: float) -> bool:

@@ -39,6 +39,8 @@ from gcs.formation_kernel import FUSED_MAX_N
 
 NEIGHBOR_MODES = ("sensing", "hysteresis", "fixed")
 FEEDFORWARD_MODES = ("none", "neighbors")
+DELAY_COMPENSATION_MODES = ("none", "predict")
+PRESETS = ("paper", "default", "delay_aware")
 
 # cKDTree compares squared distances with its own rounding; it is asked for a slightly larger radius
 # and every candidate is then decided by the expression the compiled all-pairs search uses, so both
@@ -78,6 +80,17 @@ class LawParams:
     """Use x_j + v_j * age_j instead of x_j for a neighbour that is not stale (constant-velocity
     prediction of where it is now). Helps at moderate delay, can destabilise at large delay."""
 
+    delay_compensation: str = "none"
+    """"none": the law sees the data as it arrives. "predict" (gcs/delay.py): every vehicle's position is
+    moved forward, with its velocity, from the instant it was measured (its time stamp, on the clock
+    estimated from TIMESYNC) to the instant the setpoints sent now act on the vehicles (plus the
+    uplink latency and half a setpoint period), and r(t) and the biases are taken at that instant;
+    neighbour sets are formed from the predicted positions. Excludes `extrapolate`."""
+
+    max_prediction_s: float = 0.5
+    """The prediction's horizon is capped here (seconds): beyond it a constant-velocity guess is worth
+    less than the delay it hides."""
+
     def __post_init__(self) -> None:
         def number(name: str) -> float:
             value = getattr(self, name)
@@ -100,6 +113,15 @@ class LawParams:
             raise ValueError(f"LawParams.stale_after_s must be > 0 (math.inf: never), got {stale!r}")
         if not isinstance(self.extrapolate, (bool, np.bool_)):
             raise ValueError(f"LawParams.extrapolate must be a bool, got {self.extrapolate!r}")
+        if self.delay_compensation not in DELAY_COMPENSATION_MODES:
+            raise ValueError(f"LawParams.delay_compensation must be one of {DELAY_COMPENSATION_MODES}, "
+                             f"got {self.delay_compensation!r}")
+        if self.delay_compensation == "predict" and self.extrapolate:
+            raise ValueError("LawParams: extrapolate and delay_compensation = 'predict' both move neighbours "
+                             "forward in time; choose one")
+        horizon = number("max_prediction_s")
+        if not (math.isfinite(horizon) and horizon >= 0):
+            raise ValueError(f"LawParams.max_prediction_s must be a finite time >= 0, got {horizon!r}")
 
     @classmethod
     def paper(cls, sensing_range_m: float = 3.0) -> "LawParams":
@@ -114,13 +136,22 @@ class LawParams:
         and the neighbours' velocity feed-forward; neighbour data older than 1 s is dropped."""
         return cls(sensing_range_m=sensing_range_m)
 
+    @classmethod
+    def delay_aware(cls, sensing_range_m: float = 3.0) -> "LawParams":
+        """The default law with delay compensation: what a link with tens to hundreds of milliseconds
+        of latency needs (docs/fault-study.md)."""
+        return cls(sensing_range_m=sensing_range_m, delay_compensation="predict")
+
+    @classmethod
+    def of_preset(cls, preset: str, sensing_range_m: float = 3.0) -> "LawParams":
+        return {"paper": cls.paper, "default": cls.default, "delay_aware": cls.delay_aware}[preset](sensing_range_m)
+
     @property
     def preset(self) -> str:
-        """"paper" or "default" if these are that preset's settings (for this d), else "custom"."""
-        if self == LawParams.paper(self.sensing_range_m):
-            return "paper"
-        if self == LawParams.default(self.sensing_range_m):
-            return "default"
+        """The preset these settings are (for this d), else "custom"."""
+        for name in PRESETS:
+            if self == LawParams.of_preset(name, self.sensing_range_m):
+                return name
         return "custom"
 
     def as_dict(self) -> dict[str, Any]:
@@ -131,12 +162,13 @@ class LawParams:
         out["hysteresis_margin_m"] = float(self.hysteresis_margin_m)
         out["stale_after_s"] = None if math.isinf(self.stale_after_s) else float(self.stale_after_s)
         out["extrapolate"] = bool(self.extrapolate)
+        out["max_prediction_s"] = float(self.max_prediction_s)
         return out
 
     @classmethod
     def from_dict(cls, config: Mapping[str, Any], where: str = "law") -> "LawParams":
         """Build from the TOML shape `{preset = "default", sensing_range_m = 3, ...}`: the preset
-        ("paper" or "default", default "default") with the given fields overriding it. Unknown keys
+        (one of PRESETS, default "default") with the given fields overriding it. Unknown keys
         are errors; stale_after_s = None (as `as_dict` writes it) means never."""
         config = dict(config)
         preset = config.pop("preset", "default")
@@ -144,10 +176,10 @@ class LawParams:
         unknown = sorted(set(config) - names)
         if unknown:
             raise ValueError(f"{where}: unknown key(s) {unknown} (known: preset, {', '.join(sorted(names))})")
-        if preset not in ("paper", "default", "custom"):  # "custom" (as as_dict writes it): default + fields
-            raise ValueError(f"{where}.preset: must be 'paper', 'default' or 'custom', got {preset!r}")
+        if preset not in PRESETS + ("custom",):  # "custom" (as as_dict writes it): default + fields
+            raise ValueError(f"{where}.preset: must be one of {', '.join(PRESETS)} or 'custom', got {preset!r}")
         d = config.get("sensing_range_m", 3.0)
-        base = cls.paper(d) if preset == "paper" else cls.default(d)
+        base = cls.of_preset("default" if preset == "custom" else preset, d)
         if config.get("stale_after_s", 0.0) is None:
             config["stale_after_s"] = math.inf
         try:

@@ -314,3 +314,48 @@ def leaderless_count(labels, leaders, n_components):
         if anchored[c]:
             free -= 1
     return free
+
+
+@_jit(types.UniTuple(types.float64[:, :], 2)(
+    types.float64[:, :], types.float64[:, :], types.float64[:], types.float64, types.float64[:],
+    types.float64[:], types.float64[:, :, :], types.float64[:, :, :], types.float64[:], types.float64[:],
+    types.float64[:], types.float64, types.float64))
+def fly_tracking_model(p, v, sample_s, until_s, uplink_s, sent_t, sent_p, sent_v, kp, kv, a_max, max_horizon_s,
+                       step_s):
+    """gcs.delay.fly_model's integration: each vehicle from sample_s[j] to until_s (capped at
+    max_horizon_s) in equal steps of at most step_s, semi-implicit Euler of
+    a = kv (v_sp + kp (p_sp - p) - v), |a| <= a_max (gains per vehicle), under the newest setpoint sent at or before
+    (step midpoint - uplink_s[j]); without one (NaN, or none that old) a = 0."""
+    n, m = p.shape[0], sent_t.shape[0]
+    out_p = p.copy()
+    out_v = v.copy()
+    for j in range(n):
+        t0 = sample_s[j]
+        if not math.isfinite(t0):
+            continue
+        h = min(max(until_s - t0, 0.0), max_horizon_s)
+        steps = max(1, int(math.ceil(h / step_s)))
+        dt = h / steps
+        up = uplink_s[j] if math.isfinite(uplink_s[j]) else 0.0
+        x, y, vx, vy = p[j, 0], p[j, 1], v[j, 0], v[j, 1]
+        for k in range(steps):
+            tau = t0 + (k + 0.5) * dt - up
+            best, best_t = -1, -math.inf
+            for q in range(m):
+                tq = sent_t[q]
+                if best_t < tq <= tau:
+                    best, best_t = q, tq
+            ax = ay = 0.0
+            if best >= 0 and math.isfinite(sent_p[best, j, 0]) and math.isfinite(sent_p[best, j, 1]):
+                ax = kv[j] * (sent_v[best, j, 0] + kp[j] * (sent_p[best, j, 0] - x) - vx)
+                ay = kv[j] * (sent_v[best, j, 1] + kp[j] * (sent_p[best, j, 1] - y) - vy)
+                norm = math.hypot(ax, ay)
+                if norm > a_max[j]:
+                    ax *= a_max[j] / norm
+                    ay *= a_max[j] / norm
+            vx += ax * dt
+            vy += ay * dt
+            x += vx * dt
+            y += vy * dt
+        out_p[j, 0], out_p[j, 1], out_v[j, 0], out_v[j, 1] = x, y, vx, vy
+    return out_p, out_v

@@ -1,7 +1,10 @@
 """A run's records: per-cycle metrics tables (CSV) and `summary.json`.
 
     metrics.csv    one row per vehicle per cycle: time, phase, position (common frame), generated
-                   target, error to r(t) + d_i0, neighbours, attitude, mode, telemetry age, link loss
+                   target, error to r(t) + d_i0, neighbours, attitude, mode, telemetry age (since it
+                   arrived), link loss, then the vehicle's clock as estimated from TIMESYNC
+                   (protocol/timesync.py): the sample's age since it was taken, the clock offset, the
+                   uplink and downlink latencies (empty until the first exchange)
     formation.csv  one row per cycle: r(t), formation RMS/max error, edges, components, algebraic
                    connectivity, minimum separation, edge additions/breaks, followers without target
 
@@ -9,7 +12,10 @@ summary.json fields (names are stable; scripts read them):
     scenario, law, clock, seed, duration_s, n_vehicles,
     vehicles: [{sysid, role, rms_error_m, final_error_m, max_tilt_deg, max_roll_deg, max_pitch_deg, rejoins,
                in_formation_s, left_formation: [{t_s, why}], rejoined_t_s, components: [{sysid, compid, type,
-               autopilot, address, first_heard_t_s, last_heard_t_s, heartbeats}]}],
+               autopilot, address, first_heard_t_s, last_heard_t_s, heartbeats}], link_timing {offset_ms,
+               rtt_min_ms, rtt_last_ms, uplink_ms, downlink_ms, exchanges, rejected} (protocol/timesync.py),
+               tracking_model {position_gain_1_s, velocity_gain_1_s, accel_max_m_s2, from_vehicle} (with
+               law.delay_compensation = "predict": the model its prediction flew, gcs/vehicle_model.py)}],
     formation {flown, verdict, phase_s, phase_completed, held_s, held_share, min_held_share,
                fleet_in_formation_s}: whether the run flew its formation (gcs/membership.py; times are
                formation-phase seconds), other_components: [...] (heard, of systems that are not vehicles),
@@ -41,12 +47,13 @@ import numpy as np
 
 VEHICLE_COLUMNS = ["t_s", "phase", "formation_t_s", "sysid", "role", "x_m", "y_m", "z_m", "target_x_m",
                    "target_y_m", "error_m", "n_neighbors", "neighbors", "roll_deg", "pitch_deg", "mode", "armed",
-                   "telemetry_age_s", "loss_ratio"]
+                   "telemetry_age_s", "loss_ratio", "sample_age_s", "clock_offset_ms", "uplink_ms", "downlink_ms"]
 CYCLE_COLUMNS = ["t_s", "phase", "formation_t_s", "r_x_m", "r_y_m", "rms_error_m", "max_error_m", "n_edges",
                  "n_components", "n_leaderless_components", "algebraic_connectivity", "min_separation_m",
                  "edges_added", "edges_broken", "n_without_target"]
 ROWS_PER_WRITE = 256  # table rows buffered before they go to the file (flush/close drain them)
 ATTITUDES_PER_PASS = 4096  # attitude samples buffered before the tilt maxima are brought up to date
+_NO_TIMING = ["", "", "", ""]  # the clock columns before the vehicle's first TIMESYNC answer
 _RAD2DEG = 180.0 / math.pi  # the factor np.degrees multiplies by: the same rounding
 
 
@@ -188,8 +195,8 @@ class RunRecorder:
         ft_out = _cell(_fmt(ft)) if ft is not None else ""
         t_out = _cell(_fmt(t_run))
         if heard:
-            self._vehicle_rows(station, t_out, phase, ft_out, heard, tracks, attitudes, cyc, metrics, formation,
-                               p, z, age)
+            self._vehicle_rows(station, now, t_out, phase, ft_out, heard, tracks, attitudes, cyc, metrics,
+                               formation, p, z, age)
         if metrics is not None:
             r = station.r_ne_m
             row = [t_out, phase, ft_out, _fmt(float(r[0])), _fmt(float(r[1])),
@@ -201,8 +208,8 @@ class RunRecorder:
             row = [t_out, phase, ft_out] + [""] * (len(CYCLE_COLUMNS) - 3)
         self._append("formation.csv", row)
 
-    def _vehicle_rows(self, station, t_out, phase, ft_out, heard, tracks, attitudes, cyc, metrics, formation,
-                      p, z, age) -> None:
+    def _vehicle_rows(self, station, now, t_out, phase, ft_out, heard, tracks, attitudes, cyc, metrics,
+                      formation, p, z, age) -> None:
         """metrics.csv rows of the vehicles heard: the cells as `_fmt` makes them, from Python floats
         (one tolist() per quantity; the table has a row per vehicle per cycle)."""
         sysids = station.sysids
@@ -220,12 +227,18 @@ class RunRecorder:
             roll, pitch = roll * _RAD2DEG, pitch * _RAD2DEG
             tx, ty = (_num(targets[k][0]), _num(targets[k][1])) if targets is not None else ("", "")
             stats = track.link_stats()
+            clock, taken_s = track.clock, track.position_taken_s()
+            if taken_s is not None:
+                timing = [_num(now - taken_s, 4), _num(clock.offset_s * 1e3, 3), _num(clock.uplink_s * 1e3, 3),
+                          _num(clock.downlink_s * 1e3, 3)]
+            else:
+                timing = _NO_TIMING
             rows.append([
                 t_out, phase, ft_out, sysids[k], "leader" if leaders[k] else "follower",
                 _num(x), _num(y), _num(zk), tx, ty, _num(errors[k]) if errors is not None else "",
                 n_neighbors[k] if n_neighbors is not None else "", neighbors[k] if neighbors is not None else "",
                 _num(roll, 3), _num(pitch, 3), track.mode, int(track.armed), _num(a, 3),
-                _fmt(stats.loss_ratio) if stats else ""])
+                _fmt(stats.loss_ratio) if stats else "", *timing])
         if len(rows) >= ROWS_PER_WRITE:
             self._drain()
 
@@ -318,6 +331,7 @@ class RunRecorder:
                 "rejoins": station.mission.vehicles[v.sysid].rejoins,
                 **station.membership.vehicle_report(k),
                 "components": _components(station.fleet.vehicles.get(v.sysid), t0),
+                **_timing(station, v.sysid),
             })
         convergence = self._converged_at_s if self._cycles_in_formation else None
         sent = (self.setpoints_at_formation_end or 0) - (self.setpoints_at_formation_start or 0)
@@ -355,6 +369,17 @@ class RunRecorder:
             "warnings": list(s.warnings),
             "duplicate_sysids": {str(k): list(v) for k, v in getattr(station.fleet, "duplicate_sysids", {}).items()},
         }
+
+
+def _timing(station, sysid: int) -> dict:
+    """The vehicle's clock and link latencies as estimated (`link_timing`), and with delay
+    compensation the tracking model its prediction flew (`tracking_model`)."""
+    track = station.fleet.vehicles.get(sysid)
+    out = {"link_timing": track.clock.as_dict() if track is not None else None}
+    models = getattr(station, "vehicle_models", None)
+    if models is not None:
+        out["tracking_model"] = models.report(sysid)
+    return out
 
 
 def _components(track, t0_s: float) -> list[dict]:

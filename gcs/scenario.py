@@ -4,7 +4,7 @@
     duration_s = 180
     altitude_m = 5.0
     seed = 1
-    [law]                 # gcs.formation.LawParams: preset = "default" | "paper", then overrides
+    [law]                 # gcs.formation.LawParams: preset = "default" | "paper" | "delay_aware", then overrides
     sensing_range_m = 3.0
     [reference]           # gcs.references.from_config: type = "circle" | "line" | ...
     type = "circle"
@@ -18,7 +18,8 @@
     biases_ne_m = [[0, 3], [-3, 0], [0, -3], [3, 0]]
     [rates]               # setpoint_hz (default 20, > 2), position_hz (50), attitude_hz (10)
     [mission]             # autopilot, timeouts, yaw; components = ["camera", "companion"] on every
-                          # simulated vehicle (also "gimbal")
+                          # simulated vehicle (also "gimbal"); clock_spread_s, clock_drift_ppm: the
+                          # simulated vehicles' own clocks (boot instants, crystal drift)
     [links.default]       # protocol.faults shorthand/chain, plus uplink/downlink overrides
     [links.vehicle.2]     # per vehicle (by sysid), on top of links.default
     [vehicle_params]      # autopilot parameters for the simulated vehicles, e.g. COM_OF_LOSS_T = 1.0
@@ -159,6 +160,11 @@ class MissionSpec:
     components: tuple[str, ...] = ()
     """Other MAVLink components on every simulated vehicle ('camera', 'gimbal', 'companion'), each with
     its own HEARTBEAT under the vehicle's sysid, as real vehicles carry them."""
+    clock_spread_s: float = 0.0
+    """Simulated vehicles booted up to this long before the run (each its own time_boot_ms and TIMESYNC
+    clock, drawn from the seed), as no two real vehicles boot together."""
+    clock_drift_ppm: float = 0.0
+    """Each simulated vehicle's clock runs fast or slow by up to this many parts per million."""
 
 
 @dataclass(frozen=True)
@@ -358,7 +364,9 @@ def from_dict(data: Mapping[str, Any], default_name: str = "scenario", base_dir:
                           takeoff_timeout_s=mission_t.number("takeoff_timeout_s", 40.0, min_value=0.0, exclusive_min=True),
                           land_timeout_s=mission_t.number("land_timeout_s", 60.0, min_value=0.0, exclusive_min=True),
                           yaw_rad=mission_t.number("yaw_rad", 0.0, min_value=-math.pi, max_value=math.pi),
-                          components=_components(mission_t.get("components", []), mission_t.path("components")))
+                          components=_components(mission_t.get("components", []), mission_t.path("components")),
+                          clock_spread_s=mission_t.number("clock_spread_s", 0.0, min_value=0.0, max_value=86_400.0),
+                          clock_drift_ppm=mission_t.number("clock_drift_ppm", 0.0, min_value=0.0, max_value=1000.0))
     mission_t.done()
     metrics_t = top.table("metrics")
     metrics = MetricsSpec(steady_window_s=metrics_t.number("steady_window_s", 60.0, min_value=0.0, exclusive_min=True),

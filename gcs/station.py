@@ -11,6 +11,7 @@ Each cycle, in this order:
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Callable
 
@@ -19,12 +20,15 @@ import numpy as np
 from protocol.codec import mavlink
 from protocol.ticktiming import TickStats
 
+from . import delay
 from . import formation as law
+from . import graph_metrics
 from .failover import Failover
 from .fleet import Fleet
 from .membership import FormationMembership
 from .mission import HEARTBEAT_STALE_S, STREAMING_PHASES, Mission, streams_setpoints
 from .scenario import Scenario
+from .vehicle_model import VehicleModels
 
 TIMESYNC_PERIOD_S = 1.0  # round-trip latency probe to every vehicle
 MASK_POSITION = 0x0DF8
@@ -60,6 +64,13 @@ class GroundStation:
         self._start_s = None
         self._running = False
         self._last_timesync_s = -math.inf
+        # What "predict" flies its vehicle models under (gcs/delay.py); None for the other laws.
+        self._sent = (delay.SetpointHistory(scenario.n, scenario.law.max_prediction_s + 1.0, self.period_s)
+                      if scenario.law.delay_compensation == "predict" else None)
+        self.vehicle_models: VehicleModels | None = None
+        if self._sent is not None:
+            self.vehicle_models = VehicleModels()
+            fleet.on_param_value = self.vehicle_models.heard
 
     # ------------------------------------------------------------------ running
     def start(self) -> None:
@@ -100,6 +111,8 @@ class GroundStation:
             self.recorder.cycle(self, now, p, z, age)
         for hook in self.on_cycle:
             hook(self, now)
+        if self.vehicle_models is not None:
+            self._ask_models(now)
         if now - self._last_timesync_s >= TIMESYNC_PERIOD_S:
             # Last, so that the answer is not kept waiting by our own logging and drawing.
             self._send_timesync(self.scheduler.time())
@@ -120,9 +133,12 @@ class GroundStation:
         flying = np.fromiter([participating(sysid, vehicles.get(sysid)) for sysid in self.sysids], bool,
                              len(self.sysids))
         self._note_membership(t, flying, age)
-        cycle = law.formation_step(p, v, d, self.leaders, r, r_dot, self.scenario.law,
-                                   previous_adjacency=self.adjacency, ages_s=age, bias_rates_ne_m_s=d_dot,
-                                   valid=flying)
+        if self.scenario.law.delay_compensation == "predict":
+            cycle = self._predicted_cycle(t, p, v, d, flying)
+        else:
+            cycle = law.formation_step(p, v, d, self.leaders, r, r_dot, self.scenario.law,
+                                       previous_adjacency=self.adjacency, ages_s=age, bias_rates_ne_m_s=d_dot,
+                                       valid=flying)
         if cycle.metrics is not None:
             self.failover.note_rms(t, cycle.metrics.rms_error_m, self.scenario.metrics.converged_m)
         self.adjacency = cycle.adjacency
@@ -140,6 +156,31 @@ class GroundStation:
         self.targets_common[unset] = p[unset]
         self.target_vel[~has] = 0.0
 
+    def _predicted_cycle(self, t: float, p, v, d, flying) -> law.FormationCycle:
+        """The law on positions predicted to the instant its setpoints act (gcs/delay.py); the cycle's
+        metrics are those of the positions as measured, against r(t) now, as for every other law."""
+        params = self.scenario.law
+        now = self.scheduler.time()
+        ages, horizons = self.fleet.timing(self.sysids, now)
+        uplinks = horizons - ages
+        usable = flying & np.isfinite(ages)
+        common = delay.common_uplink_s(uplinks, usable)
+        lead = common + 0.5 * self.period_s
+        r_act, r_dot_act = self.reference.at(t + lead)
+        d_act, d_dot_act = self.biases.at(t + lead)
+        models = [self.vehicle_models.model(sysid) for sysid in self.sysids]
+        predicted, v_predicted = delay.fly_model(p, v, now - ages, now + lead, uplinks, self._sent, models,
+                                                 params.max_prediction_s)
+        cycle = law.formation_step(predicted, v_predicted, d_act, self.leaders, r_act, r_dot_act, params,
+                                   previous_adjacency=self.adjacency, ages_s=ages, bias_rates_ne_m_s=d_dot_act,
+                                   valid=flying, with_metrics=False)
+        targets = cycle.targets
+        shifted = delay.own_instant_shift(targets.p_target_ne_m, targets.v_target_ne_m_s, uplinks, common,
+                                          params.max_prediction_s)
+        metrics = graph_metrics.cycle_metrics(p, d, self.leaders, self.r_ne_m, cycle.adjacency, targets.has_target,
+                                              previous_adjacency=self.adjacency, valid=cycle.valid)
+        return dataclasses.replace(cycle, targets=dataclasses.replace(targets, p_target_ne_m=shifted), metrics=metrics)
+
     def _note_membership(self, t_formation_s: float, flying: np.ndarray, age: np.ndarray) -> None:
         """Who flies the formation this cycle: flying it (ready, armed, OFFBOARD/GUIDED, as its last
         HEARTBEAT says, and that one recent) with fresh telemetry."""
@@ -153,6 +194,15 @@ class GroundStation:
         self.membership.update(t_formation_s, in_formation,
                                lambda k: mission.why_out(sysids[k], vehicles.get(sysids[k]), now))
 
+    def _ask_models(self, now: float) -> None:
+        """The predictor's gains from every vehicle heard (gcs/vehicle_model.py)."""
+        for sysid in self.sysids:
+            track = self.fleet.vehicles.get(sysid)
+            runner = self.runner_of(track) if track is not None else None
+            if runner is not None:
+                for msg in self.vehicle_models.requests(track, now):
+                    runner.send(msg, sysid)
+
     def _send_timesync(self, now: float) -> None:
         """TIMESYNC requests (tc1 = 0, ts1 = our clock): the answers give each link's round trip."""
         self._last_timesync_s = now
@@ -160,6 +210,7 @@ class GroundStation:
         # shared link (many vehicles behind one address) one request per sysid would be answered
         # N times each, N^2 replies a second; so one request per link and address.
         asked = set()
+        ts1_ns = int(now * 1e9)
         for sysid in self.sysids:
             track = self.fleet.vehicles.get(sysid)
             runner = self.runner_of(track) if track is not None else None
@@ -167,8 +218,10 @@ class GroundStation:
                 continue
             key = (id(runner), runner.endpoint.address_of(sysid))
             if key not in asked:
+                if not asked:
+                    self.fleet.timesync_sent(ts1_ns, now)
                 asked.add(key)
-                runner.send(mavlink.MAVLink_timesync_message(0, int(now * 1e9)), sysid)
+                runner.send(mavlink.MAVLink_timesync_message(0, ts1_ns), sysid)
 
     def _send_setpoints(self, now: float) -> None:
         mission = self.mission
@@ -182,6 +235,9 @@ class GroundStation:
         formation = mission.phase == "formation"
         targets = self.targets_common.tolist() if formation else None
         velocities = self.target_vel.tolist() if formation and feedforward else None
+        sent = self._sent
+        if sent is not None:
+            sent_p, sent_v = np.full((len(self.sysids), 2), np.nan), np.zeros((len(self.sysids), 2))
         down_m = -self.scenario.altitude_m
         isfinite, vehicles, missions, runner_of = math.isfinite, self.fleet.vehicles, mission.vehicles, self.runner_of
         message, frame = mavlink.MAVLink_set_position_target_local_ned_message, mavlink.MAV_FRAME_LOCAL_NED
@@ -209,3 +265,8 @@ class GroundStation:
             runner.send(message(t_ms, sysid, track.component_id, frame, mask, x, y, down_m - oz, vx, vy, 0.0, 0.0, 0.0, 0.0, yaw, 0.0),
                         sysid)
             self.setpoints_sent += 1
+            if sent is not None:
+                sent_p[k] = (x + ox, y + oy)
+                sent_v[k] = (vx, vy)
+        if sent is not None:
+            sent.record(now, sent_p, sent_v)

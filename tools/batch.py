@@ -89,6 +89,8 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
                                       signing_key=key if vehicle_signing_key is SCENARIO_KEY else vehicle_signing_key,
                                       allow_unsigned=scenario.signing.allow_unsigned,
                                       components=scenario.mission.components, codec=codec,
+                                      clock_spread_s=scenario.mission.clock_spread_s,
+                                      clock_drift_ppm=scenario.mission.clock_drift_ppm, clock_seed=scenario.seed,
                                       **(host_config or {})), sched, DEFAULT_EPOCH_S)
         host.attach_virtual(net, HOST, HOST)
         offsets = {v.sysid: spawns[k] for k, v in enumerate(scenario.vehicles)} if spawn_offsets else None

@@ -85,6 +85,9 @@ def _vehicle_command(scenario: Scenario) -> list[str]:
         cmd += ["--param", f"{name}={value}"]
     if scenario.mission.components:
         cmd += ["--components", ",".join(scenario.mission.components)]
+    if scenario.mission.clock_spread_s or scenario.mission.clock_drift_ppm:
+        cmd += ["--clock-spread", repr(scenario.mission.clock_spread_s), "--clock-drift",
+                repr(scenario.mission.clock_drift_ppm), "--clock-seed", str(scenario.seed)]
     if scenario.signing.enabled:
         cmd += ["--signing-key", scenario.signing.key_file]
         for name in scenario.signing.allow_unsigned:

@@ -149,6 +149,14 @@ class ArduPilotProfile(ProfileBase):
     def disarmed_text(self, reason: str) -> str:
         return "Disarming motors"
 
+    def gain_param_names(self) -> dict[str, str]:
+        """PX4's names for the gains, but ArduCopter's own for the horizontal position loop
+        (AC_PosControl: PSC_POSXY_P, PSC_VELXY_P), which a ground station reads."""
+        names = super().gain_param_names()
+        for px4, ardupilot in (("MPC_XY_P", "PSC_POSXY_P"), ("MPC_XY_VEL_P_ACC", "PSC_VELXY_P")):
+            names[ardupilot] = names.pop(px4)
+        return names
+
     def default_rates_hz(self) -> dict[int, float]:
         return {mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0}  # every SRx_ rate is 0 on Copter
 
@@ -156,7 +164,7 @@ class ArduPilotProfile(ProfileBase):
         self.ap.ep.register_stream(mavlink.MAVLINK_MSG_ID_TIMESYNC, self._timesync_request, TIMESYNC_REQUEST_S, now)
 
     def _timesync_request(self, now: float):
-        return mavlink.MAVLink_timesync_message(0, int(now * 1e9))
+        return mavlink.MAVLink_timesync_message(0, int(self.ap.since_boot_s(now) * 1e9))
 
     def _push_home(self, now: float) -> None:
         ap = self.ap

@@ -62,13 +62,17 @@ class Autopilot:
 
     def __init__(self, index: int, fleet, endpoint: Endpoint, clock: Clock, profile_cls,
                  geo_origin: GeoOrigin = GeoOrigin(), param_overrides: dict[str, float] | None = None,
-                 state_rows: StateRows | None = None) -> None:
+                 state_rows: StateRows | None = None, vehicle_clock: tuple[float, float] = (0.0, 0.0)) -> None:
         self.i = index
         self.fleet = fleet
         self._state_rows = state_rows if state_rows is not None else StateRows(fleet.state)
         self.ep = endpoint
         self.clock = clock
         self.boot_s = clock.time()
+        # Its own clock (time_boot_ms, TIMESYNC): booted `booted_before_s` earlier, drifting by `drift_ppm`.
+        booted_before_s, drift_ppm = vehicle_clock
+        self._clock_zero_s = self.boot_s - booted_before_s
+        self._clock_rate = 1.0 + drift_ppm * 1e-6
         # Geodetic origin of this vehicle's local frame: where it was spawned (its EKF origin).
         north, east, down = (float(v) for v in fleet.spawn_ned[index])
         self._spawn_ned = (north, east, down)  # the local frame's origin, fixed like `origin`
@@ -129,8 +133,12 @@ class Autopilot:
     def now(self) -> float:
         return self.clock.time()
 
+    def since_boot_s(self, now: float) -> float:
+        """Its own clock at scheduler time `now` (what PX4's hrt_absolute_time() is to PX4)."""
+        return (now - self._clock_zero_s) * self._clock_rate
+
     def time_boot_ms(self, now: float) -> int:
-        return int((now - self.boot_s) * 1000) & 0xFFFFFFFF
+        return int(self.since_boot_s(now) * 1000) & 0xFFFFFFFF
 
     def _send(self, msg, target_system: int | None = None) -> None:
         self.ep.send(msg, target_system)
@@ -349,8 +357,8 @@ class Autopilot:
                                                            m.get_srcComponent()), src)
 
     def _on_timesync(self, m) -> None:
-        if m.tc1 == 0:  # a request: answer with our clock, echoing theirs
-            now_ns = int(self.now() * 1e9)
+        if m.tc1 == 0:  # a request: answer with our clock since boot (PX4's and ArduPilot's), echoing theirs
+            now_ns = int(self.since_boot_s(self.now()) * 1e9)
             self._send(mavlink.MAVLink_timesync_message(now_ns, m.ts1), m.get_srcSystem())
 
     def _on_request_data_stream(self, m) -> None:
@@ -416,12 +424,12 @@ class Autopilot:
 
     def attitude(self, now: float):
         s = self._state_row()
-        return _ATTITUDE(int((now - self.boot_s) * 1000) & 0xFFFFFFFF, s[6], s[7], s[8], s[9], s[10], s[11])
+        return _ATTITUDE(self.time_boot_ms(now), s[6], s[7], s[8], s[9], s[10], s[11])
 
     def local_position_ned(self, now: float):
         s = self._state_row()
         n0, e0, d0 = self._spawn_ned
-        return _LOCAL_POSITION_NED(int((now - self.boot_s) * 1000) & 0xFFFFFFFF, s[0] - n0, s[1] - e0, s[2] - d0,
+        return _LOCAL_POSITION_NED(self.time_boot_ms(now), s[0] - n0, s[1] - e0, s[2] - d0,
                                    s[3], s[4], s[5])
 
     def global_position_int(self, now: float):
@@ -430,20 +438,20 @@ class Autopilot:
         x, y, z = s[0] - n0, s[1] - e0, s[2] - d0
         lat, lon, alt = self.origin.to_geodetic(x, y, z)
         hdg = round(math.degrees(s[8]) * 100) % 36000
-        return _GLOBAL_POSITION_INT(int((now - self.boot_s) * 1000) & 0xFFFFFFFF, round(lat * 1e7), round(lon * 1e7),
+        return _GLOBAL_POSITION_INT(self.time_boot_ms(now), round(lat * 1e7), round(lon * 1e7),
                                     round(alt * 1000), round(-z * 1000), _cm(s[3]), _cm(s[4]), _cm(s[5]), hdg)
 
     def home_position(self, now: float):
         o = self.origin
         return mavlink.MAVLink_home_position_message(
             int(round(o.lat_deg * 1e7)), int(round(o.lon_deg * 1e7)), int(round(o.alt_amsl_m * 1000)),
-            0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int((now - self.boot_s) * 1e6))
+            0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(self.since_boot_s(now) * 1e6))
 
     def gps_global_origin(self, now: float):
         o = self.origin
         return mavlink.MAVLink_gps_global_origin_message(int(round(o.lat_deg * 1e7)), int(round(o.lon_deg * 1e7)),
                                                          int(round(o.alt_amsl_m * 1000)),
-                                                         int((now - self.boot_s) * 1e6))
+                                                         int(self.since_boot_s(now) * 1e6))
 
     def extended_sys_state(self, now: float):
         return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED,
@@ -469,7 +477,7 @@ class Autopilot:
             if not math.isfinite(v):  # unused (NaN): flagged ignored, sent as 0
                 mask |= 1 << bit
                 values[bit] = 0.0
-        return _POSITION_TARGET_LOCAL_NED(int((now - self.boot_s) * 1000) & 0xFFFFFFFF, mavlink.MAV_FRAME_LOCAL_NED,
+        return _POSITION_TARGET_LOCAL_NED(self.time_boot_ms(now), mavlink.MAV_FRAME_LOCAL_NED,
                                           mask, *values, float(f.sp_yaw_rad[i]), 0.0)
 
     def autopilot_version(self, now: float):

@@ -122,6 +122,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--components", type=parse_components, default=(), metavar="KIND,...",
                     help=f"other MAVLink components on every vehicle, forwarded over its link with their own "
                          f"HEARTBEATs ({', '.join(f'{k}: {v.description}' for k, v in KINDS.items())})")
+    ap.add_argument("--clock-spread", type=float, default=0.0, metavar="S",
+                    help="each vehicle booted up to S seconds before this host started (its time_boot_ms and "
+                         "TIMESYNC clock), drawn per vehicle (default 0)")
+    ap.add_argument("--clock-drift", type=float, default=0.0, metavar="PPM",
+                    help="each vehicle's clock runs fast or slow by up to PPM parts per million (default 0)")
+    ap.add_argument("--clock-seed", type=int, default=0, help="seed of the clocks' draws (default 0)")
     ap.add_argument("--duration", type=float, help="stop after this many seconds (default: run until Ctrl-C)")
     eventloop.add_argument(ap)
     ap.add_argument("--lifeline-fd", type=int, metavar="FD",
@@ -153,7 +159,8 @@ async def run(args) -> int:
                         rates_hz=dict(args.rate),
                         signing_key=load_key_file(args.signing_key) if args.signing_key else None,
                         allow_unsigned=tuple(args.allow_unsigned or DEFAULT_ALLOW_UNSIGNED),
-                        components=args.components)
+                        components=args.components, clock_spread_s=args.clock_spread,
+                        clock_drift_ppm=args.clock_drift, clock_seed=args.clock_seed)
     host = VehicleHost(config, loop, epoch_unix_s=time.time() - loop.time())
     links = []
     try:

@@ -77,6 +77,14 @@ class HostConfig:
     forwarded over the vehicle's link."""
     codec: str = "fast"
     """The vehicles' MAVLink codec choice (protocol.endpoint.EndpointConfig.codec)."""
+    clock_spread_s: float = 0.0
+    """Each vehicle booted up to this long before the host started (its time_boot_ms and TIMESYNC
+    clock read that much more), drawn per vehicle index from `clock_seed`: no two real vehicles
+    share a boot instant, and the ground station must estimate each offset (protocol/timesync.py)."""
+    clock_drift_ppm: float = 0.0
+    """Each vehicle's crystal runs fast or slow by up to this many parts per million (drawn likewise)."""
+    clock_seed: int = 0
+    """Seeds the clocks' draws (with the vehicle index: the same vehicle gets the same clock on any host)."""
 
     def __post_init__(self) -> None:
         if self.count < 1:
@@ -98,6 +106,17 @@ class HostConfig:
         message_ids(self.allow_unsigned, "allow_unsigned")
         parse_kinds(self.components)
         decimation(self.physics_rate_hz, self.control_rate_hz, "control_rate_hz")
+        if not (0.0 <= self.clock_spread_s <= 86_400.0):
+            raise ValueError(f"clock_spread_s must be 0..86400 s, got {self.clock_spread_s!r}")
+        if not (0.0 <= self.clock_drift_ppm <= 1000.0):
+            raise ValueError(f"clock_drift_ppm must be 0..1000, got {self.clock_drift_ppm!r}")
+
+    def vehicle_clock(self, index: int) -> tuple[float, float]:
+        """(seconds booted before the host started, drift in ppm) of vehicle `index`: (0, 0) unless set."""
+        if self.clock_spread_s == 0.0 and self.clock_drift_ppm == 0.0:
+            return 0.0, 0.0
+        rng = np.random.default_rng([self.clock_seed, index])
+        return float(rng.uniform(0.0, self.clock_spread_s)), float(rng.uniform(-1.0, 1.0) * self.clock_drift_ppm)
 
 
 class VehicleHost:
@@ -127,7 +146,8 @@ class VehicleHost:
                                          autopilot=profile.mav_autopilot,
                                          signing=self.signing.link() if self.signing else None,
                                          codec=config.codec), now)
-            ap = Autopilot(k, self.fleet, ep, scheduler, profile, config.geo_origin, config.params, self.state_rows)
+            ap = Autopilot(k, self.fleet, ep, scheduler, profile, config.geo_origin, config.params, self.state_rows,
+                           config.vehicle_clock(index))
             ap.profile.update_period_s = 1.0 / config.control_rate_hz
             for name, hz in config.rates_hz.items():
                 ep.set_message_interval(getattr(mavlink, f"MAVLINK_MSG_ID_{name}"), 1e6 / hz if hz > 0 else -1, now)

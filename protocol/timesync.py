@@ -1,0 +1,126 @@
+"""A remote system's clock and its link's latencies, from TIMESYNC exchanges and timestamped messages.
+
+A TIMESYNC exchange (PX4 `mavlink_timesync.cpp`, ArduPilot `GCS_Common.cpp`): we send tc1 = 0,
+ts1 = our clock; the vehicle answers tc1 = its clock since boot (ns), ts1 echoed. With
+
+    t1  our clock when the request left,  t2  its clock when it answered,  t3  our clock on the answer
+
+and the true offset θ (its clock - ours), uplink latency u and downlink latency δ:
+
+    t2 - t1 = u + θ        t3 - t2 = δ - θ        t3 - t1 = u + δ (the round trip)
+
+Three observations of four unknowns less one: u + δ is known, θ + u is known, but θ and the
+split of the round trip into u and δ are not. The usual assumption (NTP's, PX4's) is a symmetric
+link, θ̂ = t2 - (t1 + t3) / 2, which is off by (u - δ) / 2 on an asymmetric one; the estimated
+uplink and downlink are then both (u + δ) / 2. What that cannot spoil: the time from a sample's
+stamp on the vehicle to the moment a command sent now acts there, age + u = now - stamp + (θ + u),
+is observed directly (`horizon_s`), whatever the asymmetry.
+
+The filter, robust to jitter and loss: the offset comes from the exchange with the shortest round
+trip among the recent ones (least queueing, so least asymmetric by chance; NTP's clock filter),
+and θ + u is their median (the latency a command typically meets, not the luckiest one). The
+window is short enough that a crystal's drift (tens of ppm) moves the offset by well under a
+millisecond within it. Everything takes times as arguments: no clock is read here.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+WINDOW_S = 20.0  # exchanges older than this are forgotten (drift: 50 ppm x 20 s = 1 ms)
+MAX_EXCHANGES = 32
+MAX_RTT_S = 10.0  # an "answer" this late (or from the future) is not one: a stray or replayed frame
+DOWNLINK_SMOOTHING = 0.05  # weight of each new sample in the running mean of the downlink latency
+
+
+@dataclass(frozen=True, slots=True)
+class Exchange:
+    sent_s: float  # t1, our clock
+    remote_s: float  # t2, its clock
+    received_s: float  # t3, our clock
+
+    @property
+    def rtt_s(self) -> float:
+        return self.received_s - self.sent_s
+
+    @property
+    def forward_s(self) -> float:
+        """t2 - t1 = uplink latency + offset."""
+        return self.remote_s - self.sent_s
+
+
+class ClockEstimator:
+    """One remote clock as seen from ours. `offset_s` is None until the first exchange."""
+
+    def __init__(self, window_s: float = WINDOW_S, max_exchanges: int = MAX_EXCHANGES) -> None:
+        self.window_s = window_s
+        self._exchanges: deque[Exchange] = deque(maxlen=max_exchanges)
+        self.rejected = 0  # answers that cannot be ours (negative or absurd round trip)
+        self.offset_s: float | None = None
+        self.rtt_min_s = math.nan
+        self.rtt_last_s = math.nan
+        self._forward_median_s = math.nan
+        self._down_raw_mean_s: float | None = None  # running mean of (received - remote stamp) = δ - θ
+
+    @property
+    def exchanges(self) -> int:
+        return len(self._exchanges)
+
+    def add_exchange(self, sent_s: float, remote_s: float, received_s: float) -> bool:
+        """One answered request. False (and counted) if it cannot be an answer to it."""
+        rtt = received_s - sent_s
+        if not (0.0 <= rtt <= MAX_RTT_S) or not math.isfinite(remote_s):
+            self.rejected += 1
+            return False
+        exchanges = self._exchanges
+        exchanges.append(Exchange(sent_s, remote_s, received_s))
+        while exchanges and exchanges[0].received_s < received_s - self.window_s:
+            exchanges.popleft()
+        best = min(exchanges, key=_rtt)
+        self.offset_s = best.remote_s - 0.5 * (best.sent_s + best.received_s)
+        self.rtt_min_s = best.rtt_s
+        self.rtt_last_s = rtt
+        forwards = sorted(e.forward_s for e in exchanges)
+        mid = len(forwards) // 2
+        self._forward_median_s = forwards[mid] if len(forwards) % 2 else 0.5 * (forwards[mid - 1] + forwards[mid])
+        return True
+
+    def add_stamp(self, remote_s: float, received_s: float) -> None:
+        """A message stamped `remote_s` by the remote clock arrived at `received_s` (ours)."""
+        raw = received_s - remote_s
+        mean = self._down_raw_mean_s
+        self._down_raw_mean_s = raw if mean is None else mean + DOWNLINK_SMOOTHING * (raw - mean)
+
+    def to_local(self, remote_s: float) -> float:
+        """A remote clock reading on our clock (NaN before the first exchange)."""
+        return remote_s - self.offset_s if self.offset_s is not None else math.nan
+
+    @property
+    def uplink_s(self) -> float:
+        """Typical latency of what we send, under the symmetric assumption (NaN if unknown)."""
+        return self._forward_median_s - self.offset_s if self.offset_s is not None else math.nan
+
+    @property
+    def downlink_s(self) -> float:
+        """Mean latency of what it sends (from `add_stamp`), under the same assumption."""
+        if self.offset_s is None or self._down_raw_mean_s is None:
+            return math.nan
+        return self._down_raw_mean_s + self.offset_s
+
+    def horizon_s(self, remote_stamp_s: float, now_s: float) -> float:
+        """From a sample stamped `remote_stamp_s` on the remote clock to the moment a command sent at
+        `now_s` typically takes effect there: age + uplink, free of the link's asymmetry."""
+        return now_s - remote_stamp_s + self._forward_median_s
+
+    def as_dict(self) -> dict:
+        """Rounded milliseconds for reports; None where unknown."""
+        def ms(value) -> float | None:
+            return round(value * 1e3, 3) if value is not None and math.isfinite(value) else None
+        return {"offset_ms": ms(self.offset_s), "rtt_min_ms": ms(self.rtt_min_s), "rtt_last_ms": ms(self.rtt_last_s),
+                "uplink_ms": ms(self.uplink_s), "downlink_ms": ms(self.downlink_s), "exchanges": self.exchanges,
+                "rejected": self.rejected}
+
+
+def _rtt(e: Exchange) -> float:
+    return e.rtt_s
