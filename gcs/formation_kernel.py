@@ -316,6 +316,21 @@ def leaderless_count(labels, leaders, n_components):
     return free
 
 
+@_jit(types.UniTuple(types.float64, 2)(types.float64, types.float64, types.float64, types.float64, types.float64,
+                                       types.float64, types.float64, types.float64, types.float64, types.float64))
+def _tracking_accel(x, y, vx, vy, px, py, fx, fy, kp, kv):
+    """a = kv (v_ff + kp (p_sp - p) - v), before its limit."""
+    return kv * (fx + kp * (px - x) - vx), kv * (fy + kp * (py - y) - vy)
+
+
+@_jit(types.UniTuple(types.float64, 2)(types.float64, types.float64, types.float64))
+def _limited(ax, ay, a_max):
+    norm = math.hypot(ax, ay)
+    if norm > a_max:
+        return ax * a_max / norm, ay * a_max / norm
+    return ax, ay
+
+
 @_jit(types.UniTuple(types.float64[:, :], 2)(
     types.float64[:, :], types.float64[:, :], types.float64[:], types.float64, types.float64[:],
     types.float64[:], types.float64[:, :, :], types.float64[:, :, :], types.float64[:], types.float64[:],
@@ -323,9 +338,10 @@ def leaderless_count(labels, leaders, n_components):
 def fly_tracking_model(p, v, sample_s, until_s, uplink_s, sent_t, sent_p, sent_v, kp, kv, a_max, max_horizon_s,
                        step_s):
     """gcs.delay.fly_model's integration: each vehicle from sample_s[j] to until_s (capped at
-    max_horizon_s) in equal steps of at most step_s, semi-implicit Euler of
-    a = kv (v_sp + kp (p_sp - p) - v), |a| <= a_max (gains per vehicle), under the newest setpoint sent at or before
-    (step midpoint - uplink_s[j]); without one (NaN, or none that old) a = 0."""
+    max_horizon_s) in equal steps of at most step_s, classic Runge-Kutta (4th order) of
+    p' = v, v' = a = kv (v_sp + kp (p_sp - p) - v) with |a| <= a_max (gains per vehicle), under the
+    newest setpoint sent at or before (step midpoint - uplink_s[j]), held over the step; without one
+    (NaN, or none that old) a = 0."""
     n, m = p.shape[0], sent_t.shape[0]
     out_p = p.copy()
     out_v = v.copy()
@@ -337,6 +353,7 @@ def fly_tracking_model(p, v, sample_s, until_s, uplink_s, sent_t, sent_p, sent_v
         steps = max(1, int(math.ceil(h / step_s)))
         dt = h / steps
         up = uplink_s[j] if math.isfinite(uplink_s[j]) else 0.0
+        kpj, kvj, amax = kp[j], kv[j], a_max[j]
         x, y, vx, vy = p[j, 0], p[j, 1], v[j, 0], v[j, 1]
         for k in range(steps):
             tau = t0 + (k + 0.5) * dt - up
@@ -345,17 +362,22 @@ def fly_tracking_model(p, v, sample_s, until_s, uplink_s, sent_t, sent_p, sent_v
                 tq = sent_t[q]
                 if best_t < tq <= tau:
                     best, best_t = q, tq
-            ax = ay = 0.0
-            if best >= 0 and math.isfinite(sent_p[best, j, 0]) and math.isfinite(sent_p[best, j, 1]):
-                ax = kv[j] * (sent_v[best, j, 0] + kp[j] * (sent_p[best, j, 0] - x) - vx)
-                ay = kv[j] * (sent_v[best, j, 1] + kp[j] * (sent_p[best, j, 1] - y) - vy)
-                norm = math.hypot(ax, ay)
-                if norm > a_max[j]:
-                    ax *= a_max[j] / norm
-                    ay *= a_max[j] / norm
-            vx += ax * dt
-            vy += ay * dt
-            x += vx * dt
-            y += vy * dt
+            if best < 0 or not (math.isfinite(sent_p[best, j, 0]) and math.isfinite(sent_p[best, j, 1])):
+                x += vx * dt  # nothing acts on it: it coasts
+                y += vy * dt
+                continue
+            px, py, fx, fy = sent_p[best, j, 0], sent_p[best, j, 1], sent_v[best, j, 0], sent_v[best, j, 1]
+            a1x, a1y = _limited(*_tracking_accel(x, y, vx, vy, px, py, fx, fy, kpj, kvj), amax)
+            h2 = 0.5 * dt
+            x2, y2, vx2, vy2 = x + h2 * vx, y + h2 * vy, vx + h2 * a1x, vy + h2 * a1y
+            a2x, a2y = _limited(*_tracking_accel(x2, y2, vx2, vy2, px, py, fx, fy, kpj, kvj), amax)
+            x3, y3, vx3, vy3 = x + h2 * vx2, y + h2 * vy2, vx + h2 * a2x, vy + h2 * a2y
+            a3x, a3y = _limited(*_tracking_accel(x3, y3, vx3, vy3, px, py, fx, fy, kpj, kvj), amax)
+            x4, y4, vx4, vy4 = x + dt * vx3, y + dt * vy3, vx + dt * a3x, vy + dt * a3y
+            a4x, a4y = _limited(*_tracking_accel(x4, y4, vx4, vy4, px, py, fx, fy, kpj, kvj), amax)
+            x += dt / 6.0 * (vx + 2.0 * vx2 + 2.0 * vx3 + vx4)
+            y += dt / 6.0 * (vy + 2.0 * vy2 + 2.0 * vy3 + vy4)
+            vx += dt / 6.0 * (a1x + 2.0 * a2x + 2.0 * a3x + a4x)
+            vy += dt / 6.0 * (a1y + 2.0 * a2y + 2.0 * a3y + a4y)
         out_p[j, 0], out_p[j, 1], out_v[j, 0], out_v[j, 1] = x, y, vx, vy
     return out_p, out_v

@@ -157,10 +157,25 @@ class TestLawParams:
         custom = replace(default, hysteresis_margin_m=0.5)
         assert custom.as_dict() == {"preset": "custom", "sensing_range_m": 8.5, "neighbor_mode": "hysteresis",
                                     "hysteresis_margin_m": 0.5, "feedforward": "neighbors",
-                                    "stale_after_s": 1.0, "extrapolate": False}
+                                    "stale_after_s": 1.0, "extrapolate": False, "delay_compensation": "none",
+                                    "max_prediction_s": 0.5}
+        aware = LawParams.delay_aware(8.5)
+        assert aware.preset == "delay_aware" and aware == replace(default, delay_compensation="predict")
+        assert LawParams.from_dict({"preset": "delay_aware", "sensing_range_m": 8.5}) == aware
+
+    def test_delay_compensation_is_checked(self):
+        with pytest.raises(ValueError, match="delay_compensation must be one of"):
+            LawParams(delay_compensation="smith")
+        with pytest.raises(ValueError, match="extrapolate and delay_compensation"):
+            LawParams(delay_compensation="predict", extrapolate=True)
+        with pytest.raises(ValueError, match="max_prediction_s"):
+            LawParams(max_prediction_s=-0.1)
+        with pytest.raises(ValueError, match="law.preset: must be one of paper, default, delay_aware"):
+            LawParams.from_dict({"preset": "smith"})
 
     def test_from_dict_round_trip(self):
-        for params in (LawParams.paper(3.0), LawParams.default(8.5), LawParams(extrapolate=True)):
+        for params in (LawParams.paper(3.0), LawParams.default(8.5), LawParams(extrapolate=True),
+                       LawParams.delay_aware(3.0), LawParams(delay_compensation="predict", max_prediction_s=0.2)):
             assert LawParams.from_dict(params.as_dict()) == params
         assert LawParams.from_dict({"preset": "paper", "sensing_range_m": 8.5}) == LawParams.paper(8.5)
 
