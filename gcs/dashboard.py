@@ -253,7 +253,8 @@ def _header(snap: _Snapshot, width: int) -> list[Text]:
         preset = getattr(law, "preset", "?")
         mode, ff = getattr(law, "neighbor_mode", "?"), getattr(law, "feedforward", "?")
         d = _f(getattr(law, "sensing_range_m", math.nan))
-        law_variants = [f"law {preset} ({mode}, ff {ff}, d {d:g} m)", f"law {preset} ({mode}, ff {ff})",
+        predict = ", predict" if getattr(law, "delay_compensation", "none") == "predict" else ""
+        law_variants = [f"law {preset} ({mode}, ff {ff}{predict}, d {d:g} m)", f"law {preset} ({mode}, ff {ff}{predict})",
                         f"law {preset}"]
     times = f"t {t_run:.1f} s" if math.isfinite(t_run) else "t —"
     if ft is not None:
@@ -327,7 +328,8 @@ _COLUMNS = [
     ("id", "id", 3, 0, ">"), ("role", "R", 1, 0, "<"), ("mode", "mode", 8, 2, "<"), ("arm", "arm", 3, 4, "<"),
     ("x", "x", 6, 1, ">"), ("y", "y", 6, 1, ">"), ("alt", "alt", 5, 5, ">"), ("target", "target x,y", 11, 3, ">"),
     ("err", "err", 5, 0, ">"), ("nbrs", "neighbours", 10, 3, "<"), ("loss", "loss", 5, 4, ">"),
-    ("age", "age", 5, 2, ">"), ("rtt", "rtt", 5, 6, ">"), ("comps", "comps", 9, 7, "<"),
+    ("age", "age", 5, 2, ">"), ("lat", "up/dn ms", 8, 6, ">"), ("clock", "clock", 7, 8, ">"),
+    ("comps", "comps", 9, 7, "<"),
     ("state", "state", 11, 1, "<"),
 ]
 # How the components column names a vehicle's other components (by MAV_TYPE name).
@@ -335,8 +337,9 @@ COMPONENT_ABBREVIATIONS = {"CAMERA": "cam", "GIMBAL": "gim", "ONBOARD_CONTROLLER
 COMPONENT_STALE_S = 3.0  # a component not heard for this long is shown dimmed with a "?"
 
 
-def _table_columns(width: int, with_rtt: bool, with_components: bool = False) -> list[tuple[str, str, int, str]]:
-    cols = [c for c in _COLUMNS if (with_rtt or c[0] != "rtt") and (with_components or c[0] != "comps")]
+def _table_columns(width: int, with_clock: bool, with_components: bool = False) -> list[tuple[str, str, int, str]]:
+    """The columns that fit `width`; the latency and clock columns once a vehicle's clock is known."""
+    cols = [c for c in _COLUMNS if (with_clock or c[0] not in ("lat", "clock")) and (with_components or c[0] != "comps")]
     while cols and sum(c[2] for c in cols) + len(cols) - 1 > width:
         worst = max(range(len(cols)), key=lambda i: (cols[i][3], i))
         if cols[worst][3] == 0:
@@ -395,8 +398,7 @@ def _vehicle_cells(snap: _Snapshot, k: int) -> dict[str, tuple[str, str]]:
     else:
         text = f"{age:.2f}" if age < 10 else (f"{age:.0f}" if age < 1e4 else ">1e4")
         cells["age"] = (text, "bold yellow" if snap.stale[k] else ("yellow" if age > snap.stale_s / 2 else "dim"))
-    rtt = _f(getattr(t, "rtt_s", math.nan)) if t is not None else math.nan
-    cells["rtt"] = (f"{rtt * 1e3:.0f}ms" if math.isfinite(rtt) else "—", "dim")
+    cells["lat"], cells["clock"] = _clock_cells(getattr(t, "clock", None) if t is not None else None)
     cells["comps"] = _components_cell(t, snap.now)
     vm = snap.vm[k]
     state = snap.states[k]
@@ -406,6 +408,25 @@ def _vehicle_cells(snap: _Snapshot, k: int) -> dict[str, tuple[str, str]]:
     if snap.stale[k] or snap.unheard[k]:
         cells["id"] = (cells["id"][0], "bold yellow")
     return cells
+
+
+def _clock_cells(clock) -> tuple[tuple[str, str], tuple[str, str]]:
+    """Uplink/downlink latency (ms) and the vehicle clock's offset from ours, as TIMESYNC estimates them."""
+    offset = getattr(clock, "offset_s", None)
+    if offset is None:
+        return ("—", "dim"), ("—", "dim")
+    up, down = _f(clock.uplink_s) * 1e3, _f(clock.downlink_s) * 1e3
+    worst = max(up if math.isfinite(up) else 0.0, down if math.isfinite(down) else 0.0)
+    style = "bold red" if worst >= 150 else ("yellow" if worst >= 50 else "dim")
+    text = "/".join(f"{v:.0f}" if math.isfinite(v) else "—" for v in (up, down))
+    magnitude = abs(offset)
+    if magnitude < 1.0:
+        shown = f"{offset * 1e3:+.0f}ms"
+    elif magnitude < 1e4:
+        shown = f"{offset:+.1f}s"
+    else:
+        shown = f"{offset:+.0e}s"
+    return (text, style), (shown, "dim")
 
 
 def _components_cell(t, now: float) -> tuple[str, str]:
@@ -424,9 +445,9 @@ def _components_cell(t, now: float) -> tuple[str, str]:
 
 def _table(snap: _Snapshot, width: int, max_lines: int) -> list[Text]:
     n = snap.n
-    with_rtt = any(t is not None and math.isfinite(_f(getattr(t, "rtt_s", math.nan))) for t in snap.tracks)
+    with_clock = any(getattr(getattr(t, "clock", None), "offset_s", None) is not None for t in snap.tracks)
     with_components = any(t is not None and getattr(t, "components", None) for t in snap.tracks)
-    cols = _table_columns(width, with_rtt, with_components)
+    cols = _table_columns(width, with_clock, with_components)
     head = Text(no_wrap=True, overflow="crop", end="")
     for i, (name, label, w, align) in enumerate(cols):
         if i:

@@ -138,6 +138,23 @@ def test_four_vehicles_fit_and_show_everything():
     assert "ready ↻1" in text
 
 
+def test_latency_and_clock_columns_once_a_clock_is_known():
+    from protocol.timesync import ClockEstimator
+    assert "up/dn ms" not in frame_text(fake_station(4))  # no clock estimated yet: no columns for it
+    st = fake_station(4)
+    for k, track in enumerate(st.fleet.vehicles.values()):
+        clock = ClockEstimator()
+        for i in range(5):
+            clock.add_exchange(10.0 + i, 10.0 + i + 0.12 + 42.5 * (k + 1), 10.0 + i + 0.24)
+            clock.add_stamp(10.0 + i + 42.5 * (k + 1), 10.0 + i + 0.12)
+        track.clock = clock
+    assert "up/dn ms" in frame_text(st) and " clock " not in frame_text(st)  # 100 columns: no room for the offset
+    text = frame_text(st, width=130)
+    assert "up/dn ms" in text and " clock " in text
+    row = next(line for line in text.split("\n") if line.split()[:1] == ["2"])
+    assert "120/120" in row and "+85.0s" in row
+
+
 def test_map_places_vehicles_x_right_y_up():
     st = fake_station(4, seed=3)
     text = frame_text(st)

@@ -29,6 +29,9 @@ def _biases(n: int, scale: float = 2.0) -> np.ndarray:
     return scale * np.column_stack([np.cos(angles), np.sin(angles)])
 
 
+CLOCK_CELLS = [0.06, 1234.5, 50.0, 50.0]  # sample_age_s, clock_offset_ms, uplink_ms, downlink_ms
+
+
 def make_run(root: Path, n: int = 3, bias_change: bool = True, summary: bool = True) -> Path:
     """A fake run directory in the recorder's format: n vehicles on the 3 m circle, ring neighbours."""
     root.mkdir(parents=True, exist_ok=True)
@@ -61,14 +64,14 @@ def make_run(root: Path, n: int = 3, bias_change: bool = True, summary: bool = T
                 if phase != "formation":
                     vm.writerow([t_run, phase, ft if ft >= 0 else "", k + 1, "leader" if k == 0 else "follower",
                                  d0[k, 0], d0[k, 1], -5.0 if ft >= 0 else 0.0] + [""] * 5
-                                + [0.0, 0.0, "AUTO.LOITER", int(ft >= 0), 0.05, 0.0])
+                                + [0.0, 0.0, "AUTO.LOITER", int(ft >= 0), 0.05, 0.0] + CLOCK_CELLS)
                     continue
                 err = 0.5 * math.exp(-ft) + 0.01
                 p = r + d[k] + err * np.array([1.0, 0.0])
                 vm.writerow([t_run, phase, ft, k + 1, "leader" if k == 0 else "follower", p[0], p[1],
                              -5.0 + 0.01 * k, r[0] + d[k, 0], r[1] + d[k, 1], err, 2,
                              ";".join(str(j + 1) for j in ring[k]), 5 * math.sin(ft + k), 2 * math.cos(ft),
-                             "OFFBOARD", 1, 0.05, 0.0])
+                             "OFFBOARD", 1, 0.05, 0.0] + CLOCK_CELLS)
             if phase == "formation":
                 broken = 1 if step == steps // 2 else 0
                 cy.writerow([t_run, phase, ft, r[0], r[1], 0.5 * math.exp(-ft) + 0.01, 0.6, n - broken, 1, 0,
