@@ -424,6 +424,8 @@ def _clock_cells(clock) -> tuple[tuple[str, str], tuple[str, str]]:
         shown = f"{offset * 1e3:+.0f}ms"
     elif magnitude < 1e4:
         shown = f"{offset:+.1f}s"
+    elif magnitude < 1e6:
+        shown = f"{offset / 3600.0:+.1f}h"  # a monotonic clock's or a long-running vehicle's boot offset
     else:
         shown = f"{offset:+.0e}s"
     return (text, style), (shown, "dim")

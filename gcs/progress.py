@@ -53,7 +53,8 @@ def print_summary(summary: dict, run_dir, stream=None) -> None:
     print(f"\n{summary.get('scenario')}: {summary.get('mission', {}).get('phase')}"
           f"{' (' + summary['mission']['abort_reason'] + ')' if summary.get('mission', {}).get('abort_reason') else ''}",
           file=stream)
-    print(f"  law: {law.get('preset')} ({law.get('neighbor_mode')}, feed-forward {law.get('feedforward')})",
+    predict = ", delay compensation predict" if law.get("delay_compensation") == "predict" else ""
+    print(f"  law: {law.get('preset')} ({law.get('neighbor_mode')}, feed-forward {law.get('feedforward')}{predict})",
           file=stream)
     print(f"  formation RMS error {summary.get('formation_rms_error_m')} m over the last "
           f"{summary.get('steady_window_s')} s; converged after {summary.get('convergence_time_s')} s; "

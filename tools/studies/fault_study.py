@@ -2,12 +2,16 @@
 
     python -m tools.studies.fault_study [--seeds 2] [--duration 120]     (a few minutes on 2 cores)
 
-Sweeps (tools/sweep/run.py) of the paper's 4-UAV and 6-UAV scenarios on the virtual clock:
-  delay:  links.default.delay_ms (one way, both directions) x law.feedforward
-  loss:   links.default.loss (both directions) x law.feedforward
+Sweeps (tools/sweep/run.py) of the paper's 4-UAV and 6-UAV scenarios on the virtual clock, every
+vehicle with its own clock (booted up to 30 s apart, drifting up to 50 ppm):
+  delay:  links.default.delay_ms (one way, both directions) x law.preset (paper, default, delay_aware)
+  loss:   links.default.loss (both directions) x law.preset
+  jitter: links.default.jitter_ms on 20 ms with reordering x law.preset
   extrapolation: links.default.delay_ms x law.extrapolate (4 UAVs)
-plus the theoretical delay margin (tools/studies/delay_margin.py) and a leader-failover comparison. Every
-number in the document is read from the sweep outputs it cites (docs/study/<sweep>/aggregate.csv).
+  goals:  the delay-compensation goals (docs/study/goals/), default vs delay_aware, 3 seeds each
+plus the theoretical delay margin (tools/studies/delay_margin.py), a leader-failover comparison and
+the predictor with a wrong model of the vehicles. Every number in the document is read from the
+sweep outputs it cites (docs/study/<sweep>/aggregate.csv).
 """
 from __future__ import annotations
 
@@ -17,10 +21,15 @@ import json
 import sys
 from pathlib import Path
 
+import tomllib
+
 import numpy as np
 
+from gcs.delay import TrackingModel
 from gcs.failover import FailoverSpec
+from gcs.formation import LawParams
 from gcs.scenario import load
+from gcs.vehicle_model import VehicleModels
 from tools.batch import run_batch
 from tools.studies.delay_margin import delay_margin
 from tools.sweep.grid import Sweep
@@ -29,19 +38,57 @@ from tools.sweep.plots import plot_sweep
 
 ROOT = Path(__file__).resolve().parents[2]
 STUDY = ROOT / "docs" / "study"
-DELAYS_MS = "0,25,50,100,150,200,300"
+DELAYS_MS = "0,25,50,100,150,200,300,400,500"
 LOSSES = "0,0.1,0.2,0.3,0.5,0.7"
+JITTERS_MS = "0,20,40,60,100,150"
+PRESETS = "law.preset=paper,default,delay_aware"
+SCENARIOS = ("paper_4_circle", "paper_6_triangle")
+# Real vehicles do not boot together and their crystals drift: every run of the study is that messy.
+VEHICLE_CLOCKS = {"clock_spread_s": 30.0, "clock_drift_ppm": 50.0}
+# The goals of the delay-compensated law (issue 16): label -> links.default, both directions unless split.
+GOALS = {
+    "delay 50 ms": {"delay_ms": 50},
+    "delay 100 ms": {"delay_ms": 100},
+    "delay 200 ms": {"delay_ms": 200},
+    "delay 100 ms + 30 % loss": {"delay_ms": 100, "loss": 0.3},
+    "50 ± 30 ms jitter, reordering": {"delay_ms": 20, "jitter_ms": 60, "reorder": True},
+    "uplink 200 ms / downlink 20 ms": {"uplink": {"delay_ms": 200}, "downlink": {"delay_ms": 20}},
+}
+JITTER_BASE = {"delay_ms": 20, "jitter_ms": 0, "reorder": True}  # the jitter sweep's links.default
+GOAL_TARGETS_M = {  # label -> (4 UAVs, 6 UAVs) RMS goal, m (None: no goal)
+    "delay 50 ms": (0.15, 0.20), "delay 100 ms": (0.25, 0.35), "delay 200 ms": (0.50, 0.70),
+    "delay 100 ms + 30 % loss": (0.35, 0.50), "50 ± 30 ms jitter, reordering": (0.20, 0.30),
+    "uplink 200 ms / downlink 20 ms": (0.35, None),
+}
+
+
+def goal_dir(scen: str, label: str) -> str:
+    return "goals/" + scen + "-" + "".join(c if c.isalnum() else "_" for c in label).strip("_")
 
 
 def sweeps(duration_s: float, seeds: int) -> dict:
-    """name -> (scenario file, params, seeds)."""
+    """name -> (scenario file, params, seeds, links.default of the base or None)."""
     out = {}
-    for scen in ("paper_4_circle", "paper_6_triangle"):
-        out[f"{scen}-delay"] = (scen, [f"links.default.delay_ms={DELAYS_MS}", "law.feedforward=none,neighbors"], 1)
-        out[f"{scen}-loss"] = (scen, [f"links.default.loss={LOSSES}", "law.feedforward=none,neighbors"], seeds)
+    for scen in SCENARIOS:
+        out[f"{scen}-delay"] = (scen, [f"links.default.delay_ms={DELAYS_MS}", PRESETS], 1, None)
+        out[f"{scen}-loss"] = (scen, [f"links.default.loss={LOSSES}", PRESETS], seeds, None)
+        out[f"{scen}-jitter"] = (scen, [f"links.default.jitter_ms={JITTERS_MS}", PRESETS], seeds, JITTER_BASE)
+        for label, links in GOALS.items():
+            out[goal_dir(scen, label)] = (scen, ["law.preset=default,delay_aware"], 3, links)
     out["paper_4_circle-extrapolate"] = ("paper_4_circle", ["links.default.delay_ms=0,50,100,150,200",
-                                                            "law.extrapolate=false,true"], 1)
+                                                            "law.extrapolate=false,true"], 1, None)
     return out
+
+
+def study_sweep(scen: str, params: list[str], seeds: int, duration_s: float, links: dict | None = None) -> Sweep:
+    """A sweep of the shipped scenario `scen` with the study's vehicle clocks (and `links` as its
+    links.default)."""
+    path = ROOT / "scenarios" / f"{scen}.toml"
+    data = tomllib.loads(path.read_text())
+    data["mission"] = {**data.get("mission", {}), **VEHICLE_CLOCKS}
+    if links is not None:
+        data["links"] = {**data.get("links", {}), "default": links}
+    return Sweep.from_dict(data, params, seeds, duration_s=duration_s, name=scen, base_dir=str(path.parent))
 
 
 def read_aggregate(path: Path) -> list[dict]:
@@ -65,9 +112,9 @@ def table(rows: list[dict], x: str, series: str, metric: str = "formation_rms_er
     return "\n".join(lines)
 
 
-def first_lost(rows: list[dict], x: str, series: str = "law.feedforward", value: str = "neighbors",
+def first_lost(rows: list[dict], x: str, series: str = "law.preset", value: str = "default",
                metric: str = "lost_share") -> str:
-    """The smallest swept value at which the default law shows `metric` > 0 (runs lost, edge breaks)."""
+    """The smallest swept value at which the law `value` shows `metric` > 0 (runs lost, edge breaks)."""
     for r in rows:
         if r[series] == value and r[metric] and float(r[metric]) > 0:
             return r[x]
@@ -96,6 +143,40 @@ def failover_comparison(duration_s: float) -> dict:
     return out
 
 
+class _ScaledModels(VehicleModels):
+    """The predictor's model of every vehicle with its gains scaled: a ground station that believes
+    the wrong tuning (a vehicle retuned since, or parameters it could not read)."""
+
+    def __init__(self, scale: float) -> None:
+        super().__init__()
+        self.scale = scale
+
+    def model(self, sysid: int) -> TrackingModel:
+        m = super().model(sysid)
+        return TrackingModel(m.position_gain_1_s * self.scale, m.velocity_gain_1_s * self.scale, m.accel_max_m_s2)
+
+
+def model_mismatch(duration_s: float, delay_ms: float = 100.0, scales=(0.5, 0.75, 1.0, 1.5, 2.0)) -> dict:
+    """delay_aware at `delay_ms` one way (4 UAVs) with the model's K_p and K_v scaled: how much the
+    prediction depends on knowing the vehicles' tuning."""
+    base = load(ROOT / "scenarios" / "paper_4_circle.toml")
+    from dataclasses import replace
+    scenario = base.with_overrides(duration_s=duration_s, law=LawParams.delay_aware(base.law.sensing_range_m),
+                                   mission=replace(base.mission, **VEHICLE_CLOCKS),
+                                   links={"default": {"delay_ms": delay_ms}})
+    out = {"delay_ms": delay_ms, "runs": []}
+    for scale in scales:
+        def believe(result, scale=scale):
+            station = result.station
+            if not isinstance(station.vehicle_models, _ScaledModels):  # before the first answer arrives
+                station.vehicle_models = _ScaledModels(scale)
+                station.fleet.on_param_value = station.vehicle_models.heard
+        r = run_batch(scenario, write=False, observe=believe, chunk_s=0.5)
+        out["runs"].append({"gain_scale": scale, "formation_rms_error_m": r.summary["formation_rms_error_m"],
+                            "ended": r.summary["ended"]})
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=2)
@@ -104,8 +185,8 @@ def main(argv: list[str] | None = None) -> int:
     STUDY.mkdir(parents=True, exist_ok=True)
     margins = {s: delay_margin(load(ROOT / "scenarios" / f"{s}.toml")) for s in ("paper_4_circle", "paper_6_triangle")}
     results = {}
-    for name, (scen, params, seeds) in sweeps(args.duration, args.seeds).items():
-        sweep = Sweep.from_file(ROOT / "scenarios" / f"{scen}.toml", params, seeds, duration_s=args.duration)
+    for name, (scen, params, seeds, links) in sweeps(args.duration, args.seeds).items():
+        sweep = study_sweep(scen, params, seeds, args.duration, links)
         out = STUDY / name
         result = run_sweep(sweep, out)
         # One-way delay equivalent of τ*: the loop sees the downlink (positions) and the uplink
@@ -114,19 +195,53 @@ def main(argv: list[str] | None = None) -> int:
         extra = {"links.default.delay_ms": [(tau_ms / 2.0, "τ*/2 (theory)")]} if "delay" in params[0] else None
         for png in (out / "plots").glob("*.png") if (out / "plots").exists() else []:
             png.unlink()
-        plot_sweep(out, extra_lines=extra)
+        if len(params) == 2:  # the goals are single points: a table, no figure
+            plot_sweep(out, x=params[0].split("=")[0], y=params[1].split("=")[0], extra_lines=extra)
         results[name] = {"rows": read_aggregate(out / "aggregate.csv"), "executed": result.executed,
                          "skipped": result.skipped, "wall_time_s": round(result.wall_time_s, 1)}
         print(f"{name}: {result.executed} run, {result.skipped} reused, {result.wall_time_s:.0f} s", flush=True)
     failover = failover_comparison(args.duration)
     (STUDY / "failover.json").write_text(json.dumps(failover, indent=2) + "\n")
+    mismatch = model_mismatch(args.duration)
+    (STUDY / "model_mismatch.json").write_text(json.dumps(mismatch, indent=2) + "\n")
     (STUDY / "delay_margin.json").write_text(json.dumps(margins, indent=2) + "\n")
-    write_document(results, margins, failover, args)
+    write_document(results, margins, failover, mismatch, args)
     return 0
 
 
-def write_document(results: dict, margins: dict, failover: dict, args) -> None:
+def goals_table(results: dict) -> str:
+    """The delay-compensation goals: default vs delay_aware per condition and formation, with the goal."""
+    lines = ["| link (both directions unless split) | 4 UAVs default | 4 UAVs delay_aware | goal | "
+             "6 UAVs default | 6 UAVs delay_aware | goal |", "| --- " * 7 + "|"]
+    for label in GOALS:
+        cells = [label]
+        for k, scen in enumerate(SCENARIOS):
+            rows = {r["law.preset"]: r for r in results[goal_dir(scen, label)]["rows"]}
+            for preset in ("default", "delay_aware"):
+                r = rows[preset]
+                lost = float(r["lost_share"])
+                cells.append(f"{float(r['formation_rms_error_m_mean']):.2f} m" + (f" (lost {lost:.0%})" if lost else ""))
+            goal = GOAL_TARGETS_M[label][k]
+            cells.append(f"<= {goal:.2f} m" if goal is not None else "—")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def mismatch_table(mismatch: dict) -> str:
+    lines = ["| model gains / vehicle's gains | RMS error |", "| --- | --- |"]
+    for r in mismatch["runs"]:
+        rms = r["formation_rms_error_m"]
+        lines.append(f"| {r['gain_scale']:g} | " + (f"{rms:.2f} m" if rms is not None else "—")
+                     + ("" if r["ended"] == "completed" else f" ({r['ended']})") + " |")
+    return "\n".join(lines)
+
+
+def write_document(results: dict, margins: dict, failover: dict, mismatch: dict, args) -> None:
     m4, m6 = margins["paper_4_circle"], margins["paper_6_triangle"]
+    aware_onset = {s: first_lost(results[f"{s}-delay"]["rows"], "links.default.delay_ms", value="delay_aware")
+                   for s in SCENARIOS}
+    aware_tears = {s: first_lost(results[f"{s}-delay"]["rows"], "links.default.delay_ms", value="delay_aware",
+                                 metric="edge_breaks_mean") for s in SCENARIOS}
     parts = [f"""# Communication faults and the neighbour-based formation
 
 Generated by `python -m tools.studies.fault_study --seeds {args.seeds} --duration {args.duration:g}`; every table
@@ -135,9 +250,13 @@ point, mean over seeds; per-run rows in `results.csv`). Scenarios: the paper's 4
 triangle, flown on the virtual clock with full MAVLink between the ground station and simulated PX4
 vehicles; {args.duration:g} s of formation; RMS error over the steady-state window (last 60 s).
 Faults are on every link, both directions (uplink: setpoints and commands; downlink: telemetry).
+Every simulated vehicle keeps its own clock, as real ones do: booted up to 30 s before the run and
+drifting by up to 50 ppm (`[mission] clock_spread_s`, `clock_drift_ppm`).
 A run counts as *lost* when the mission aborted, the graph ended split, or the steady RMS exceeded 1 m.
-"feedforward = neighbors" is the default law (hysteresis + velocity feed-forward); "none" is the
-same neighbour sets with position-only setpoints, as the paper sends them.
+The three laws are the scenario's `[law] preset`: "paper" is eq. 3-4 literally (neighbour sets from
+the current positions, position-only setpoints), "default" adds hysteresis on the neighbour sets and
+the neighbours' velocity feed-forward, and "delay_aware" is the default law with delay compensation
+(`delay_compensation = "predict"`, gcs/delay.py; section "Delay compensation" below).
 
 ## Delay
 
@@ -152,13 +271,15 @@ onset is about τ*/2 ≈ {m4['tau_star_s'] * 500:.0f} ms (the vertical line on t
 
 ### 4 UAVs (`docs/study/paper_4_circle-delay`)
 
-{table(results['paper_4_circle-delay']['rows'], 'links.default.delay_ms', 'law.feedforward')}
+{table(results['paper_4_circle-delay']['rows'], 'links.default.delay_ms', 'law.preset')}
 
 ![delay 4](study/paper_4_circle-delay/plots/lines.png)
 
 ### 6 UAVs (`docs/study/paper_6_triangle-delay`)
 
-{table(results['paper_6_triangle-delay']['rows'], 'links.default.delay_ms', 'law.feedforward')}
+{table(results['paper_6_triangle-delay']['rows'], 'links.default.delay_ms', 'law.preset')}
+
+![delay 6](study/paper_6_triangle-delay/plots/lines.png)
 
 Where and why measurement and theory differ: the theory assumes first-order consensus with every
 state (own included) delayed; here each vehicle's own position is fresh (its own controller closes
@@ -175,13 +296,29 @@ the previous one; commands are retried (mission commands are resent until the ph
 
 ### 4 UAVs
 
-{table(results['paper_4_circle-loss']['rows'], 'links.default.loss', 'law.feedforward')}
+{table(results['paper_4_circle-loss']['rows'], 'links.default.loss', 'law.preset')}
 
 ![loss 4](study/paper_4_circle-loss/plots/lines.png)
 
 ### 6 UAVs
 
-{table(results['paper_6_triangle-loss']['rows'], 'links.default.loss', 'law.feedforward')}
+{table(results['paper_6_triangle-loss']['rows'], 'links.default.loss', 'law.preset')}
+
+## Jitter with reordering (`docs/study/paper_4_circle-jitter`, `docs/study/paper_6_triangle-jitter`)
+
+20 ms of fixed delay plus a uniform random delay of 0 to `jitter_ms` on every datagram, both
+directions, and datagrams may overtake each other (`reorder = true`): an older position that
+arrives after a newer one is dropped by the ground station (the newest stamp wins).
+
+### 4 UAVs
+
+{table(results['paper_4_circle-jitter']['rows'], 'links.default.jitter_ms', 'law.preset')}
+
+![jitter 4](study/paper_4_circle-jitter/plots/lines.png)
+
+### 6 UAVs
+
+{table(results['paper_6_triangle-jitter']['rows'], 'links.default.jitter_ms', 'law.preset')}
 
 ## Stale-data extrapolation (`docs/study/paper_4_circle-extrapolate`)
 
@@ -189,6 +326,72 @@ the previous one; commands are retried (mission commands are resent until the ph
 at the ground station (the ground station does not know the downlink delay itself).
 
 {table(results['paper_4_circle-extrapolate']['rows'], 'links.default.delay_ms', 'law.extrapolate')}
+
+## Delay compensation (`law.preset = "delay_aware"`)
+
+The default law reads every neighbour's position as it arrives and its setpoint acts an uplink
+later: both delays sit inside the consensus loop. `delay_compensation = "predict"` removes what the
+ground station can know of them, in two parts.
+
+**The age of every sample** (protocol/timesync.py). Once a second the ground station sends TIMESYNC
+(tc1 = 0, ts1 = its clock); each vehicle answers with its own clock since boot (PX4's and
+ArduPilot's behaviour), the clock that also stamps LOCAL_POSITION_NED.time_boot_ms. Of the vehicle's
+clock offset θ and the uplink and downlink latencies u and δ, one exchange observes u + δ (the round
+trip) and θ + u; θ and the split of the round trip are not observable, so the estimate assumes a
+symmetric link and is off by (u - δ) / 2 on an asymmetric one. The offset comes from the exchange
+with the shortest round trip of the last 20 s (the least queueing), the uplink from the median
+exchange (the latency a setpoint typically meets); answers to other stations' requests are not
+used. Every position then has an age: now minus the instant it was taken, on our clock. What the
+predictor needs is the time from a sample's stamp to the moment a setpoint sent now acts, age + u,
+and that *is* observable, whatever the asymmetry: the two errors cancel. The estimates are in the
+dashboard (up/dn ms, clock), in metrics.csv (sample_age_s, clock_offset_ms, uplink_ms, downlink_ms)
+and in summary.json (`vehicles[].link_timing`).
+
+**Prediction to the moment the setpoints act** (gcs/delay.py). The ground station knows every
+setpoint it sent and how a vehicle's position loop answers one: PX4's cascade v_sp = v_ff + K_p e,
+a = K_v (v_sp - v), limited to MPC_ACC_HOR_MAX, with the gains read from the vehicle itself
+(PARAM_REQUEST_READ of MPC_XY_P, MPC_XY_VEL_P_ACC, MPC_ACC_HOR_MAX; PSC_POSXY_P and PSC_VELXY_P on
+ArduPilot; `vehicles[].tracking_model` in summary.json says what was used). As a Smith predictor
+does, it flies that model of every vehicle from its last measured state, under the setpoints that
+acted on it meanwhile, to one instant: now + the fleet's median uplink + half a setpoint period
+(a setpoint holds for one period). r(t) and the biases are taken at that instant, eq. 3-4 run on the
+predicted positions and velocities (so the neighbour sets too), and a vehicle whose uplink differs
+from the median has its target moved along its feed-forward by the difference. The horizon is capped
+at `max_prediction_s` (0.5 s); a vehicle older than `stale_after_s` is still dropped.
+
+### The goals (`docs/study/goals/`, mean over 3 seeds, RMS over the last 60 s of {args.duration:g} s)
+
+{goals_table(results)}
+
+### Where it helps, where it cannot
+
+It helps wherever the delay is a delay: a fixed latency, a latency that jitters (each sample's age
+is known exactly from its stamp, so downlink jitter costs nothing; only the uplink's jitter is
+averaged), loss (a lost sample is a sample that is older when used, and the model flies it
+further). The formation error left is the model's: it ignores the attitude loop's lag and the
+velocity loop's integral and derivative terms. With compensation the formation is lost (RMS > 1 m)
+only from {aware_onset['paper_4_circle']} ms one way with 4 UAVs and {aware_onset['paper_6_triangle']} ms
+with 6 (edge breaks from {aware_tears['paper_4_circle']} ms and {aware_tears['paper_6_triangle']} ms): the
+consensus margin moves from the link's delay to what the prediction gets wrong, which grows with the
+horizon, and beyond `max_prediction_s` the rest of the delay is not compensated at all.
+
+What it cannot do:
+- *Unobservable asymmetry.* The split of a round trip into uplink and downlink cannot be measured
+  without a common clock (GPS time on both ends would give it): the shown offset and latencies are
+  those of a symmetric link with the same round trip. The prediction does not depend on the split,
+  so the formation does not either (the "uplink 200 ms / downlink 20 ms" row), but a user reading the
+  per-direction latencies should know they are halves of the round trip.
+- *Reordering.* A position that arrives after a newer one is dropped: reordering costs what the
+  late sample would have said, not more, but the uplink's reordering delivers an older setpoint after
+  a newer one, and the vehicle flies whichever came last: the model assumes the setpoints act in the
+  order they were sent.
+- *Loss bursts and outages.* A burst makes the data older than the horizon cap or than
+  `stale_after_s`: the vehicle is dropped from its neighbours' sets as before, and no prediction
+  brings a vehicle back whose link is gone.
+- *A wrong model.* The prediction is as good as the model of the vehicles. With the model's K_p and
+  K_v scaled against the vehicles' true gains (100 ms one way, 4 UAVs, `docs/study/model_mismatch.json`):
+
+{mismatch_table(mismatch)}
 
 ## Leader failover (`docs/study/failover.json`)
 
@@ -232,9 +435,12 @@ sensitive (longer chains from the leader). Loss is far more benign: the formatio
 datagram, because with 20 Hz setpoints and 50 Hz telemetry a loss mostly adds a little staleness,
 and the mission survives because its commands are retried. Extrapolating stale neighbour data with
 its velocity helps a little (a few cm) at every delay; it cannot remove the downlink delay the ground
-station does not measure. Without the velocity feed-forward the formation lags the moving reference by metres at
-any fault level. Losing the leader stops the whole formation from tracking r(t) unless a follower
-is promoted.
+station does not measure. Measuring it is what delay compensation does: with the delay_aware
+preset the formation holds to within centimetres of its zero-delay error far beyond the default
+law's limit (the goals table), and is lost only from {aware_onset['paper_4_circle']} ms (4 UAVs) and
+{aware_onset['paper_6_triangle']} ms (6 UAVs) one way. The paper's literal law loses the moving
+formation at any fault level (it tears apart even without faults, gcs/formation.py). Losing the
+leader stops the whole formation from tracking r(t) unless a follower is promoted.
 """)
     (ROOT / "docs" / "fault-study.md").write_text("".join(parts))
 
