@@ -10,12 +10,16 @@ a model of every vehicle from its last measured state, under the setpoints that 
 to one common instant
 
     t_act = now + U,    U = median over the fleet of the uplink latencies + half a setpoint period,
+                        (capped: t_act is at most `max_prediction_s` after the typical sample)
 
 takes r(t) and the biases at t_act, and runs eq. 3-4 on the predicted positions and velocities. A
 vehicle whose own uplink differs from the median gets its target moved along its velocity
 feed-forward by the difference (the feed-forward is eq. 4's time derivative). The horizons come
-from gcs.fleet.Fleet.timing; on an asymmetric link the sample instants and the uplinks are both off
-by half the asymmetry, in opposite directions, so the flown interval is still the right one.
+from gcs.fleet.Fleet.timing; on an asymmetric link (uplink u, downlink δ) the sample instants and
+the uplinks are both off by (u - δ) / 2, in opposite directions, so the interval flown, and which
+setpoint acted when, are still right; but r(t) and the biases are then taken (u - δ) / 2 early
+(90 ms for 200 ms up, 20 ms down: 3 cm on the paper's circle), which nothing can correct without a
+common clock (GPS time on both ends): the split of a round trip is not observable.
 
 Pure functions and a bounded history; no clock is read here.
 """
@@ -61,6 +65,18 @@ class SetpointHistory:
         self.p_ne_m[k] = p_ne_m
         self.v_ne_m_s[k] = v_ne_m_s
         self._next += 1
+
+
+def lead_s(uplinks_s: np.ndarray, ages_s: np.ndarray, usable: np.ndarray, setpoint_period_s: float,
+           max_horizon_s: float) -> tuple[float, float]:
+    """(common uplink, U): the fleet's median uplink, and from now to the common instant the states are
+    predicted to, that median plus half a setpoint period (a setpoint holds for one period), within
+    what the model may fly from the typical sample (max_horizon_s from it): the reference and the
+    states are then taken at one instant."""
+    common = common_uplink_s(uplinks_s, usable)
+    ages = sorted(a for a, ok in zip(ages_s.tolist(), usable.tolist()) if ok and math.isfinite(a))
+    typical_age = ages[len(ages) // 2] if ages else 0.0
+    return common, min(common + 0.5 * setpoint_period_s, max(0.0, max_horizon_s - typical_age))
 
 
 def common_uplink_s(uplinks_s: np.ndarray, usable: np.ndarray) -> float:

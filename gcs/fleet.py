@@ -49,6 +49,7 @@ MAX_LOCAL_M = 1e5  # beyond 100 km of its own origin a reported position is garb
 MAX_SPEED_M_S = 1e3
 STATUSTEXT_CHUNK_CHARS = 50  # STATUSTEXT.text's length: a chunk this long is not the last
 MAX_CHUNKED_TEXTS = 8  # texts being reassembled per vehicle
+BOOT_MS_WRAP_S = 2 ** 32 / 1000.0  # time_boot_ms is a uint32 of milliseconds
 STAMP_HALF_MS_S = 0.0005  # time_boot_ms truncates: a sample was taken within the millisecond after its stamp
 TIMESYNC_REQUESTS_KEPT = 64  # our requests whose answers are still accepted (a minute at 1 Hz)
 MAX_COMPONENTS = 1024  # component records kept: spoofed sysids/compids must not grow memory without end
@@ -179,12 +180,16 @@ class VehicleTrack:
     def telemetry_age_s(self, now: float) -> float:
         return now - self.last_position_s
 
-    def position_taken_s(self) -> float | None:
+    def position_taken_s(self, now: float) -> float | None:
         """When the newest position was taken, on our clock (from its time_boot_ms and the estimated
-        clock offset); None before the first TIMESYNC answer or the first position."""
-        if self.clock.offset_s is None or self.last_position_s == -math.inf:
+        clock offset); None before the first TIMESYNC answer or the first position. time_boot_ms
+        wraps after 49.7 days, TIMESYNC's clock does not: the stamp is unwrapped against it."""
+        offset = self.clock.offset_s
+        if offset is None or self.last_position_s == -math.inf:
             return None
-        return self.clock.to_local(self.position_time_boot_ms * 1e-3 + STAMP_HALF_MS_S)
+        stamp_s = self.position_time_boot_ms * 1e-3 + STAMP_HALF_MS_S
+        stamp_s += BOOT_MS_WRAP_S * round((now + offset - stamp_s) / BOOT_MS_WRAP_S)
+        return stamp_s - offset
 
     def link_stats(self):
         """The endpoint's record of this vehicle (packets, loss from sequence gaps)."""
@@ -335,10 +340,12 @@ class Fleet:
         if -10_000 < step_ms < 0:
             t.out_of_order += 1
             return
+        if step_ms <= -10_000 and not _wrapped(t.position_time_boot_ms, time_boot_ms):
+            t.clock.reset()  # it rebooted: its clock starts again, the old offset is wrong
         if 0 < step_ms < t.position_step_ms:
             t.position_step_ms = step_ms
         t.position_time_boot_ms = time_boot_ms
-        t.clock.add_stamp(time_boot_ms * 1e-3, now)
+        t.clock.add_stamp(time_boot_ms * 1e-3 + STAMP_HALF_MS_S, now)
         t.position_local_ned_m = (x, y, z)
         t.velocity_ned_m_s = (vx, vy, vz)
         t.last_position_s = now
@@ -414,8 +421,8 @@ class Fleet:
         if m.tc1 == 0:
             return  # a request (ArduPilot asks too): its answer would only serve the vehicle
         sent_s = self._timesync_sent.get(m.ts1)
-        if sent_s is None:  # an answer to another station's request, or a stray: not our round trip
-            t.clock.rejected += 1
+        if sent_s is None:  # an answer to another station's (or vehicle's) request, or a stray
+            t.clock.not_ours += 1
             return
         t.rtt_s = now - sent_s
         t.clock.add_exchange(sent_s, m.tc1 * 1e-9, now)
@@ -456,8 +463,8 @@ class Fleet:
         """Per vehicle of `sysids`: the age of its newest position (now minus the instant it was
         taken, from its time_boot_ms stamp and its clock's estimated offset) and the time from that
         instant to when a setpoint sent now acts on it (age + uplink, protocol/timesync.py: free of
-        the link's asymmetry). Before its clock is known: the receive age, twice (no uplink known);
-        no position: inf and inf."""
+        the link's asymmetry). Before its clock is known: the receive age and NaN; no position: inf
+        and inf."""
         inf, vehicles = math.inf, self.vehicles
         ages, horizons = [], []
         for sysid in sysids:
@@ -466,15 +473,19 @@ class Fleet:
                 ages.append(inf)
                 horizons.append(inf)
                 continue
-            taken_s = t.position_taken_s()
+            taken_s = t.position_taken_s(now)
             if taken_s is None:
-                age = now - t.last_position_s
-                ages.append(age)
-                horizons.append(age)
+                ages.append(now - t.last_position_s)
+                horizons.append(math.nan)  # no uplink known: not a latency of 0
                 continue
             ages.append(max(0.0, now - taken_s))
             horizons.append(max(0.0, t.clock.horizon_s(taken_s + t.clock.offset_s, now)))
         return np.array(ages, float), np.array(horizons, float)
+
+
+def _wrapped(old_ms: int, new_ms: int) -> bool:
+    """A jump back of time_boot_ms that is its uint32 wrapping round (49.7 days up), not a reboot."""
+    return old_ms > 0xFFFFFFFF - 60_000 and new_ms < 60_000
 
 
 def _plausible(limit: float, *values: float) -> bool:

@@ -81,15 +81,17 @@ class LawParams:
     prediction of where it is now). Helps at moderate delay, can destabilise at large delay."""
 
     delay_compensation: str = "none"
-    """"none": the law sees the data as it arrives. "predict" (gcs/delay.py): every vehicle's position is
-    moved forward, with its velocity, from the instant it was measured (its time stamp, on the clock
-    estimated from TIMESYNC) to the instant the setpoints sent now act on the vehicles (plus the
-    uplink latency and half a setpoint period), and r(t) and the biases are taken at that instant;
-    neighbour sets are formed from the predicted positions. Excludes `extrapolate`."""
+    """"none": the law sees the data as it arrives. "predict" (gcs/delay.py): every vehicle's state is
+    flown forward by a model of its position loop (gains read from the vehicle), under the setpoints
+    already sent to it, from the instant it was measured (its time stamp, on the vehicle's clock as
+    estimated from TIMESYNC) to the instant the setpoints sent now act (uplink latency plus half a
+    setpoint period); r(t) and the biases are taken at that instant, neighbour sets are formed from
+    the predicted positions. A neighbour is stale (`stale_after_s`) by the age of its data since it
+    was measured, not since it arrived. Excludes `extrapolate`."""
 
-    max_prediction_s: float = 0.5
-    """The prediction's horizon is capped here (seconds): beyond it a constant-velocity guess is worth
-    less than the delay it hides."""
+    max_prediction_s: float = 1.0
+    """The prediction's horizon from a sample is capped here (seconds): the model is a model, and
+    beyond it its errors are worth more than the delay they hide."""
 
     def __post_init__(self) -> None:
         def number(name: str) -> float:

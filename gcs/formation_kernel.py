@@ -340,8 +340,8 @@ def fly_tracking_model(p, v, sample_s, until_s, uplink_s, sent_t, sent_p, sent_v
     """gcs.delay.fly_model's integration: each vehicle from sample_s[j] to until_s (capped at
     max_horizon_s) in equal steps of at most step_s, classic Runge-Kutta (4th order) of
     p' = v, v' = a = kv (v_sp + kp (p_sp - p) - v) with |a| <= a_max (gains per vehicle), under the
-    newest setpoint sent at or before (step midpoint - uplink_s[j]), held over the step; without one
-    (NaN, or none that old) a = 0."""
+    newest setpoint sent to j at or before (step midpoint - uplink_s[j]), held over the step; without
+    one (none that old) a = 0."""
     n, m = p.shape[0], sent_t.shape[0]
     out_p = p.copy()
     out_v = v.copy()
@@ -358,11 +358,11 @@ def fly_tracking_model(p, v, sample_s, until_s, uplink_s, sent_t, sent_p, sent_v
         for k in range(steps):
             tau = t0 + (k + 0.5) * dt - up
             best, best_t = -1, -math.inf
-            for q in range(m):
+            for q in range(m):  # the newest sent to vehicle j by then (a cycle that skipped it does not count)
                 tq = sent_t[q]
-                if best_t < tq <= tau:
+                if best_t < tq <= tau and math.isfinite(sent_p[q, j, 0]) and math.isfinite(sent_p[q, j, 1]):
                     best, best_t = q, tq
-            if best < 0 or not (math.isfinite(sent_p[best, j, 0]) and math.isfinite(sent_p[best, j, 1])):
+            if best < 0:
                 x += vx * dt  # nothing acts on it: it coasts
                 y += vy * dt
                 continue

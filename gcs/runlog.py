@@ -227,7 +227,7 @@ class RunRecorder:
             roll, pitch = roll * _RAD2DEG, pitch * _RAD2DEG
             tx, ty = (_num(targets[k][0]), _num(targets[k][1])) if targets is not None else ("", "")
             stats = track.link_stats()
-            clock, taken_s = track.clock, track.position_taken_s()
+            clock, taken_s = track.clock, track.position_taken_s(now)
             if taken_s is not None:
                 timing = [_num(now - taken_s, 4), _num(clock.offset_s * 1e3, 3), _num(clock.uplink_s * 1e3, 3),
                           _num(clock.downlink_s * 1e3, 3)]

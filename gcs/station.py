@@ -162,10 +162,9 @@ class GroundStation:
         params = self.scenario.law
         now = self.scheduler.time()
         ages, horizons = self.fleet.timing(self.sysids, now)
-        uplinks = horizons - ages
-        usable = flying & np.isfinite(ages)
-        common = delay.common_uplink_s(uplinks, usable)
-        lead = common + 0.5 * self.period_s
+        uplinks = np.clip(horizons - ages, 0.0, params.max_prediction_s)  # NaN (clock unknown) stays NaN
+        common, lead = delay.lead_s(uplinks, ages, flying & np.isfinite(ages), self.period_s,
+                                    params.max_prediction_s)
         r_act, r_dot_act = self.reference.at(t + lead)
         d_act, d_dot_act = self.biases.at(t + lead)
         models = [self.vehicle_models.model(sysid) for sysid in self.sysids]
@@ -237,7 +236,7 @@ class GroundStation:
         velocities = self.target_vel.tolist() if formation and feedforward else None
         sent = self._sent
         if sent is not None:
-            sent_p, sent_v = np.full((len(self.sysids), 2), np.nan), np.zeros((len(self.sysids), 2))
+            sent_p, sent_v = [(math.nan, math.nan)] * len(self.sysids), [(0.0, 0.0)] * len(self.sysids)
         down_m = -self.scenario.altitude_m
         isfinite, vehicles, missions, runner_of = math.isfinite, self.fleet.vehicles, mission.vehicles, self.runner_of
         message, frame = mavlink.MAVLink_set_position_target_local_ned_message, mavlink.MAV_FRAME_LOCAL_NED
@@ -269,4 +268,4 @@ class GroundStation:
                 sent_p[k] = (x + ox, y + oy)
                 sent_v[k] = (vx, vy)
         if sent is not None:
-            sent.record(now, sent_p, sent_v)
+            sent.record(now, np.array(sent_p, float), np.array(sent_v, float))

@@ -25,7 +25,9 @@ PARAM_NAMES = {
 }
 REQUEST_EVERY_S = 1.0
 MAX_REQUESTS = 10
-GAIN_LIMIT = 1e3  # a gain or limit beyond this (or <= 0) is not believed
+# Values outside these are not believed (a corrupt or hostile PARAM_VALUE would make the model chatter):
+# PX4's own ranges widened (MPC_XY_P 0-2, MPC_XY_VEL_P_ACC 1.2-5, MPC_ACC_HOR_MAX 2-15), ArduPilot's inside.
+PLAUSIBLE = {"position_gain_1_s": (0.01, 10.0), "velocity_gain_1_s": (0.1, 50.0), "accel_max_m_s2": (0.1, 50.0)}
 
 
 class VehicleModels:
@@ -56,7 +58,8 @@ class VehicleModels:
         name = param_id_text(m.param_id)
         for field, wanted in names.items():
             value = float(m.param_value)
-            if name == wanted and m.param_type == mavlink.MAV_PARAM_TYPE_REAL32 and 0.0 < value <= GAIN_LIMIT:
+            low, high = PLAUSIBLE[field]
+            if name == wanted and m.param_type == mavlink.MAV_PARAM_TYPE_REAL32 and low <= value <= high:
                 self._values.setdefault(track.system_id, {})[field] = value
 
     def model(self, sysid: int) -> TrackingModel:

@@ -17,10 +17,14 @@ stamp on the vehicle to the moment a command sent now acts there, age + u = now 
 is observed directly (`horizon_s`), whatever the asymmetry.
 
 The filter, robust to jitter and loss: the offset comes from the exchange with the shortest round
-trip among the recent ones (least queueing, so least asymmetric by chance; NTP's clock filter),
-and θ + u is their median (the latency a command typically meets, not the luckiest one). The
-window is short enough that a crystal's drift (tens of ppm) moves the offset by well under a
-millisecond within it. Everything takes times as arguments: no clock is read here.
+trip among the recent ones (least queueing, so least asymmetric by chance; NTP's clock filter;
+the newest of equals, against drift), and θ + u is their median (the latency a command typically
+meets, not the luckiest one). The window is short enough that a crystal's drift (tens of ppm) moves
+the offset by well under a millisecond within it. An answer whose offset disagrees with the estimate
+by more than its round trip allows is not believed (a stray or forged frame), unless
+JUMP_CONFIRMATIONS answers in a row agree on the new offset: then the remote clock really jumped (a
+reboot) and the estimate restarts from them; `reset` restarts it at once (the owner saw the reboot
+in the telemetry stamps). Everything takes times as arguments: no clock is read here.
 """
 from __future__ import annotations
 
@@ -32,6 +36,8 @@ WINDOW_S = 20.0  # exchanges older than this are forgotten (drift: 50 ppm x 20 s
 MAX_EXCHANGES = 32
 MAX_RTT_S = 10.0  # an "answer" this late (or from the future) is not one: a stray or replayed frame
 DOWNLINK_SMOOTHING = 0.05  # weight of each new sample in the running mean of the downlink latency
+JUMP_TOLERANCE_S = 0.05  # beyond its round trip, how far an answer's offset may stray from the estimate
+JUMP_CONFIRMATIONS = 3  # answers in a row that agree on a new offset: the remote clock jumped
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,7 +62,10 @@ class ClockEstimator:
     def __init__(self, window_s: float = WINDOW_S, max_exchanges: int = MAX_EXCHANGES) -> None:
         self.window_s = window_s
         self._exchanges: deque[Exchange] = deque(maxlen=max_exchanges)
-        self.rejected = 0  # answers that cannot be ours (negative or absurd round trip)
+        self._jumped: list[Exchange] = []  # consecutive answers that disagree with the estimate
+        self.rejected = 0  # answers not believed: negative or absurd round trip, or an offset out of line
+        self.not_ours = 0  # answers to requests we did not send (the owner counts them here)
+        self.resets = 0
         self.offset_s: float | None = None
         self.rtt_min_s = math.nan
         self.rtt_last_s = math.nan
@@ -67,18 +76,40 @@ class ClockEstimator:
     def exchanges(self) -> int:
         return len(self._exchanges)
 
+    def reset(self) -> None:
+        """Forget everything measured: the remote clock restarted."""
+        self._exchanges.clear()
+        self._jumped.clear()
+        self.offset_s = None
+        self.rtt_min_s = self.rtt_last_s = self._forward_median_s = math.nan
+        self._down_raw_mean_s = None
+        self.resets += 1
+
     def add_exchange(self, sent_s: float, remote_s: float, received_s: float) -> bool:
-        """One answered request. False (and counted) if it cannot be an answer to it."""
+        """One answered request. False (and counted) if it is not believed (see the module docstring)."""
         rtt = received_s - sent_s
         if not (0.0 <= rtt <= MAX_RTT_S) or not math.isfinite(remote_s):
             self.rejected += 1
             return False
+        exchange = Exchange(sent_s, remote_s, received_s)
+        if self.offset_s is not None and abs(_offset(exchange) - self.offset_s) > rtt + JUMP_TOLERANCE_S:
+            jumped = self._jumped
+            if jumped and abs(_offset(exchange) - _offset(jumped[-1])) > rtt + jumped[-1].rtt_s + JUMP_TOLERANCE_S:
+                jumped.clear()  # not even consistent with the last stray one
+            jumped.append(exchange)
+            if len(jumped) < JUMP_CONFIRMATIONS:
+                self.rejected += 1
+                return False
+            confirmed = list(jumped)
+            self.reset()
+            self._exchanges.extend(confirmed[:-1])
+        self._jumped.clear()
         exchanges = self._exchanges
-        exchanges.append(Exchange(sent_s, remote_s, received_s))
+        exchanges.append(exchange)
         while exchanges and exchanges[0].received_s < received_s - self.window_s:
             exchanges.popleft()
-        best = min(exchanges, key=_rtt)
-        self.offset_s = best.remote_s - 0.5 * (best.sent_s + best.received_s)
+        best = min(reversed(exchanges), key=_rtt)  # the newest of equally short round trips
+        self.offset_s = _offset(best)
         self.rtt_min_s = best.rtt_s
         self.rtt_last_s = rtt
         forwards = sorted(e.forward_s for e in exchanges)
@@ -119,8 +150,13 @@ class ClockEstimator:
             return round(value * 1e3, 3) if value is not None and math.isfinite(value) else None
         return {"offset_ms": ms(self.offset_s), "rtt_min_ms": ms(self.rtt_min_s), "rtt_last_ms": ms(self.rtt_last_s),
                 "uplink_ms": ms(self.uplink_s), "downlink_ms": ms(self.downlink_s), "exchanges": self.exchanges,
-                "rejected": self.rejected}
+                "rejected": self.rejected, "not_ours": self.not_ours, "resets": self.resets}
 
 
 def _rtt(e: Exchange) -> float:
     return e.rtt_s
+
+
+def _offset(e: Exchange) -> float:
+    """θ under the symmetric assumption."""
+    return e.remote_s - 0.5 * (e.sent_s + e.received_s)

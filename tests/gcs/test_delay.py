@@ -86,6 +86,26 @@ def test_own_instant_shift_moves_along_the_feedforward():
     assert delay.common_uplink_s(np.array([0.1, 0.3, np.nan, 0.2]), np.array([True, True, True, False])) == 0.2
 
 
+def test_lead_is_the_median_uplink_plus_half_a_period_within_reach_of_the_typical_sample():
+    usable = np.array([True, True, True, True])
+    ages = np.full(4, 0.1)
+    # A vehicle whose clock is not known yet (NaN) does not count as an uplink of 0.
+    common, lead = delay.lead_s(np.array([0.1, 0.1, np.nan, 0.12]), ages, usable, 0.05, 0.5)
+    assert common == pytest.approx(0.1) and lead == pytest.approx(0.125)
+    # 300 ms one way: the typical sample is 0.3 s old, the model may fly 0.5 s from it: 0.2 s ahead at most.
+    common, lead = delay.lead_s(np.full(4, 0.3), np.full(4, 0.3), usable, 0.05, 0.5)
+    assert common == pytest.approx(0.3) and lead == pytest.approx(0.2)
+    assert delay.lead_s(np.full(4, np.nan), ages, usable, 0.05, 0.5) == (0.0, 0.025)
+
+
+def test_a_cycle_that_skipped_a_vehicle_does_not_hide_its_last_setpoint():
+    h = SetpointHistory(1, 1.0, 0.05)
+    h.record(0.0, np.array([[1.0, 0.0]]), np.zeros((1, 2)))
+    h.record(0.05, np.array([[np.nan, np.nan]]), np.zeros((1, 2)))  # nothing sent to it in that cycle
+    pp, _ = delay.fly_model(np.zeros((1, 2)), np.zeros((1, 2)), np.array([0.1]), 0.4, np.zeros(1), h, [MODEL], 0.5)
+    assert pp[0, 0] == pytest.approx(_held(0.0, 0.0, 1.0, 0.0, 0.3)[0], abs=1e-6)
+
+
 # ---------------------------------------------------------------------------- closed loop
 
 

@@ -158,7 +158,7 @@ class TestLawParams:
         assert custom.as_dict() == {"preset": "custom", "sensing_range_m": 8.5, "neighbor_mode": "hysteresis",
                                     "hysteresis_margin_m": 0.5, "feedforward": "neighbors",
                                     "stale_after_s": 1.0, "extrapolate": False, "delay_compensation": "none",
-                                    "max_prediction_s": 0.5}
+                                    "max_prediction_s": 1.0}
         aware = LawParams.delay_aware(8.5)
         assert aware.preset == "delay_aware" and aware == replace(default, delay_compensation="predict")
         assert LawParams.from_dict({"preset": "delay_aware", "sensing_range_m": 8.5}) == aware

@@ -106,3 +106,45 @@ def test_a_vehicle_that_reconnects_from_a_new_port_is_not_a_duplicate():
     assert fleet.duplicate_sysids == {} and fleet.vehicles[1].address == ("127.0.0.1", 14999)
 
 
+
+
+# ---------------------------------------------------------------------------- clocks (TIMESYNC)
+
+
+def test_timesync_answers_to_requests_we_never_sent_are_not_our_round_trips():
+    fleet, feed = fleet_with_track()
+    track = fleet.vehicles[1]
+    ages, horizons = fleet.timing([1], 0.0)
+    assert math.isnan(horizons[0])  # no clock yet: no uplink known (not a latency of 0)
+    feed(mavlink.MAVLink_timesync_message(5_000_000_000, 123))  # nobody asked with ts1 = 123
+    assert track.clock.not_ours == 1 and track.clock.offset_s is None
+    fleet.timesync_sent(777, 0.0)
+    fleet.clock.run_for(0.1)
+    feed(mavlink.MAVLink_timesync_message(int(30.05e9), 777))  # its clock 30.05 s at our 0.05 s
+    assert track.clock.offset_s == pytest.approx(30.0) and track.rtt_s == pytest.approx(0.1)
+    # A replay of that answer later is no round trip of 0.1 s, and a forged clock is not believed.
+    fleet.clock.run_for(20.0)
+    feed(mavlink.MAVLink_timesync_message(int(99e9), 777))
+    assert track.clock.offset_s == pytest.approx(30.0)
+
+
+def test_a_reboot_seen_in_the_stamps_forgets_the_clock_a_wrap_does_not():
+    fleet, feed = fleet_with_track()
+    track = fleet.vehicles[1]
+    fleet.timesync_sent(1, 0.0)
+    feed(mavlink.MAVLink_timesync_message(int(1.0e9), 1))
+    assert track.clock.offset_s is not None
+    feed(mavlink.MAVLink_local_position_ned_message(500, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0))  # 1000 ms -> 500: reordering
+    assert track.out_of_order == 1 and track.clock.offset_s is not None
+    feed(mavlink.MAVLink_local_position_ned_message(20, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0))  # still within 10 s: reordering
+    track.position_time_boot_ms = 600_000
+    feed(mavlink.MAVLink_local_position_ned_message(40, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0))  # 10 min -> 40 ms: rebooted
+    assert track.clock.offset_s is None and track.clock.resets == 1
+    # 49.7 days up: time_boot_ms wraps round, the (64-bit) TIMESYNC clock does not.
+    wrap_s = 2 ** 32 / 1000.0
+    fleet.timesync_sent(2, 0.0)
+    feed(mavlink.MAVLink_timesync_message(int((wrap_s + 3.0) * 1e9), 2))  # its clock 3 s past the wrap
+    track.position_time_boot_ms = 0xFFFFFFFF - 5_000
+    feed(mavlink.MAVLink_local_position_ned_message(2_900, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0))
+    assert track.clock.resets == 1  # not a reboot
+    assert track.position_taken_s(0.0) == pytest.approx(-0.1 + 0.0005, abs=1e-6)  # taken 0.1 s ago

@@ -59,15 +59,32 @@ def test_jitter_and_loss_are_filtered_by_the_shortest_round_trip():
     assert 0.065 < est.uplink_s < 0.095
 
 
-def test_drift_is_followed_within_the_window():
+def test_drift_is_followed():
     ppm, offset0 = 50e-6, 10.0
     est = ClockEstimator()
     for k in range(300):
         t = float(k)
         exchange(est, t, offset0 + ppm * t, 0.03, 0.03)
-    # Old exchanges are forgotten: the estimate is at most one window's drift behind (1 ms).
-    assert abs(est.offset_s - (offset0 + ppm * 299)) <= ppm * est.window_s + 1e-9
-    assert est.exchanges <= 21
+    # Of equally short round trips the newest counts: no lag behind a drifting clock.
+    assert est.offset_s == pytest.approx(offset0 + ppm * 299, abs=1e-9)
+    assert est.exchanges <= 21  # old exchanges are forgotten
+
+
+def test_a_stray_answer_is_not_believed_a_clock_that_really_jumped_is():
+    est = ClockEstimator()
+    for k in range(5):
+        exchange(est, float(k), 100.0, 0.05, 0.05)
+    # One forged or stray answer with a short round trip and another clock: not believed.
+    assert not est.add_exchange(5.0, 5.0 + 0.01 + 7777.0, 5.02)
+    assert est.offset_s == pytest.approx(100.0) and est.rejected == 1
+    exchange(est, 6.0, 100.0, 0.05, 0.05)  # the real one goes on
+    assert est.offset_s == pytest.approx(100.0)
+    # The vehicle rebooted (its clock restarted near zero): three answers in a row agree on it.
+    for k in range(3):
+        exchange(est, 7.0 + k, -7.0, 0.05, 0.05)
+    assert est.offset_s == pytest.approx(-7.0) and est.resets == 1 and est.exchanges == 3
+    est.reset()
+    assert est.offset_s is None and est.exchanges == 0 and est.resets == 2
 
 
 def test_answers_that_cannot_be_ours_are_counted_not_used():

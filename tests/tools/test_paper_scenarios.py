@@ -184,4 +184,7 @@ def test_one_timesync_request_per_shared_link_not_per_vehicle():
     replies = sum(p.by_type[mavlink.MAVLINK_MSG_ID_TIMESYNC] for p in gcs.peers.values())
     assert len(fleet.vehicles) == scenario.n == 6
     assert scenario.n * 8 <= replies <= scenario.n * 11  # about one per vehicle per second
-    assert all(track.rtt_s is not None for track in fleet.vehicles.values())
+    # Each vehicle's answer to the one request is matched to it: every clock is estimated.
+    for track in fleet.vehicles.values():
+        assert math.isfinite(track.rtt_s) and track.clock.exchanges >= 8 and track.clock.offset_s is not None
+        assert track.clock.rejected == 0 and track.clock.not_ours == 0

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -63,7 +64,7 @@ GOAL_TARGETS_M = {  # label -> (4 UAVs, 6 UAVs) RMS goal, m (None: no goal)
 
 
 def goal_dir(scen: str, label: str) -> str:
-    return "goals/" + scen + "-" + "".join(c if c.isalnum() else "_" for c in label).strip("_")
+    return "goals/" + scen + "-" + re.sub(r"[^a-z0-9]+", "_", label.lower()).strip("_")
 
 
 def sweeps(duration_s: float, seeds: int) -> dict:
@@ -357,7 +358,8 @@ acted on it meanwhile, to one instant: now + the fleet's median uplink + half a 
 (a setpoint holds for one period). r(t) and the biases are taken at that instant, eq. 3-4 run on the
 predicted positions and velocities (so the neighbour sets too), and a vehicle whose uplink differs
 from the median has its target moved along its feed-forward by the difference. The horizon is capped
-at `max_prediction_s` (0.5 s); a vehicle older than `stale_after_s` is still dropped.
+at `max_prediction_s` (1 s from the sample; the instant itself is brought closer when the
+typical sample is older than that allows); a vehicle older than `stale_after_s` is still dropped.
 
 ### The goals (`docs/study/goals/`, mean over 3 seeds, RMS over the last 60 s of {args.duration:g} s)
 
@@ -378,9 +380,11 @@ horizon, and beyond `max_prediction_s` the rest of the delay is not compensated 
 What it cannot do:
 - *Unobservable asymmetry.* The split of a round trip into uplink and downlink cannot be measured
   without a common clock (GPS time on both ends would give it): the shown offset and latencies are
-  those of a symmetric link with the same round trip. The prediction does not depend on the split,
-  so the formation does not either (the "uplink 200 ms / downlink 20 ms" row), but a user reading the
-  per-direction latencies should know they are halves of the round trip.
+  those of a symmetric link with the same round trip. The vehicles' predicted states do not depend
+  on the split (the errors of the sample ages and of the uplink cancel), but r(t) and the biases are
+  taken (u - δ) / 2 early (90 ms in the "uplink 200 ms / downlink 20 ms" row: about 3 cm on the
+  paper's circle), and a user reading the per-direction latencies should know they are halves of the
+  round trip.
 - *Reordering.* A position that arrives after a newer one is dropped: reordering costs what the
   late sample would have said, not more, but the uplink's reordering delivers an older setpoint after
   a newer one, and the vehicle flies whichever came last: the model assumes the setpoints act in the
