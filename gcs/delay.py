@@ -52,7 +52,7 @@ class SetpointHistory:
     """The planar setpoints sent to each vehicle (common frame), newest last, over a bounded span."""
 
     def __init__(self, n: int, span_s: float, period_s: float) -> None:
-        self.size = int(math.ceil(span_s / period_s)) + 4
+        self.size = math.ceil(span_s / period_s) + 4
         self.t_s = np.full(self.size, -np.inf)
         self.p_ne_m = np.full((self.size, n, 2), np.nan)
         self.v_ne_m_s = np.zeros((self.size, n, 2))

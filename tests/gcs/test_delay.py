@@ -143,7 +143,9 @@ def test_ground_station_estimates_match_the_injected_clocks_and_asymmetric_laten
         # The split of the round trip is not observable: the offset is off by half the asymmetry...
         assert clock.offset_s == pytest.approx(true_offset + (0.200 - 0.020) / 2, abs=2e-3)
         assert clock.rtt_min_s == pytest.approx(0.220, abs=1e-3)
-        # ... and the horizon the predictor uses (sample to setpoint acting) is right regardless:
-        # the newest sample is at most one telemetry period (20 ms) plus the downlink old.
+        # ... so is each sample's age (the newest is the downlink plus up to one 20 ms telemetry period
+        # old, and looks 90 ms older) ...
+        assert 0.020 + 0.090 - 2e-3 <= ages[k] <= 0.020 + 0.090 + 0.021 + 2e-3
+        # ... but the horizon the predictor uses (sample to setpoint acting) is right regardless.
         assert 0.200 + 0.020 - 1e-3 <= horizons[k] <= 0.200 + 0.020 + 0.021 + 1e-3
     assert result.summary["formation_rms_error_m"] < 0.35

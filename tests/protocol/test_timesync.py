@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from protocol.timesync import ClockEstimator, MAX_RTT_S
+from protocol.timesync import MAX_RTT_S, ClockEstimator
 
 
 def exchange(est: ClockEstimator, t1: float, offset_s: float, up_s: float, down_s: float) -> None:
