@@ -14,6 +14,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 # signal, as nohup asks). A handler is reset at exec, so the children start with the default again.
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
+# Likewise `nohup make test` ignores SIGHUP for everything it starts, and the tests of a closed terminal
+# would see their processes rightly stay up. The suite itself keeps ignoring hang-ups (a handler that
+# does nothing: nohup's intent), its children start with the default.
+if signal.getsignal(signal.SIGHUP) is signal.SIG_IGN:
+    signal.signal(signal.SIGHUP, lambda signum, frame: None)
 
 
 @pytest.fixture
