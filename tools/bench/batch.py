@@ -1,6 +1,6 @@
 """Benchmark: `formation batch` speed, the real-time factor of whole flights on the virtual clock.
 
-    python -m tools.bench.batch [--sizes 4 100] [--formation-s 30] [--json out.json]
+    python -m tools.bench.batch [--sizes 4 100] [--formation-s 30] [--presets default delay_aware] [--json out.json]
 
 Size 4 is the paper's scenario as shipped (scenarios/paper_4_circle.toml: 180 s of formation plus
 take-off and landing); other sizes are grid fleets (tools/bench/fleet_scenario.py) with --formation-s of
@@ -13,7 +13,8 @@ Reported: simulated seconds, the wall time of the flight (setup, flight and logs
 the setup alone (fleet kernels loaded, links opened), and the real-time factor = simulated time /
 wall time (RTF/CPU: per second of the process's CPU time, what an idle machine would give; RTF e2e:
 per second of the whole `formation batch`-like process, interpreter start and imports included, what
-a user waits for). Targets: 100x for the paper's 4 UAVs, 5x for 100.
+a user waits for). Targets: 100x for the paper's 4 UAVs, 5x for 100. --presets flies each size with
+each law preset too (ideal links): a preset's cost as its speed over the default law's, same run.
 """
 from __future__ import annotations
 
@@ -27,6 +28,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 TARGETS = {4: 100.0, 100: 5.0}
+PRESETS = ("default", "paper", "delay_aware")
 
 _CHILD = r"""
 import json, sys, time
@@ -34,8 +36,11 @@ t_import = time.perf_counter()
 from gcs.scenario import from_dict, load, locate
 from tools.batch import run_batch
 from tools.bench.fleet_scenario import grid_scenario
-n, formation_s, out, codec = int(sys.argv[1]), float(sys.argv[2]), sys.argv[3], sys.argv[4]
+from gcs.formation import LawParams
+n, formation_s, out, codec, preset = int(sys.argv[1]), float(sys.argv[2]), sys.argv[3], sys.argv[4], sys.argv[5]
 scenario = load(locate("paper_4_circle")) if n == 4 else from_dict(grid_scenario(n, duration_s=formation_s))
+if preset != "default":
+    scenario = scenario.with_overrides(law=LawParams.of_preset(preset, scenario.law.sensing_range_m))
 t0, cpu0 = time.perf_counter(), time.process_time()
 result = run_batch(scenario, out, codec=codec)
 wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
@@ -48,10 +53,10 @@ print(json.dumps({"n": n, "sim_s": sim_s, "wall_s": wall, "rtf": sim_s / wall, "
 """
 
 
-def run_one(n: int, formation_s: float, codec: str) -> dict:
+def run_one(n: int, formation_s: float, codec: str, preset: str = "default") -> dict:
     with tempfile.TemporaryDirectory(prefix="bench-batch-") as tmp:
         t0 = time.perf_counter()
-        child = [sys.executable, "-c", _CHILD, str(n), str(formation_s), str(Path(tmp) / "run"), codec]
+        child = [sys.executable, "-c", _CHILD, str(n), str(formation_s), str(Path(tmp) / "run"), codec, preset]
         proc = subprocess.run(child, cwd=ROOT, capture_output=True, text=True, timeout=1800)
         process_wall_s = time.perf_counter() - t0
     if proc.returncode != 0:
@@ -68,6 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", type=int, nargs="+", default=[4, 100])
     ap.add_argument("--formation-s", type=float, default=30.0, help="formation phase of the grid fleets")
     ap.add_argument("--no-baseline", action="store_true", help="skip the pymavlink-codec runs")
+    ap.add_argument("--presets", nargs="+", default=["default"], choices=PRESETS,
+                    help="law presets to fly each size with (default: default only)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     rows = []
@@ -83,6 +90,16 @@ def main(argv: list[str] | None = None) -> int:
               f"  {target if target else '-':>6}  {base['rtf'] if base else float('nan'):14.1f}"
               f"  {ours['rtf'] / base['rtf'] if base else float('nan'):8.2f}  {ours['phase']:>5}"
               f"  {ours['formation_rms_error_m']}", flush=True)
+    others = [p for p in args.presets if p != "default"]
+    if others:
+        print("\n    N  preset        RTF  default RTF  speed vs default  formation RMS")
+    for n in args.sizes if others else ():
+        plain = next(r["ours"] for r in rows if r["n"] == n)
+        for preset in others:
+            res = run_one(n, args.formation_s, "fast", preset)
+            rows.append({"n": n, "preset": preset, "ours": res, "default_law_rtf": plain["rtf"]})
+            print(f"{n:5}  {preset:11} {res['rtf']:6.1f}  {plain['rtf']:11.1f}  {res['rtf'] / plain['rtf']:16.2f}"
+                  f"  {res['formation_rms_error_m']}", flush=True)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2) + "\n")
     return 0
