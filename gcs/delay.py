@@ -26,6 +26,7 @@ Pure functions and a bounded history; no clock is read here.
 from __future__ import annotations
 
 import math
+import statistics
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,19 +75,20 @@ def lead_s(uplinks_s: np.ndarray, ages_s: np.ndarray, usable: np.ndarray, setpoi
     what the model may fly from the typical sample (max_horizon_s from it): the reference and the
     states are then taken at one instant."""
     common = common_uplink_s(uplinks_s, usable)
-    ages = sorted(a for a, ok in zip(ages_s.tolist(), usable.tolist()) if ok and math.isfinite(a))
-    typical_age = ages[len(ages) // 2] if ages else 0.0
+    ages = _known(ages_s, usable)
+    typical_age = statistics.median_high(ages) if ages else 0.0
     return common, min(common + 0.5 * setpoint_period_s, max(0.0, max_horizon_s - typical_age))
 
 
 def common_uplink_s(uplinks_s: np.ndarray, usable: np.ndarray) -> float:
     """The median uplink latency of the usable vehicles whose latency is known (0 if none is)."""
-    known = sorted(u for u, ok in zip(uplinks_s.tolist(), usable.tolist()) if ok and math.isfinite(u))
-    if not known:
-        return 0.0
-    mid = len(known) // 2
-    median = known[mid] if len(known) % 2 else 0.5 * (known[mid - 1] + known[mid])
-    return max(0.0, median)
+    known = _known(uplinks_s, usable)
+    return max(0.0, statistics.median(known)) if known else 0.0
+
+
+def _known(values: np.ndarray, usable: np.ndarray) -> list[float]:
+    """The finite values of the usable vehicles, as Python floats (a handful per cycle: no numpy call)."""
+    return [x for x, ok in zip(values.tolist(), usable.tolist()) if ok and math.isfinite(x)]
 
 
 def fly_model(p_ne_m: np.ndarray, v_ne_m_s: np.ndarray, sample_s: np.ndarray, until_s: float,

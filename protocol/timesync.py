@@ -29,6 +29,7 @@ in the telemetry stamps). Everything takes times as arguments: no clock is read 
 from __future__ import annotations
 
 import math
+import statistics
 from collections import deque
 from dataclasses import dataclass
 
@@ -112,9 +113,7 @@ class ClockEstimator:
         self.offset_s = _offset(best)
         self.rtt_min_s = best.rtt_s
         self.rtt_last_s = rtt
-        forwards = sorted(e.forward_s for e in exchanges)
-        mid = len(forwards) // 2
-        self._forward_median_s = forwards[mid] if len(forwards) % 2 else 0.5 * (forwards[mid - 1] + forwards[mid])
+        self._forward_median_s = statistics.median(e.forward_s for e in exchanges)
         return True
 
     def add_stamp(self, remote_s: float, received_s: float) -> None:

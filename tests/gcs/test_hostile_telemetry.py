@@ -137,14 +137,15 @@ def test_a_reboot_seen_in_the_stamps_forgets_the_clock_a_wrap_does_not():
     feed(mavlink.MAVLink_local_position_ned_message(500, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0))  # 1000 ms -> 500: reordering
     assert track.out_of_order == 1 and track.clock.offset_s is not None
     feed(mavlink.MAVLink_local_position_ned_message(20, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0))  # still within 10 s: reordering
-    track.position_time_boot_ms = 600_000
+    feed(mavlink.MAVLink_local_position_ned_message(600_000, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0))  # 10 min up
+    assert track.clock.offset_s is not None
     feed(mavlink.MAVLink_local_position_ned_message(40, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0))  # 10 min -> 40 ms: rebooted
     assert track.clock.offset_s is None and track.clock.resets == 1
     # 49.7 days up: time_boot_ms wraps round, the (64-bit) TIMESYNC clock does not.
     wrap_s = 2 ** 32 / 1000.0
     fleet.timesync_sent(2, 0.0)
     feed(mavlink.MAVLink_timesync_message(int((wrap_s + 3.0) * 1e9), 2))  # its clock 3 s past the wrap
-    track.position_time_boot_ms = 0xFFFFFFFF - 5_000
+    feed(mavlink.MAVLink_local_position_ned_message(0xFFFFFFFF - 5_000, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0))
     feed(mavlink.MAVLink_local_position_ned_message(2_900, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0))
     assert track.clock.resets == 1  # not a reboot
     assert track.position_taken_s(0.0) == pytest.approx(-0.1 + 0.0005, abs=1e-6)  # taken 0.1 s ago

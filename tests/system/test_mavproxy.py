@@ -289,3 +289,30 @@ def test_ground_station_flies_the_fleet_through_mavproxy(tmp_path):
     assert summary["formation_rms_error_m"] < 0.8
     assert all(v["final_error_m"] < 0.8 for v in summary["vehicles"]), summary["vehicles"]
     assert summary["edge_breaks"] == 0
+
+
+def test_delay_aware_ground_station_estimates_clocks_and_reads_gains_through_mavproxy(tmp_path):
+    """The delay-compensated law behind MAVProxy on one shared link: every vehicle's TIMESYNC answer to the
+    ground station's one request, and its PARAM_VALUEs, come back through the router; 100 ms each way
+    (the scenario's links, applied at the ground station) and vehicle clocks booted up to 30 s apart."""
+    run_dir = tmp_path / "run"
+    mavproxy, console, master_port = start_listening_mavproxy(
+        lambda port: [port + 1], tmp_path, "--non-interactive", "--no-state", "--streamrate", "-1",
+        "--default-modules", "", free_ports=2)
+    vehicles = start_vehicles(4, "px4", master_port, "0,2;-2,0;0,-2;2,0", tmp_path / "vehicles.log",
+                              "--clock-spread", "30", "--clock-drift", "50")
+    try:
+        gcs = subprocess.run([sys.executable, "-m", "gcs", "faults/delay_100ms_compensated", "--connect",
+                              f"udpin:127.0.0.1:{master_port + 1}", "--duration", "10", "--out", str(run_dir),
+                              "--no-dashboard"], cwd=ROOT, capture_output=True, text=True, timeout=90)
+    finally:
+        stop(mavproxy)
+        stop(vehicles)
+    assert gcs.returncode == 0, gcs.stdout[-2000:] + gcs.stderr[-2000:]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["ended"] == "completed" and summary["law"]["preset"] == "delay_aware"
+    for v in summary["vehicles"]:
+        timing, model = v["link_timing"], v["tracking_model"]
+        assert timing["exchanges"] >= 5 and 195.0 <= timing["rtt_min_ms"] <= 260.0, timing
+        assert model["from_vehicle"] == ["accel_max_m_s2", "position_gain_1_s", "velocity_gain_1_s"], model
+    assert summary["formation_rms_error_m"] < 0.8

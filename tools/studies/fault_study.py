@@ -20,6 +20,7 @@ import csv
 import json
 import re
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import tomllib
@@ -167,7 +168,6 @@ def model_mismatch(duration_s: float, delay_ms: float = 100.0, scales=(0.5, 0.75
     """delay_aware at `delay_ms` one way (4 UAVs) with the model's K_p and K_v scaled: how much the
     prediction depends on knowing the vehicles' tuning."""
     base = load(ROOT / "scenarios" / "paper_4_circle.toml")
-    from dataclasses import replace
     scenario = base.with_overrides(duration_s=duration_s, law=LawParams.delay_aware(base.law.sensing_range_m),
                                    mission=replace(base.mission, **VEHICLE_CLOCKS),
                                    links={"default": {"delay_ms": delay_ms}})
