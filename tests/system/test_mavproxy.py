@@ -252,29 +252,33 @@ def test_mavproxy_mode_guided_arm_and_takeoff_an_ardupilot_vehicle(tmp_path):
     assert code is not None, "MAVProxy did not quit at the end of its input"
 
 
-def test_ground_station_flies_the_fleet_through_mavproxy(tmp_path):
-    """vehicles --shared--> MAVProxy --master; MAVProxy --out --> our ground station (one shared link)."""
+def fly_through_mavproxy(tmp_path, scenario: str, duration_s: float, *vehicle_args: str):
+    """vehicles --shared--> MAVProxy --master; MAVProxy --out --> our ground station (one shared link).
+    Returns MAVProxy's console and the run's summary, once the ground station exited 0."""
     run_dir = tmp_path / "run"
     # --streamrate -1: MAVProxy requests no telemetry streams of its own; the ground station sets them.
     mavproxy, console, master_port = start_listening_mavproxy(
         lambda port: [port + 1], tmp_path, "--non-interactive", "--no-state", "--streamrate", "-1",
         "--default-modules", "", free_ports=2)
-    gcs_port = master_port + 1
-    # Each vehicle also carries a camera and a companion computer, whose heartbeats MAVProxy forwards.
-    vehicles = start_vehicles(4, "px4", master_port, "0,2;-2,0;0,-2;2,0", tmp_path / "vehicles.log",
-                              "--components", "camera,companion")
+    vehicles = start_vehicles(4, "px4", master_port, "0,2;-2,0;0,-2;2,0", tmp_path / "vehicles.log", *vehicle_args)
     try:
-        gcs = subprocess.run([sys.executable, "-m", "gcs", "scenarios/paper_4_circle.toml", "--connect",
-                              f"udpin:127.0.0.1:{gcs_port}", "--duration", "8", "--out", str(run_dir),
-                              "--no-dashboard"], cwd=ROOT, capture_output=True, text=True, timeout=90)
+        gcs = subprocess.run([sys.executable, "-m", "gcs", scenario, "--connect", f"udpin:127.0.0.1:{master_port + 1}",
+                              "--duration", f"{duration_s:g}", "--out", str(run_dir), "--no-dashboard"],
+                             cwd=ROOT, capture_output=True, text=True, timeout=90)
     finally:
         stop(mavproxy)
         stop(vehicles)
     assert gcs.returncode == 0, gcs.stdout[-2000:] + gcs.stderr[-2000:]
+    return console, json.loads((run_dir / "summary.json").read_text())
+
+
+def test_ground_station_flies_the_fleet_through_mavproxy(tmp_path):
+    # Each vehicle also carries a camera and a companion computer, whose heartbeats MAVProxy forwards.
+    console, summary = fly_through_mavproxy(tmp_path, "scenarios/paper_4_circle.toml", 8,
+                                            "--components", "camera,companion")
     for sysid in range(1, 5):
         console.expect(rf"Detected vehicle {sysid}:1 on link 0", 1)
 
-    summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["mission"]["phase"] == "done", summary["mission"]
     assert summary["ended"] == "completed", summary["formation"]
     assert all({c["compid"] for c in v["components"]} == {100, 191} for v in summary["vehicles"])
@@ -295,21 +299,8 @@ def test_delay_aware_ground_station_estimates_clocks_and_reads_gains_through_mav
     """The delay-compensated law behind MAVProxy on one shared link: every vehicle's TIMESYNC answer to the
     ground station's one request, and its PARAM_VALUEs, come back through the router; 100 ms each way
     (the scenario's links, applied at the ground station) and vehicle clocks booted up to 30 s apart."""
-    run_dir = tmp_path / "run"
-    mavproxy, console, master_port = start_listening_mavproxy(
-        lambda port: [port + 1], tmp_path, "--non-interactive", "--no-state", "--streamrate", "-1",
-        "--default-modules", "", free_ports=2)
-    vehicles = start_vehicles(4, "px4", master_port, "0,2;-2,0;0,-2;2,0", tmp_path / "vehicles.log",
-                              "--clock-spread", "30", "--clock-drift", "50")
-    try:
-        gcs = subprocess.run([sys.executable, "-m", "gcs", "faults/delay_100ms_compensated", "--connect",
-                              f"udpin:127.0.0.1:{master_port + 1}", "--duration", "10", "--out", str(run_dir),
-                              "--no-dashboard"], cwd=ROOT, capture_output=True, text=True, timeout=90)
-    finally:
-        stop(mavproxy)
-        stop(vehicles)
-    assert gcs.returncode == 0, gcs.stdout[-2000:] + gcs.stderr[-2000:]
-    summary = json.loads((run_dir / "summary.json").read_text())
+    _, summary = fly_through_mavproxy(tmp_path, "faults/delay_100ms_compensated", 10,
+                                      "--clock-spread", "30", "--clock-drift", "50")
     assert summary["ended"] == "completed" and summary["law"]["preset"] == "delay_aware"
     for v in summary["vehicles"]:
         timing, model = v["link_timing"], v["tracking_model"]

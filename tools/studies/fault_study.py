@@ -20,10 +20,9 @@ import csv
 import json
 import re
 import sys
+import tomllib
 from dataclasses import replace
 from pathlib import Path
-
-import tomllib
 
 import numpy as np
 
@@ -35,8 +34,8 @@ from gcs.vehicle_model import VehicleModels
 from tools.batch import run_batch
 from tools.studies.delay_margin import delay_margin
 from tools.sweep.grid import Sweep
-from tools.sweep.run import run_sweep
 from tools.sweep.plots import plot_sweep
+from tools.sweep.run import run_sweep
 
 ROOT = Path(__file__).resolve().parents[2]
 STUDY = ROOT / "docs" / "study"
