@@ -44,3 +44,24 @@ def tcp_port(index: int, base: int = SITL_TCP_PORT) -> int:
     """Where vehicle `index` serves TCP (ArduPilot SITL: 5760 + 10 i)."""
     _check(index)
     return base + SITL_TCP_STRIDE * index
+
+
+# Distributed mode (an onboard formation companion per vehicle, an inter-vehicle mesh). Clear of
+# every range above and of the ephemeral ports:
+#     companion i's link to its autopilot: 24000 + i (it sends to the autopilot's vehicle_port(i))
+#     companion i's mesh radio:            25000 + i
+#     the mesh relay (the radio medium):   26000; the ground station's mesh radio: 26001
+MESH_RELAY_PORT = 26000
+GCS_MESH_PORT = 26001
+
+
+def companion_port(index: int) -> int:
+    """Where vehicle `index`'s formation companion listens on its link to the autopilot."""
+    _check(index)
+    return 24000 + index
+
+
+def mesh_port(index: int) -> int:
+    """Where vehicle `index`'s formation companion listens on the inter-vehicle mesh."""
+    _check(index)
+    return 25000 + index
