@@ -18,6 +18,7 @@ from .runner import EndpointRunner, LinkPath, MessagesHandler, PacketLog, Packet
 Address = Hashable
 # Builds the fault model for the directed link src -> dst (None for an ideal link).
 ModelFactory = Callable[[Address, Address], Any]
+RawHandler = Callable[[bytes, Address], None]  # (datagram, source address)
 
 DEFAULT_EPOCH_S = 1_767_225_600.0  # 2026-01-01T00:00:00Z: UNIX time of virtual t = 0 in recordings
 
@@ -30,7 +31,7 @@ class VirtualNetwork:
         self.pcap = pcap
         self.model_factory = model_factory
         self.epoch_s = epoch_s
-        self.nodes: dict[Address, EndpointRunner | SharedLinkRunner] = {}
+        self.nodes: dict[Address, EndpointRunner | SharedLinkRunner | _RawNode] = {}
         self.paths: dict[tuple[Address, Address], LinkPath] = {}
         self.drops: Counter[str] = Counter()
 
@@ -50,6 +51,15 @@ class VirtualNetwork:
         shared = SharedLinkRunner(self.scheduler, lambda data, dst: self._send(address, dst, data), self.epoch_s)
         self.nodes[address] = shared
         return shared
+
+    def attach_raw(self, address: Address, deliver: RawHandler) -> Callable[[bytes, Address], None]:
+        """A node that handles raw datagrams itself (no Endpoint: a relay, a proxy). `deliver(datagram,
+        source)` gets what arrives at `address`; the returned `send(datagram, destination)` sends from it,
+        through the network's paths (their models, the pcap) like any node's datagrams."""
+        if address in self.nodes:
+            raise ValueError(f"address {address} is already in use on this network")
+        self.nodes[address] = _RawNode(deliver)
+        return lambda data, dst: self._send(address, dst, data)
 
     def alias(self, address: Address, target: Address) -> None:
         """Datagrams sent to `address` arrive at the node at `target` (one socket bound to many
@@ -79,6 +89,13 @@ class VirtualNetwork:
     def inject(self, data: bytes, src: Address, dst: Address) -> None:
         """Deliver raw bytes to `dst` as if sent from `src` (fuzzing, malformed-input tests)."""
         self._arrive(data, src, dst)
+
+
+class _RawNode:
+    __slots__ = ("deliver",)
+
+    def __init__(self, deliver: RawHandler) -> None:
+        self.deliver = deliver
 
 
 def _fmt(address: Address) -> str:
