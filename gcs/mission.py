@@ -37,6 +37,7 @@ TELEMETRY_CHECK_S = 5.0  # how often a flying vehicle's streams are held to the 
                          # command's retries: a second SET_MESSAGE_INTERVAL in flight would supersede the first)
 SLOW_STREAM_FACTOR = 1.5  # LOCAL_POSITION_NED this much slower than asked is asked for again
 ARM_RETRY_S = 1.0  # arming (or a takeoff) TEMPORARILY_REJECTED is asked again this often
+ADOPT_WAIT_S = 5.0  # distributed: how long vehicles found flying may take to show they fly our formation
 HEARTBEAT_STALE_S = 2.5  # a mode heard longer ago than this is not known now (PX4's heartbeat timeout)
 ARDU_GUIDED = 4
 
@@ -95,6 +96,12 @@ class Mission:
         # Failsafes the vehicles declared, as the ground station saw them: {sysid, t_s, kind, mode | text}.
         self.failsafes: list[dict] = []
         self._land_requested = False
+        # Distributed mode (gcs/supervisor.py): the formation starts only once formation_gate(now)
+        # says nothing (None) is missing; adopt_from(now) gives the formation's time when the fleet
+        # found in flight is flying our formation on its own (a restarted ground station resumes it).
+        self.formation_gate: Callable[[float], str | None] | None = None
+        self.adopt_from: Callable[[float], float | None] | None = None
+        self.resumed_at_s: float | None = None
 
     # ------------------------------------------------------------------ fleet phase
     def _enter(self, phase: str, now: float, why: str = "") -> None:
@@ -128,6 +135,14 @@ class Mission:
         tracks = {s: vehicles.get(s) for s in self.sysids}
         if self.phase == "waiting":
             problems = [p for t in tracks.values() if (p := _not_ready_to_arm(t)) is not None]
+            if problems and self.adopt_from is not None:
+                t_formation = self.adopt_from(now) if all(t is not None and _has_position(t) for t in tracks.values()) \
+                    else None
+                if t_formation is not None:
+                    self._adopt(now, t_formation, tracks)
+                    return
+                if now - self.phase_since_s < ADOPT_WAIT_S:
+                    return  # their companions may yet say it is our formation they fly
             if problems:  # as soon as one is found: nothing of ours is armed yet
                 self.refused = self.abort_reason = (
                     f"{'; '.join(problems)} before this run armed anything: another run's or an operator's "
@@ -157,12 +172,14 @@ class Mission:
                 self._step_vehicle(vm, track, now, runner_of(track))
         if self.phase == "takeoff":
             states = [vm.state for vm in self.vehicles.values()]
-            if all(s == READY for s in states):
+            gate = self.formation_gate(now) if self.formation_gate is not None else None
+            if all(s == READY for s in states) and gate is None:
                 self.formation_start_s = now
                 self._enter("formation", now)
             elif FAILED in states or now - self.phase_since_s > self.timeouts.takeoff_timeout_s:
                 stuck = [f"{vm.sysid} ({vm.state})" for vm in self.vehicles.values() if vm.state != READY]
-                self.abort_reason = f"takeoff did not complete for vehicles {', '.join(stuck)}"
+                self.abort_reason = (f"takeoff did not complete for vehicles {', '.join(stuck)}" if stuck
+                                     else f"the formation could not start: {gate}")
                 self._start_landing(now, self.abort_reason)
         elif self.phase == "formation" and now - self.formation_start_s >= formation_duration_s:
             self.formation_completed = True
@@ -174,6 +191,18 @@ class Mission:
                 stuck = [str(vm.sysid) for vm in self.vehicles.values() if vm.state != LANDED]
                 self.abort_reason = self.abort_reason or f"vehicles {', '.join(stuck)} did not land in time"
                 self._enter("aborted", now, self.abort_reason)
+
+    def _adopt(self, now: float, t_formation_s: float, tracks: dict) -> None:
+        """Take over a formation in flight (distributed mode): every vehicle flies it already."""
+        for sysid, vm in self.vehicles.items():
+            t = tracks[sysid]
+            x, y, _ = t.position_local_ned_m
+            vm.state, vm.was_external, vm.was_armed = READY, True, True
+            vm.hold_local_ned = [float(x), float(y), -self.altitude_m]
+            vm.note(now, f"found flying the formation ({t.mode}): supervising")
+        self.formation_start_s = now - t_formation_s
+        self.resumed_at_s = now
+        self._enter("formation", now, f"resumed at t = {t_formation_s:.1f} s of the formation in flight")
 
     def _start_landing(self, now: float, why: str) -> None:
         self._enter("landing", now, why)

@@ -29,6 +29,13 @@
                           # allow_unsigned = ["RADIO_STATUS"] (messages accepted unsigned)
     [gcs]                 # system_id (255) and component_id (190) of the ground station: set another
                           # system_id when QGroundControl or MAVProxy (also 255) share the fleet
+    [architecture]        # mode = "centralized" (the ground station runs the law, default) | "distributed"
+                          # (an onboard companion per vehicle runs it, gcs/companion.py); local_link: the
+                          # companion <-> autopilot link's faults (as links.default)
+                          # extrapolate_neighbours (true): companions move mesh data forward by its age
+    [mesh]                # the inter-vehicle radio (protocol/mesh.py): comm_range_m (default the law's
+                          # sensing range d, plus its hysteresis margin), rate_hz (10), distance_loss,
+                          # [mesh.links.default], [mesh.links.pair."1-2"] (what 2 hears of 1), [mesh.ground]
 
 Every error names the field and the problem; unknown keys are errors.
 """
@@ -36,7 +43,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -46,6 +53,7 @@ import scenarios as shipped
 from protocol.components import parse_kinds
 from protocol.faults import build_link
 from protocol.geo import GeoOrigin
+from protocol.mesh import MeshSpec
 from protocol.signing import DEFAULT_ALLOW_UNSIGNED, KeyFileError, load_key_file, message_ids
 
 from .biases import BiasSchedule
@@ -209,6 +217,29 @@ class GcsSpec:
     """MAV_COMP_ID_MISSIONPLANNER."""
 
 
+ARCHITECTURES = ("centralized", "distributed")
+
+
+@dataclass(frozen=True)
+class ArchitectureSpec:
+    mode: str = "centralized"
+    """Where the formation law runs: "centralized", in the ground station, which streams every
+    vehicle's setpoints; "distributed", on board every vehicle (gcs/companion.py), from what it hears
+    of its neighbours over the mesh, the ground station supervising."""
+    local_link: dict = field(default_factory=dict)
+    """Distributed: the link between each vehicle's companion and its autopilot (protocol.faults,
+    as links.default: uplink = companion -> autopilot); default ideal."""
+    extrapolate_neighbours: bool = True
+    """Distributed: the companions move each neighbour's position forward by its reported velocity
+    over its data's age (the law's `extrapolate`). Mesh data is a broadcast period old by design
+    (10 Hz: 50 ms on average); taken as it is, the 4-UAV circle's RMS error is 0.31 m instead of
+    0.08 m (docs/distributed-study.md). Not with delay_compensation = "predict"."""
+
+    @property
+    def distributed(self) -> bool:
+        return self.mode == "distributed"
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str
@@ -229,6 +260,9 @@ class Scenario:
     failover: FailoverSpec = FailoverSpec()
     signing: SigningSpec = SigningSpec()
     gcs: GcsSpec = GcsSpec()
+    architecture: ArchitectureSpec = ArchitectureSpec()
+    mesh: MeshSpec | None = None
+    """The inter-vehicle mesh (distributed mode; parsed and kept in either mode)."""
     base_dir: str | None = None
     warnings: tuple[str, ...] = field(default=())
 
@@ -283,6 +317,9 @@ class Scenario:
             "failover": {**vars(self.failover), "order": list(self.failover.order)},
             "signing": {"key_file": self.signing.key_file, "allow_unsigned": list(self.signing.allow_unsigned)},
             "gcs": vars(self.gcs),
+            "architecture": {"mode": self.architecture.mode, "local_link": self.architecture.local_link,
+                             "extrapolate_neighbours": self.architecture.extrapolate_neighbours},
+            **({"mesh": self.mesh.as_dict()} if self.mesh is not None else {}),
         }
 
     def with_gcs_system_id(self, system_id: int) -> "Scenario":
@@ -300,7 +337,6 @@ class Scenario:
         return self.with_overrides(signing=spec)
 
     def with_overrides(self, **changes) -> "Scenario":
-        from dataclasses import replace
         return replace(self, **changes)
 
 
@@ -385,6 +421,18 @@ def from_dict(data: Mapping[str, Any], default_name: str = "scenario", base_dir:
                             f"{gcs.component_id}")
     if gcs.system_id in {v.sysid for v in vehicles}:
         raise ScenarioError(f"gcs.system_id: {gcs.system_id} is also a vehicle's sysid")
+    architecture = _architecture(top.table("architecture"))
+    try:
+        # Default radio range: what the law listens to, d (eq. 3), plus the hysteresis margin an
+        # existing edge survives to; a radio cut at d breaks every edge hysteresis keeps.
+        heard_m = law.sensing_range_m + (law.hysteresis_margin_m if law.neighbor_mode == "hysteresis" else 0.0)
+        mesh = MeshSpec.from_config(top.get("mesh", {}), heard_m, {v.sysid for v in vehicles}, "mesh",
+                                    ground_sysids=(gcs.system_id,))  # the ground station's radio
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+    if architecture.distributed and signing.enabled:
+        raise ScenarioError("architecture.mode: distributed flight with [signing] is not supported yet (the "
+                            "companions do not sign); fly it centralized or without signing")
     params = top.get("vehicle_params", {})
     if not isinstance(params, Mapping) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
                                                   for v in params.values()):
@@ -401,7 +449,7 @@ def from_dict(data: Mapping[str, Any], default_name: str = "scenario", base_dir:
                         law=law, reference_config=dict(ref_config), vehicles=vehicles,
                         bias_changes=bias_changes, rates=rates, mission=mission, metrics=metrics, links=links,
                         vehicle_params=dict(params), geo_origin=geo, failover=failover, signing=signing,
-                        gcs=gcs, base_dir=base_dir)
+                        gcs=gcs, architecture=architecture, mesh=mesh, base_dir=base_dir)
     return scenario.with_overrides(warnings=tuple(_warnings(scenario)))
 
 
@@ -485,6 +533,20 @@ def _links(raw: Any, sysids: set[int]) -> dict:
         except ValueError as exc:
             raise ScenarioError(str(exc)) from None
     return {"default": dict(default), "vehicle": {str(k): dict(v) for k, v in per_vehicle.items()}}
+
+
+def _architecture(t: _Table) -> ArchitectureSpec:
+    mode = t.string("mode", "centralized", ARCHITECTURES)
+    extrapolate = t.boolean("extrapolate_neighbours", True)
+    local = t.get("local_link", {})
+    if not isinstance(local, Mapping):
+        raise ScenarioError(f"architecture.local_link: expected a table, got {local!r}")
+    try:
+        build_link(local, "architecture.local_link")
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+    t.done()
+    return ArchitectureSpec(mode, dict(local), extrapolate)
 
 
 def _failover(t: _Table, sysids: set[int]) -> FailoverSpec:

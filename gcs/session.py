@@ -102,9 +102,11 @@ class RunSession:
         return Endpoint(EndpointConfig(gcs.system_id, gcs.component_id,
                                        signing=self.signing.link() if self.signing else None, codec=codec))
 
-    def make_station(self, scheduler, fleet, runner_of: Callable, hooks: Iterable[Callable] = ()) -> GroundStation:
-        """The GroundStation recording this run; its on_cycle: the signing monitor, `hooks`, the flusher."""
-        station = self.station = GroundStation(self.scenario, scheduler, fleet, runner_of, self.recorder)
+    def make_station(self, scheduler, fleet, runner_of: Callable, hooks: Iterable[Callable] = (),
+                     supervisor=None) -> GroundStation:
+        """The GroundStation recording this run; its on_cycle: the signing monitor, `hooks`, the flusher.
+        supervisor: distributed mode's gcs.supervisor.Supervisor (its mesh link bound)."""
+        station = self.station = GroundStation(self.scenario, scheduler, fleet, runner_of, self.recorder, supervisor)
         if self.signing is not None:
             station.on_cycle.append(SigningMonitor(self.signing))
         station.on_cycle.extend(hooks)
@@ -142,11 +144,13 @@ class RunSession:
                      signals=list(signals))
 
     def finish(self, links: LinkCounters | None = None, *, signals: list[str] | tuple = (),
-               vehicles_signing: Signing | None = None, close_links: Callable[[], None] | None = None) -> dict:
+               vehicles_signing: Signing | None = None, close_links: Callable[[], None] | None = None,
+               extra: Callable[[dict], None] | None = None) -> dict:
         """Stop the station, flush, build the summary, close the links and the logs, write
         summary.json; returns the summary ({} if the station never started: then no summary.json).
         Call it also after an exception (its traceback in `self.error` first). signals: received,
-        in order ("sigint", ...). vehicles_signing: the in-process vehicles' signing, for the summary."""
+        in order ("sigint", ...). vehicles_signing: the in-process vehicles' signing, for the summary.
+        extra(summary): adds the driver's own sections before the summary is written."""
         station = self.station
         summary: dict = {}
         if station is not None:
@@ -156,6 +160,11 @@ class RunSession:
                 summary = self.recorder.summary(station, wall_time_s=time.perf_counter() - self.wall_start_s,
                                                 clock=self.clock, links=link_totals(links) if links else None)
                 summary["signing"] = signing_summary(self.signing, vehicles_signing)
+                summary["architecture"] = self.scenario.architecture.mode
+                if station.supervisor is not None:
+                    summary["distributed"] = station.supervisor.as_dict(station.scheduler.time())
+                if extra is not None:
+                    extra(summary)  # the driver's own sections (the onboard side of a batch run)
             except Exception:  # a broken summary must not keep the logs from closing
                 self.error = self.error or traceback.format_exc()
                 summary = {"scenario": self.scenario.name}

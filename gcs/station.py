@@ -37,7 +37,7 @@ MASK_POSITION_VELOCITY = 0x0DC0
 
 class GroundStation:
     def __init__(self, scenario: Scenario, scheduler, fleet: Fleet, runner_of: Callable,
-                 recorder=None) -> None:
+                 recorder=None, supervisor=None) -> None:
         self.scenario = scenario
         self.scheduler = scheduler
         self.fleet = fleet
@@ -68,6 +68,11 @@ class GroundStation:
         self._sent = (delay.SetpointHistory(scenario.n, scenario.law.max_prediction_s + 1.0, self.period_s)
                       if scenario.law.delay_compensation == "predict" else None)
         self.vehicle_models: VehicleModels | None = None
+        # Distributed mode: the companions fly the law; we upload, start, stop and watch (gcs/supervisor.py).
+        self.supervisor = supervisor
+        if supervisor is not None:
+            self.mission.formation_gate = self._formation_gate
+            self.mission.adopt_from = supervisor.resumable_t_s
         if self._sent is not None:
             self.vehicle_models = VehicleModels()
             fleet.on_param_value = self.vehicle_models.heard
@@ -100,6 +105,11 @@ class GroundStation:
         self.mission.step(now, self.fleet, self.runner_of, self.scenario.duration_s)
         if was_formation and self.mission.phase != "formation":
             self.membership.close(now - self.mission.formation_start_s)  # the phase ended at this cycle
+        supervisor = self.supervisor
+        if supervisor is not None:
+            if self.mission.resumed_at_s is not None and supervisor.resumed_at_s is None:
+                supervisor.adopt(now - self.mission.formation_start_s, now)
+            supervisor.step(now, self.mission.phase, self.mission.formation_start_s)
         p, v, z, age = self.fleet.snapshot(self.sysids, now)
         if self.mission.phase == "formation":
             self._formation(p, v, age)
@@ -143,6 +153,9 @@ class GroundStation:
             self.failover.note_rms(t, cycle.metrics.rms_error_m, self.scenario.metrics.converged_m)
         self.adjacency = cycle.adjacency
         self.last_cycle = cycle
+        if self.supervisor is not None:  # what the companions command, as they say (NaN: not heard)
+            self.targets_common, self.target_vel = self.supervisor.targets(self.sysids, self.scheduler.time())
+            return
         targets = cycle.targets
         has = np.asarray(targets.has_target, dtype=bool)
         if has.all():  # the usual cycle: every vehicle has a target
@@ -179,6 +192,10 @@ class GroundStation:
         metrics = graph_metrics.cycle_metrics(p, d, self.leaders, self.r_ne_m, cycle.adjacency, targets.has_target,
                                               previous_adjacency=self.adjacency, valid=cycle.valid)
         return dataclasses.replace(cycle, targets=dataclasses.replace(targets, p_target_ne_m=shifted), metrics=metrics)
+
+    def _formation_gate(self, now: float) -> str | None:
+        missing = self.supervisor.not_uploaded()
+        return f"companions of vehicles {', '.join(map(str, missing))} do not hold the formation" if missing else None
 
     def _note_membership(self, t_formation_s: float, flying: np.ndarray, age: np.ndarray) -> None:
         """Who flies the formation this cycle: flying it (ready, armed, OFFBOARD/GUIDED, as its last
@@ -232,6 +249,8 @@ class GroundStation:
         # Python floats per vehicle: the same IEEE arithmetic as on the arrays, without a numpy
         # call per vehicle (this runs for every vehicle at the setpoint rate).
         formation = mission.phase == "formation"
+        supervised = self.supervisor.companions if self.supervisor is not None and formation else None
+        formation = formation and supervised is None  # distributed: hold setpoints until a companion takes over
         targets = self.targets_common.tolist() if formation else None
         velocities = self.target_vel.tolist() if formation and feedforward else None
         sent = self._sent
@@ -245,6 +264,8 @@ class GroundStation:
             track = vehicles.get(sysid)
             if track is None or not streams_setpoints(vm.state, track.profile):
                 continue
+            if supervised is not None and supervised[sysid].start_acked:
+                continue  # its companion streams them now
             runner = runner_of(track)
             if runner is None or track.offset_ned_m is None or vm.hold_local_ned is None:
                 continue

@@ -22,11 +22,13 @@ from gcs.rundir import make_run_dir
 from gcs.scenario import Scenario
 from gcs.session import RunSession
 from gcs.station import GroundStation
+from gcs.supervisor import Supervisor
 from protocol import layout
 from protocol.clock import VirtualScheduler
 from protocol.faults import Ideal, build_link
 from protocol.netsim import DEFAULT_EPOCH_S, VirtualNetwork
 from protocol.runner import PathStats
+from tools.onboard import OnboardFleet
 from vehicle_sim.host import HostConfig, VehicleHost
 
 HOST = "127.0.0.1"
@@ -42,17 +44,28 @@ class BatchResult:
     network: VirtualNetwork
     setup_s: float = 0.0
     """Wall time before the flight started (fleet kernels loaded, links attached, logs opened)."""
+    onboard: "OnboardFleet | None" = None
+    """Distributed mode: the companions and the mesh relay."""
 
 
 def _model_factory(scenario: Scenario):
-    """Fault models per directed link, from links.default + links.vehicle.<sysid>."""
+    """Fault models per directed link, from links.default + links.vehicle.<sysid>; in distributed
+    mode also each companion's link to its autopilot (architecture.local_link; uplink = companion ->
+    autopilot). The mesh's paths to and from the relay are ideal: the relay applies the mesh's models."""
     by_address = {}
-    for i, v in enumerate(scenario.vehicles):
-        gcs_addr, veh_addr = (HOST, layout.gcs_port(i)), (HOST, layout.vehicle_port(i))
-        uplink, downlink = build_link(scenario.link_config(v.sysid), f"links (vehicle {v.sysid})")
+
+    def put(a, b, config, where):
+        uplink, downlink = build_link(config, where)
         # An ideal link needs no model at all: the path then skips the per-datagram model call.
-        by_address[(gcs_addr, veh_addr)] = None if isinstance(uplink, Ideal) else uplink
-        by_address[(veh_addr, gcs_addr)] = None if isinstance(downlink, Ideal) else downlink
+        by_address[(a, b)] = None if isinstance(uplink, Ideal) else uplink
+        by_address[(b, a)] = None if isinstance(downlink, Ideal) else downlink
+
+    for i, v in enumerate(scenario.vehicles):
+        put((HOST, layout.gcs_port(i)), (HOST, layout.vehicle_port(i)), scenario.link_config(v.sysid),
+            f"links (vehicle {v.sysid})")
+        if scenario.architecture.distributed:
+            put((HOST, layout.companion_port(i)), (HOST, layout.vehicle_port(i)), scenario.architecture.local_link,
+                "architecture.local_link")
     return lambda src, dst: by_address.get((src, dst))
 
 
@@ -78,7 +91,7 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
     run_dir = make_run_dir(out, scenario.name, now_unix_s=DEFAULT_EPOCH_S) if (write or out) else None
     session = RunSession(scenario, run_dir, clock="virtual", pcap=pcap, history=history, wall_start_s=wall0)
     sched = VirtualScheduler()
-    host = links = None
+    host = links = onboard = None
     try:
         net = VirtualNetwork(sched, seed=scenario.seed, pcap=session.pcap, model_factory=_model_factory(scenario))
         links = _NetworkLinks(net, scenario.n)
@@ -99,13 +112,21 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
         for i in range(scenario.n):  # link id i for vehicle i's connection
             runner = net.attach(session.endpoint(codec), (HOST, layout.gcs_port(i)), tlog=session.tlog)
             runner.on_messages = fleet.runner_handler(runner)
-        station = session.make_station(sched, fleet, lambda track: track.runner if track else None)
+        supervisor = None
+        if scenario.architecture.distributed:
+            onboard = OnboardFleet.virtual(scenario, sched, net, run_dir, codec)
+            supervisor = Supervisor(scenario, sched, DEFAULT_EPOCH_S)
+            gcs_mesh = session.endpoint(codec)
+            gcs_mesh.add_remote((HOST, layout.MESH_RELAY_PORT))
+            supervisor.bind(net.attach(gcs_mesh, (HOST, layout.GCS_MESH_PORT), tlog=session.tlog))
+        station = session.make_station(sched, fleet, lambda track: track.runner if track else None,
+                                       supervisor=supervisor)
         setup_s = time.perf_counter() - wall0
         host.start()
         station.start()
         limit_s = (scenario.mission.wait_timeout_s + scenario.mission.takeoff_timeout_s + scenario.duration_s
                    + scenario.mission.land_timeout_s + 5.0)
-        so_far = BatchResult({}, run_dir, station, host, net)
+        so_far = BatchResult({}, run_dir, station, host, net, onboard=onboard)
         while not station.mission.finished and sched.time() < limit_s:
             sched.run_for(chunk_s)
             if progress is not None:
@@ -116,11 +137,17 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
     except BaseException:
         session.error = traceback.format_exc()
         session.finish(links, vehicles_signing=host.signing if host is not None else None)
+        if onboard is not None:
+            onboard.close()
         raise
-    summary = session.finish(links, vehicles_signing=host.signing)
+    summary = session.finish(links, vehicles_signing=host.signing,
+                             extra=(lambda s: s.setdefault("distributed", {}).update(onboard.as_dict()))
+                             if onboard is not None else None)
+    if onboard is not None:
+        onboard.close()
     if session.error:  # the summary could not be built: as an exception in flight
         raise RuntimeError(f"the run's summary could not be built:\n{session.error}")
-    return BatchResult(summary, run_dir, station, host, net, setup_s)
+    return BatchResult(summary, run_dir, station, host, net, setup_s, onboard)
 
 
 class _NetworkLinks:
