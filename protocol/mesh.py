@@ -299,6 +299,8 @@ class MeshRelay:
         self._vehicles = np.empty(0, dtype=np.intp)  # vehicle node sysids, in the order learned
         self._grounds: list[int] = []
         self._links: dict[tuple[int, int], _Link] = {}
+        # Out-of-range counts in one array: most pairs of a spread-out fleet are only ever out of range.
+        self._out_of_range = np.zeros((_MAX_SYSID + 1, _MAX_SYSID + 1), dtype=np.int64)
         self._range_m = spec.comm_range_m
 
     # ---------------------------------------------------------------- nodes
@@ -331,6 +333,8 @@ class MeshRelay:
         msgs = self._parser.feed(datagram)
         if not msgs:
             self.malformed += 1
+            if not datagram:
+                self.drops["empty_datagram"] += 1  # the parser has nothing to say about no bytes
             return []
         src = msgs[0].get_srcSystem()
         if src == 0:
@@ -376,8 +380,7 @@ class MeshRelay:
         placed = ~np.isnan(distance_m)
         self.unplaced += int(len(vehicles) - placed.sum())
         in_range = distance_m <= self._range_m  # NaN compares False
-        for dst in vehicles[placed & ~in_range].tolist():
-            self._link(src, dst).stats.out_of_range += 1
+        self._out_of_range[src, vehicles[placed & ~in_range]] += 1  # each dst once: a plain fancy-index add
         heard = vehicles[in_range]
         loss_p = self.spec.distance_loss_p(distance_m[in_range])
         for dst, p in zip(heard.tolist(), loss_p.tolist()):
@@ -429,8 +432,18 @@ class MeshRelay:
 
     # ---------------------------------------------------------------- reports
     def pair_stats(self) -> dict[tuple[int, int], PairStats]:
-        """(src_sysid, dst_sysid) -> the live statistics of that directed link (pairs that saw traffic)."""
-        return {pair: link.stats for pair, link in self._links.items()}
+        """(src_sysid, dst_sysid) -> the statistics of that directed link now, for every pair that saw
+        traffic (offered, or out of range), in sysid order."""
+        out_of_range = self._out_of_range
+        stats = {}
+        for (src, dst), link in self._links.items():
+            link.stats.out_of_range = int(out_of_range[src, dst])
+            stats[(src, dst)] = link.stats
+        for src, dst in zip(*np.nonzero(out_of_range)):
+            pair = (int(src), int(dst))
+            if pair not in stats:
+                stats[pair] = PairStats(out_of_range=int(out_of_range[pair]))
+        return dict(sorted(stats.items()))
 
     def as_dict(self) -> dict:
         """JSON-safe report: counters, nodes (address, ground or not, position) and every pair's statistics."""
@@ -442,7 +455,7 @@ class MeshRelay:
         return {"seed": self.seed, "datagrams": self.datagrams, "malformed": self.malformed,
                 "unplaced": self.unplaced, "no_destination": self.no_destination, "drops": dict(self.drops),
                 "nodes": nodes,
-                "pairs": {f"{src}->{dst}": link.stats.as_dict() for (src, dst), link in sorted(self._links.items())},
+                "pairs": {f"{src}->{dst}": stats.as_dict() for (src, dst), stats in self.pair_stats().items()},
                 "spec": self.spec.as_dict()}
 
 
