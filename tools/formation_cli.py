@@ -10,6 +10,8 @@
     formation bench             every benchmark against its baseline (--help for options)
     formation keygen PATH       a new MAVLink 2 signing key file (32 random bytes, mode 600)
     formation fuzz              hostile MAVLink against a flying vehicle or the ground station
+    formation mesh-relay        the inter-vehicle radio mesh (distributed mode) on UDP 26000: range,
+                                loss and delay between the companions' mesh radios
     formation soak              20 vehicles, an hour of simulated flight under faults: memory growth,
                                 rate drift, errors, table sizes (JSON report)
 
@@ -250,6 +252,7 @@ LAZY_VERBS = {
     "dissector": ("tools.wireshark", "write the Wireshark MAVLink dissector and print capture/decode commands for the fleet's ports"),
     "soak": ("tools.soak", "fly many vehicles for a long simulated time under faults: memory, rates, errors"),
     "fuzz": ("tools.fuzz.run", "fire mutated MAVLink at a flying simulated vehicle or the ground station"),
+    "mesh-relay": ("tools.mesh_relay", "the inter-vehicle radio mesh of the distributed mode: range, loss, delay"),
 }
 # Verbs with a parser of their own (every option and --help belongs to the module's main).
 OWN_PARSER_VERBS = {
