@@ -27,9 +27,7 @@ import asyncio
 import errno
 import signal
 import sys
-import tomllib
 from dataclasses import replace
-from pathlib import Path
 from typing import Callable
 
 from protocol import eventloop, layout, lifeline
@@ -41,24 +39,11 @@ HELP = "the inter-vehicle radio mesh: range, loss and delay between the companio
 READY = "mesh relay listening on {host}:{port}"
 
 
-def default_range_m(law) -> float:
-    """The radio range a scenario's law needs: d, plus the hysteresis margin when edges are kept that far."""
-    return law.sensing_range_m + (law.hysteresis_margin_m if law.neighbor_mode == "hysteresis" else 0.0)
-
-
 def scenario_mesh(name_or_path: str) -> tuple[MeshSpec, GeoOrigin, int]:
-    """(spec, geo origin, seed) of a scenario file's [mesh] table and the rest of the scenario."""
-    from gcs.scenario import ScenarioError, from_dict, locate
-    path = locate(name_or_path)
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ScenarioError(f"{path}: cannot read the scenario ({exc})") from None
-    mesh = data.pop("mesh", None)  # the [mesh] table is read here; the rest by the scenario loader
-    scenario = from_dict(data, default_name=Path(path).stem, base_dir=str(Path(path).parent))
-    spec = MeshSpec.from_config(mesh, default_range_m(scenario.law), set(scenario.sysids), "mesh",
-                                ground_sysids=(scenario.gcs.system_id,))
-    return spec, scenario.geo_origin, scenario.seed
+    """(spec, geo origin, seed) of a scenario: its [mesh] table as the scenario resolved it."""
+    from gcs.scenario import load, locate
+    scenario = load(locate(name_or_path))
+    return scenario.mesh, scenario.geo_origin, scenario.seed
 
 
 class RelayProtocol(asyncio.DatagramProtocol):
