@@ -20,6 +20,11 @@ Frame, top to bottom:
                      with a "showing K of N, worst first" footer and a fleet summary
   map | events       a top-down map of the common frame (x to the right, y up: the paper's plots),
                      and the latest mission events, vehicle events and STATUSTEXTs
+Distributed mode (station.supervisor set): "distributed" in the header, a companion column in the
+table (does the vehicle's companion hold our formation, fly it, acknowledge the start, talk), and
+above the events the mesh's link health as the companions report it (supervisor.mesh_links): for a
+few vehicles a matrix of link quality per directed pair, for a fleet the worst pairs; a summary line
+(pairs heard, median quality, worst) either way.
 
 `use_dashboard(stream)` says whether a stream is a terminal that can show it.
 """
@@ -40,6 +45,8 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.text import Text
 
+from .supervisor import STATUS_STALE_S
+
 __all__ = ["Dashboard", "render", "use_dashboard", "vehicle_label"]
 
 MIN_BOTTOM_LINES = 8
@@ -53,6 +60,10 @@ MIN_M_PER_COL = 0.1
 PER_VEHICLE_EVENTS = 6  # the latest this many events and STATUSTEXTs of each vehicle are considered
 MAX_NBRS_EXTRA = 20  # a wide terminal widens the neighbours column by at most this much
 GROUP_S = 3.0  # the same event from several vehicles within this long is one line
+MESH_MATRIX_MAX_N = 8  # up to this many vehicles the mesh pane is a matrix, above it the worst pairs
+MESH_GOOD_Q = 0.9  # link quality (share of frames that arrived) at or above this: green
+MESH_POOR_Q = 0.5  # ... below this: red; between: yellow
+MESH_LATE_S = 1.0  # a link whose last frame was this old when reported: late (10 broadcasts at 10 Hz)
 
 PHASE_STYLE = {"waiting": "bold yellow", "takeoff": "bold cyan", "formation": "bold green",
                "landing": "bold blue", "done": "bold green", "aborted": "bold white on red"}
@@ -215,6 +226,14 @@ class _Snapshot:
         self.stale = (self.age > self.stale_s) & np.isfinite(self.age)
         self.unheard = ~np.isfinite(self.age)
         self._neighbor_lists = None
+        self.supervisor = getattr(station, "supervisor", None)  # distributed mode: the companions' supervisor
+        self._mesh_links = None
+
+    def mesh_links(self) -> list[dict]:
+        """supervisor.mesh_links(now), once per frame ([] when centralized)."""
+        if self._mesh_links is None:
+            self._mesh_links = list(self.supervisor.mesh_links(self.now)) if self.supervisor is not None else []
+        return self._mesh_links
 
     def neighbors(self, k: int) -> list[int] | None:
         if self.cycle is None:
@@ -267,9 +286,10 @@ def _header(snap: _Snapshot, width: int) -> list[Text]:
     if not snap.formation and since is not None and math.isfinite(_f(since)) and snap.phase not in ("done", "aborted"):
         times += f"  ({snap.phase} {snap.now - since:.1f} s)"
     badge = f" {snap.phase.upper()} "
-    fixed = len(name) + len(badge) + len(times) + 6
+    arch = "  distributed" if snap.supervisor is not None else ""
+    fixed = len(name) + len(arch) + len(badge) + len(times) + 6
     law_text = next((v for v in law_variants if fixed + len(v) <= width), law_variants[-1])
-    line1 = _line([(name, "bold"), ("  ", ""), (law_text, ""), ("  ", ""),
+    line1 = _line([(name, "bold"), (arch, "bold magenta"), ("  ", ""), (law_text, ""), ("  ", ""),
                    (badge, PHASE_STYLE.get(snap.phase, "bold")), ("  ", ""), (times, "")], width)
 
     m = snap.metrics
@@ -329,7 +349,7 @@ _COLUMNS = [
     ("x", "x", 6, 1, ">"), ("y", "y", 6, 1, ">"), ("alt", "alt", 5, 5, ">"), ("target", "target x,y", 11, 3, ">"),
     ("err", "err", 5, 0, ">"), ("nbrs", "neighbours", 10, 3, "<"), ("loss", "loss", 5, 4, ">"),
     ("age", "age", 5, 2, ">"), ("lat", "up/dn ms", 8, 6, ">"), ("clock", "clock", 7, 8, ">"),
-    ("comps", "comps", 9, 7, "<"),
+    ("comps", "comps", 9, 7, "<"), ("cc", "companion", 9, 1, "<"),
     ("state", "state", 11, 1, "<"),
 ]
 # How the components column names a vehicle's other components (by MAV_TYPE name).
@@ -337,9 +357,12 @@ COMPONENT_ABBREVIATIONS = {"CAMERA": "cam", "GIMBAL": "gim", "ONBOARD_CONTROLLER
 COMPONENT_STALE_S = 3.0  # a component not heard for this long is shown dimmed with a "?"
 
 
-def _table_columns(width: int, with_clock: bool, with_components: bool = False) -> list[tuple[str, str, int, str]]:
-    """The columns that fit `width`; the latency and clock columns once a vehicle's clock is known."""
-    cols = [c for c in _COLUMNS if (with_clock or c[0] not in ("lat", "clock")) and (with_components or c[0] != "comps")]
+def _table_columns(width: int, with_clock: bool, with_components: bool = False,
+                   with_companion: bool = False) -> list[tuple[str, str, int, str]]:
+    """The columns that fit `width`; the latency and clock columns once a vehicle's clock is known,
+    the companion column in distributed mode."""
+    cols = [c for c in _COLUMNS if (with_clock or c[0] not in ("lat", "clock")) and (with_components or c[0] != "comps")
+            and (with_companion or c[0] != "cc")]
     while cols and sum(c[2] for c in cols) + len(cols) - 1 > width:
         worst = max(range(len(cols)), key=lambda i: (cols[i][3], i))
         if cols[worst][3] == 0:
@@ -400,6 +423,8 @@ def _vehicle_cells(snap: _Snapshot, k: int) -> dict[str, tuple[str, str]]:
         cells["age"] = (text, "bold yellow" if snap.stale[k] else ("yellow" if age > snap.stale_s / 2 else "dim"))
     cells["lat"], cells["clock"] = _clock_cells(getattr(t, "clock", None) if t is not None else None)
     cells["comps"] = _components_cell(t, snap.now)
+    if snap.supervisor is not None:
+        cells["cc"] = _companion_cell(snap, sysid)
     vm = snap.vm[k]
     state = snap.states[k]
     rejoins = int(getattr(vm, "rejoins", 0) or 0) if vm is not None else 0
@@ -445,11 +470,30 @@ def _components_cell(t, now: float) -> tuple[str, str]:
     return (",".join(names), "yellow" if silent else "dim")
 
 
+def _companion_cell(snap: _Snapshot, sysid: int) -> tuple[str, str]:
+    """What the vehicle's companion says of itself: flies our formation / holds it / holds none or
+    another; "✓" once it acknowledged the start; "silent" when its HEARTBEAT is overdue."""
+    sup = snap.supervisor
+    track = sup.companions.get(sysid)
+    if track is None or not math.isfinite(_f(track.heard_s)):
+        return ("unheard", "yellow")
+    ack = " ✓" if track.start_acked else ""
+    since = snap.now - track.heard_s
+    if since > STATUS_STALE_S:
+        return (f"silent {since:.0f}s" if since < 100 else "silent", "bold yellow")
+    if track.crc != sup.crc:
+        return ("no form" if not track.crc else "other fm", "yellow")
+    if track.active:
+        return ("flies" + ack, "green")
+    # Holding the formation without flying it: expected before the formation phase, not during it.
+    return ("holds" + ack, "bold yellow" if snap.formation else "dim")
+
+
 def _table(snap: _Snapshot, width: int, max_lines: int) -> list[Text]:
     n = snap.n
     with_clock = any(getattr(getattr(t, "clock", None), "offset_s", None) is not None for t in snap.tracks)
     with_components = any(t is not None and getattr(t, "components", None) for t in snap.tracks)
-    cols = _table_columns(width, with_clock, with_components)
+    cols = _table_columns(width, with_clock, with_components, snap.supervisor is not None)
     head = Text(no_wrap=True, overflow="crop", end="")
     for i, (name, label, w, align) in enumerate(cols):
         if i:
@@ -500,6 +544,11 @@ def _fleet_summary(snap: _Snapshot, shown: int, truncated: bool) -> list[tuple[s
     if snap.formation and membership is not None and len(membership.in_formation_now) == n:
         flying = int(np.count_nonzero(membership.in_formation_now))
         parts += [("  │ in formation ", "dim"), (f"{flying}/{n}", "green" if flying == n else "bold yellow")]
+    sup = snap.supervisor
+    if sup is not None:
+        flying = sum(1 for s in snap.sysids if s in sup.companions and sup.flies(s, snap.now))
+        want = snap.formation and flying < n
+        parts += [("  │ companions flying ", "dim"), (f"{flying}/{n}", "bold yellow" if want else "green")]
     finite = np.isfinite(snap.errors)
     if snap.metrics is not None and finite.any():
         e = snap.errors[finite]
@@ -739,6 +788,103 @@ def _events_pane(snap: _Snapshot, notes, width: int, height: int) -> list[Text]:
     return [_title("events", width)] + out[-rows:] if rows else [_title("events", width)]
 
 
+# --------------------------------------------------------------------------- mesh (distributed mode)
+
+
+def _mesh_state(link: dict) -> tuple[str, float, str]:
+    """(kind, quality, style) of one reported link j -> i:
+    "heard"   the report is current and j's last frame was recent: the quality is the link now;
+    "silent"  the report is current but j's last frame is over MESH_LATE_S old (out of range, or
+              lost): nothing is getting through;
+    "overdue" no report for STATUS_STALE_S (i stopped reporting j, or i went quiet): what it last
+              said, dimmed."""
+    q = _f(link.get("quality"))
+    if not _f(link.get("reported_s_ago")) <= STATUS_STALE_S:
+        return "overdue", q, "dim"
+    if not _f(link.get("age_s")) <= MESH_LATE_S:
+        return "silent", q, "yellow"
+    return "heard", q, "green" if q >= MESH_GOOD_Q else ("yellow" if q >= MESH_POOR_Q else "bold red")
+
+
+def _last_frame_s_ago(link: dict) -> float:
+    """How long ago `to` last heard `from`, now: the age it reported plus the report's own age."""
+    return _f(link.get("age_s")) + _f(link.get("reported_s_ago"))
+
+
+def _mesh_summary(snap: _Snapshot, links: list[dict]) -> list[list[tuple[str, str]]]:
+    """Two lines: "10/12 pairs heard, 2 silent" and "median 99%, worst 3→1 61%"."""
+    states = [(_mesh_state(link), link) for link in links]
+    heard = [(q, link) for (kind, q, _), link in states if kind == "heard"]
+    silent = sum(1 for (kind, _, _), _ in states if kind == "silent")
+    n = snap.n
+    if not heard and not silent:
+        return [[("no current link reports", "yellow" if snap.formation else "dim")]]
+    first = [(f"{len(heard)}/{n * (n - 1)} pairs heard", "")]
+    if silent:
+        first.append((f", {silent} silent", "yellow"))
+    if not heard:
+        return [first]
+    q, worst = min(heard, key=lambda e: (e[0], e[1]["from"], e[1]["to"]))
+    second = [(f"median {100 * float(np.median([q for q, _ in heard])):.0f}%", ""), (", worst ", "dim"),
+              (f"{worst['from']}→{worst['to']} {100 * q:.0f}%", _mesh_state(worst)[2])]
+    return [first, second]
+
+
+def _mesh_matrix_width(n: int) -> int:
+    return 6 + 4 * n
+
+
+def _mesh_lines_wanted(snap: _Snapshot, width: int) -> int:
+    """How many lines the mesh pane would like: title, matrix (column labels and a row per vehicle)
+    or up to 8 worst pairs, two summary lines."""
+    if snap.supervisor is None:
+        return 0
+    if snap.n <= MESH_MATRIX_MAX_N and _mesh_matrix_width(snap.n) <= width:
+        return snap.n + 4
+    return 3 + min(8, len(snap.mesh_links()))
+
+
+def _mesh_cell(link: dict | None) -> tuple[str, str]:
+    """A matrix cell, 4 wide: quality in % when heard, the seconds since the last frame when silent."""
+    if link is None:
+        return ("   —", "dim")
+    kind, q, style = _mesh_state(link)
+    if kind == "silent":
+        ago = _last_frame_s_ago(link)
+        return (f"{ago:3.0f}s" if ago < 99.5 else " >99", style)
+    return (f"{100 * q:4.0f}" if math.isfinite(q) else "   —", style)
+
+
+def _mesh_pane(snap: _Snapshot, width: int, height: int) -> list[Text]:
+    """The mesh's link health as the companions report it (what `to` hears of `from`): for a few
+    vehicles a matrix (rows: who hears, columns: whom) of quality in %, "Ns" where nothing got
+    through for N s, dim where the report is overdue; for a fleet the worst pairs; then a summary."""
+    links = snap.mesh_links()
+    lines = [_title("mesh: link quality %", width)]
+    summary = [_line(parts, width) for parts in _mesh_summary(snap, links)]
+    body = max(0, height - 1 - len(summary))
+    if snap.n <= MESH_MATRIX_MAX_N and _mesh_matrix_width(snap.n) <= width and body >= snap.n + 1:
+        by_pair = {(link["from"], link["to"]): link for link in links}
+        lines.append(_line([(" rx\\tx", "dim")] + [(f"{s:>4}", "bold") for s in snap.sysids], width))
+        for to in snap.sysids:
+            parts = [(f"{to:>6}", "bold")]
+            for frm in snap.sysids:
+                parts.append(("   ·", "dim") if frm == to else _mesh_cell(by_pair.get((frm, to))))
+            lines.append(_line(parts, width))
+    elif body > 0:
+        order = {"silent": 0, "heard": 1, "overdue": 2}
+        rated = [(_mesh_state(link), link) for link in links]
+        # worst first: nothing getting through (longest first), then the lowest quality; overdue last
+        rated.sort(key=lambda e: (order[e[0][0]], -_last_frame_s_ago(e[1]) if e[0][0] == "silent" else 0.0,
+                                  e[0][1] if math.isfinite(e[0][1]) else 0.0, e[1]["from"], e[1]["to"]))
+        for (kind, q, style), link in rated[:body]:
+            ago = _last_frame_s_ago(link)
+            what = (f"silent, last frame {ago:.1f} s ago" if kind == "silent"
+                    else f"{100 * q:3.0f}%" + (" (report overdue)" if kind == "overdue" else ""))
+            lines.append(_line([(f"{link['from']:>4}→{link['to']:<4}", "bold"), (what, style)], width))
+    return (lines + summary)[:height]
+
+
 # --------------------------------------------------------------------------- the frame
 
 
@@ -761,16 +907,23 @@ def render(station, now: float, width: int = 100, height: int = 30, *,
         map_w = width - events_w - 1
         if map_w < 30:  # narrow: the map alone
             map_w, events_w = width, 0
-        left = _map(snap, map_w, bottom)
+        mesh_h = 0
+        if snap.supervisor is not None:  # distributed: the mesh above the events (or above the map)
+            mesh_h = min(_mesh_lines_wanted(snap, events_w or width), max(3, bottom // 2))
         if events_w:
-            right = _events_pane(snap, notes, events_w, bottom)
+            left = _map(snap, map_w, bottom)
+            right = _events_pane(snap, notes, events_w, bottom - mesh_h)
+            if mesh_h:
+                right = _mesh_pane(snap, events_w, mesh_h) + right
             sep = Text("│", style="dim", end="")
             for i in range(bottom):
                 lt = left[i] if i < len(left) else Text("")
                 rt = right[i] if i < len(right) else Text("")
                 lines.append(_hcat(lt, map_w, sep, rt))
         else:
-            lines += left
+            if mesh_h:
+                lines += _mesh_pane(snap, width, mesh_h)
+            lines += _map(snap, map_w, bottom - mesh_h)
     for line in lines:
         line.no_wrap = True
         line.overflow = "crop"
