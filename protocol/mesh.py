@@ -302,6 +302,11 @@ class MeshRelay:
         # Out-of-range counts in one array: most pairs of a spread-out fleet are only ever out of range.
         self._out_of_range = np.zeros((_MAX_SYSID + 1, _MAX_SYSID + 1), dtype=np.int64)
         self._range_m = spec.comm_range_m
+        # Who a vehicle's broadcast reaches depends only on the nodes and their positions: worked out
+        # once per change of either (`_version`), not per datagram (a companion sends its position,
+        # its target and its status reports back to back; only the position moves anyone).
+        self._version = 0
+        self._broadcast_reach: dict[int, list] = {}  # src -> [version, heard, loss_p, out_of_range, unplaced, uses]
 
     # ---------------------------------------------------------------- nodes
     def nodes(self) -> dict[int, Address]:
@@ -323,6 +328,7 @@ class MeshRelay:
             self._pos_ned_m[old] = np.nan
         self._address_of[sysid] = address
         self._sysid_at[address] = sysid
+        self._version += 1
         self._vehicles = np.array([s for s in self._address_of if not self.spec.is_ground(s)], dtype=np.intp)
         self._grounds = [s for s in self._address_of if self.spec.is_ground(s)]
 
@@ -347,6 +353,7 @@ class MeshRelay:
         for m in msgs:
             if m.get_msgId() == _ID_GLOBAL_POSITION_INT and m.get_srcSystem() == src:
                 self._pos_ned_m[src] = self.geo_origin.to_ned(m.lat / 1e7, m.lon / 1e7, m.alt / 1e3)
+                self._version += 1
             target = getattr(m, "target_system", 0)
             if target:
                 targets.add(target)
@@ -354,7 +361,7 @@ class MeshRelay:
                 broadcast = True
         if broadcast:
             grounds = [g for g in self._grounds if g != src]
-            vehicles = self._vehicles[self._vehicles != src]
+            vehicles = None  # every other vehicle node: _reach_of's cached answer
         else:
             targets.discard(src)
             known = [t for t in targets if t in self._address_of]
@@ -366,26 +373,49 @@ class MeshRelay:
         out: list[Output] = []
         for dst in grounds:
             self._transmit(src, dst, datagram, now, 0.0, out)
-        if not len(vehicles):
-            return out
         if self.spec.is_ground(src):
-            for dst in vehicles.tolist():
+            for dst in (self._vehicles[self._vehicles != src] if vehicles is None else vehicles).tolist():
                 self._transmit(src, dst, datagram, now, 0.0, out)
             return out
-        pos = self._pos_ned_m
-        if math.isnan(pos[src, 0]):
-            self.unplaced += len(vehicles)
+        if vehicles is None:
+            reach = self._broadcast_reach.get(src)
+            if reach is None or reach[0] != self._version:
+                if reach is not None:
+                    self._count_out_of_range(src, reach)
+                reach = self._broadcast_reach[src] = [self._version,
+                                                      *self._reach_of(src, self._vehicles[self._vehicles != src]), 0]
+            reach[5] += 1  # its out-of-range pairs are counted when the reach changes (or is reported)
+            heard, loss_p, unplaced = reach[1], reach[2], reach[4]
+        elif len(vehicles):
+            heard, loss_p, out_of_range, unplaced = self._reach_of(src, vehicles)
+            if len(out_of_range):
+                self._out_of_range[src, out_of_range] += 1  # each dst once: a plain fancy-index add
+        else:
             return out
-        distance_m = np.linalg.norm(pos[vehicles] - pos[src], axis=1)  # NaN for an unplaced receiver
-        placed = ~np.isnan(distance_m)
-        self.unplaced += int(len(vehicles) - placed.sum())
-        in_range = distance_m <= self._range_m  # NaN compares False
-        self._out_of_range[src, vehicles[placed & ~in_range]] += 1  # each dst once: a plain fancy-index add
-        heard = vehicles[in_range]
-        loss_p = self.spec.distance_loss_p(distance_m[in_range])
-        for dst, p in zip(heard.tolist(), loss_p.tolist()):
+        self.unplaced += unplaced
+        for dst, p in zip(heard, loss_p):
             self._transmit(src, dst, datagram, now, p, out)
         return out
+
+    def _count_out_of_range(self, src: int, reach: list) -> None:
+        """Add a cached broadcast reach's uses to the out-of-range counts of its pairs."""
+        if reach[5] and len(reach[3]):
+            self._out_of_range[src, reach[3]] += reach[5]
+        reach[5] = 0
+
+    def _reach_of(self, src: int, vehicles: np.ndarray) -> tuple[list[int], list[float], np.ndarray, int]:
+        """Which of the vehicle nodes `vehicles` a datagram from vehicle `src` reaches now: (heard
+        sysids, their distance-loss probabilities, the placed ones out of range, how many are
+        unplaced, counting all of them when `src` itself is)."""
+        pos = self._pos_ned_m
+        if math.isnan(pos[src, 0]):
+            return [], [], vehicles[:0], len(vehicles)
+        distance_m = np.linalg.norm(pos[vehicles] - pos[src], axis=1)  # NaN for an unplaced receiver
+        placed = ~np.isnan(distance_m)
+        in_range = distance_m <= self._range_m  # NaN compares False
+        heard = vehicles[in_range]
+        return (heard.tolist(), self.spec.distance_loss_p(distance_m[in_range]).tolist(),
+                vehicles[placed & ~in_range], int(len(vehicles) - placed.sum()))
 
     def _link(self, src: int, dst: int) -> _Link:
         link = self._links.get((src, dst))
@@ -434,6 +464,8 @@ class MeshRelay:
     def pair_stats(self) -> dict[tuple[int, int], PairStats]:
         """(src_sysid, dst_sysid) -> the statistics of that directed link now, for every pair that saw
         traffic (offered, or out of range), in sysid order."""
+        for src, reach in self._broadcast_reach.items():
+            self._count_out_of_range(src, reach)
         out_of_range = self._out_of_range
         stats = {}
         for (src, dst), link in self._links.items():
@@ -477,8 +509,12 @@ def attach_virtual(network, relay: MeshRelay, address: Address) -> MeshRelay:
     scheduler = network.scheduler
 
     def deliver(datagram: bytes, source: Address) -> None:
-        for deliver_at, destination, data in relay.receive(datagram, source, scheduler.time()):
-            scheduler.call_at(deliver_at, send, data, destination)
+        now = scheduler.time()
+        for deliver_at, destination, data in relay.receive(datagram, source, now):
+            if deliver_at <= now:  # at once, as a LinkPath delivers on an ideal link
+                send(data, destination)
+            else:
+                scheduler.call_at(deliver_at, send, data, destination)
 
     send = network.attach_raw(address, deliver)
     return relay
