@@ -109,6 +109,13 @@ class FormationCompanion:
         self.rejected: dict[str, int] = {}
         self._timers: list = []
         self._index = None  # our row in the scenario's vehicles
+        # The neighbours as the law's input rows (scenario order), kept up to date as the mesh is heard
+        # so that a cycle turns them into arrays at once instead of visiting every neighbour.
+        self._row_of: dict[int, int] = {}
+        self._rows_p: list = []
+        self._rows_v: list = []
+        self._rows_heard_s: list = []
+        self._rows_flying: list = []
 
     # ------------------------------------------------------------------ wiring
     def bind(self, autopilot_runner, mesh_runner) -> None:
@@ -154,7 +161,10 @@ class FormationCompanion:
                 self._heard_position(header.srcSystem, m, now)
             elif name == "HEARTBEAT":
                 if m.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER and header.srcSystem != self.sysid:
-                    self._neighbour(header.srcSystem).flying = m.system_status == mavlink.MAV_STATE_ACTIVE
+                    flying = self._neighbour(header.srcSystem).flying = m.system_status == mavlink.MAV_STATE_ACTIVE
+                    k = self._row_of.get(header.srcSystem)
+                    if k is not None:
+                        self._rows_flying[k] = flying
             elif name == "TUNNEL":
                 self._upload_chunk(m, header.srcSystem)
             elif name == "COMMAND_INT":
@@ -176,6 +186,9 @@ class FormationCompanion:
         nb.p_ne_m = (north, east)
         nb.v_ne_m_s = (m.vx * 0.01, m.vy * 0.01)
         nb.heard_s = now
+        k = self._row_of.get(sysid)
+        if k is not None:
+            self._rows_p[k], self._rows_v[k], self._rows_heard_s[k] = nb.p_ne_m, nb.v_ne_m_s, now
 
     def _upload_chunk(self, m, src_sysid: int) -> None:
         done = self.upload.feed(m)
@@ -202,6 +215,12 @@ class FormationCompanion:
     def _load(self, crc: int, scenario: Scenario) -> None:
         self.scenario, self.crc = scenario, crc
         self._index = scenario.sysids.index(self.sysid)
+        self._row_of = {sysid: k for k, sysid in enumerate(scenario.sysids) if sysid != self.sysid}
+        nbs = [self.neighbours.get(sysid) or Neighbour(sysid) for sysid in scenario.sysids]
+        self._rows_p = [nb.p_ne_m for nb in nbs]
+        self._rows_v = [nb.v_ne_m_s for nb in nbs]
+        self._rows_heard_s = [nb.heard_s for nb in nbs]
+        self._rows_flying = [nb.flying for nb in nbs]
         self.reference, self.biases = scenario.reference(), scenario.bias_schedule()
         self.law = onboard_law(scenario)
         self.fleet = Fleet(self.scheduler, scenario.geo_origin)
@@ -276,18 +295,14 @@ class FormationCompanion:
 
     # ------------------------------------------------------------------ the law
     def inputs(self, now: float):
-        """The fleet as we know it now: positions, velocities (common frame), ages, valid."""
-        s = self.scenario
-        n = s.n
-        p = np.full((n, 2), np.nan)
-        v = np.zeros((n, 2))
-        ages = np.full(n, np.inf)
-        valid = np.zeros(n, bool)
-        neighbours = self.neighbours
-        for k, sysid in enumerate(s.sysids):
-            nb = neighbours.get(sysid)
-            if nb is not None and nb.heard_s > -math.inf:
-                p[k], v[k], ages[k], valid[k] = nb.p_ne_m, nb.v_ne_m_s, now - nb.heard_s, nb.flying
+        """The fleet as we know it now: positions, velocities (common frame), ages, valid. A neighbour
+        never heard has no position (NaN), no velocity, an infinite age and is not valid; one heard
+        is valid while its companion says it flies the formation."""
+        p = np.array(self._rows_p, dtype=float)
+        v = np.array(self._rows_v, dtype=float)
+        heard_s = np.array(self._rows_heard_s, dtype=float)
+        ages = now - heard_s  # never heard: -inf, an infinite age
+        valid = np.array(self._rows_flying, dtype=bool) & (heard_s > -math.inf)
         track = self.own_track()
         k = self._index
         if track is not None and track.offset_ned_m is not None:
