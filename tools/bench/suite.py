@@ -58,6 +58,11 @@ def summarise(results: dict) -> list[tuple[str, str, str]]:
                      f"{cpu.get('gcs', '-')}+{'+'.join(str(s) for s in cpu.get('vehicle_sim', []))}",
                      "<1%, <=10 ms"))
     for r in results.get("batch", []):
+        if r.get("architecture") == "distributed":  # --compare-architectures rows
+            goal = r.get("goal_ratio")
+            rows.append((f"batch distributed / centralized wall time, N={r['n']}", f"{r['wall_ratio']:.2f}",
+                         f"<= {goal:g}" if goal else "-"))
+            continue
         base = r.get("pymavlink_codec")
         rows.append((f"batch RTF, N={r['n']} (x pymavlink codec)",
                      f"{r['ours']['rtf']:.1f}x" + (f" ({r['ours']['rtf'] / base['rtf']:.2f})" if base else ""),
