@@ -479,10 +479,11 @@ def _vehicles(raw: Any) -> tuple[VehicleSpec, ...]:
         raise ScenarioError("vehicles: no leader (set leader = true on at least one vehicle: "
                             "only leaders receive the reference trajectory)")
     spawns = np.array([v.spawn_ne_m for v in out])
-    for a in range(len(out)):
-        for b in range(a + 1, len(out)):
-            if np.linalg.norm(spawns[a] - spawns[b]) < 0.5:
-                raise ScenarioError(f"vehicles[{b}].spawn_ne_m: within 0.5 m of vehicles[{a}] (they would collide)")
+    close = np.linalg.norm(spawns[:, None, :] - spawns[None, :, :], axis=2) < 0.5  # all pairs at once
+    a_idx, b_idx = np.nonzero(np.triu(close, k=1))
+    if len(a_idx):
+        a, b = int(a_idx[0]), int(b_idx[0])  # the first pair in (a, b) order, as a loop would find it
+        raise ScenarioError(f"vehicles[{b}].spawn_ne_m: within 0.5 m of vehicles[{a}] (they would collide)")
     return tuple(out)
 
 

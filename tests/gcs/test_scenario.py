@@ -90,7 +90,7 @@ def test_a_command_line_names_a_file_or_a_shipped_scenario(tmp_path, monkeypatch
     assert load(locate("paper_4_wide")).name == "paper_4_wide"
     for unknown in ("paper_9", "../pyproject", "scenarios/none.toml"):
         with pytest.raises(ScenarioError, match=f"{unknown}: no such file, and no shipped scenario of that name "
-                                                r"\(shipped: faults/bursts, .*paper_6_triangle\)"):
+                                                r"\(shipped: distributed/mesh_faults_6_triangle, .*faults/bursts, .*paper_6_triangle\)"):
             locate(unknown)
 
 
