@@ -8,7 +8,8 @@ from tools.studies import distributed_study as ds
 def tiny_plan() -> ds.Plan:
     return ds.Plan(duration_s=8.0, seeds=1, paper_duration_s=8.0, scenarios=("paper_4_circle",),
                    sweep_scenarios=("paper_4_circle",), gcs_delays_ms=(0, 100), gcs_losses=(0.0,), outages_s=(0.0, 2.0),
-                   mesh_delays_ms=(0,), mesh_losses=(0.0,), distance_loss_at_range=(0.0,), comm_ranges_m=(4.0,))
+                   mesh_delays_ms=(0,), mesh_losses=(0.0,), distance_loss_at_range=(0.0,), comm_ranges_m=(4.0,),
+                   mesh_rates_hz=(10.0,))
 
 
 def test_tiny_study_shape_and_the_outage_seen_from_the_true_states(tmp_path):
