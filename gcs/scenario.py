@@ -588,8 +588,15 @@ def _signing(t: _Table, base_dir: str | None) -> SigningSpec:
 
 
 def _warnings(s: Scenario) -> list[str]:
-    """Legal but probably unintended: a vehicle with no neighbour within the sensing range at start."""
+    """Legal but probably unintended: a vehicle with no neighbour within the sensing range at start;
+    a datalink-loss failsafe that defeats distributed flight's point."""
     out = []
+    if s.architecture.distributed and s.vehicle_params.get("NAV_DLL_ACT", 0) > 0:
+        # PX4's datalink loss watches for a ground station's HEARTBEAT (MAV_TYPE_GCS); a companion's
+        # is an onboard controller's, so losing the ground station still trips it.
+        out.append(f"vehicle_params.NAV_DLL_ACT = {s.vehicle_params['NAV_DLL_ACT']:g}: in distributed flight the "
+                   f"vehicles still fail safe when the ground station is lost (docs/distributed-study.md); "
+                   f"0, PX4's default, lets the formation fly on")
     spawns = s.spawns
     d = s.law.sensing_range_m
     for k, v in enumerate(s.vehicles):
