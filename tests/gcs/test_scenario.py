@@ -131,3 +131,18 @@ def test_a_ground_station_on_another_system_id_flies_the_fleet():
     assert result.summary["mission"]["phase"] == "done"
     for ep in result.host.endpoints:  # every vehicle heard the ground station as system 254 only
         assert (254, 190) in ep.peers and not any(sysid == 255 for sysid, _ in ep.peers)
+
+
+def test_architecture_and_mesh_tables_are_checked_and_a_datalink_failsafe_is_warned_about():
+    base = load(locate("distributed/paper_4_circle")).as_dict()
+    s = from_dict(base)
+    assert s.architecture.distributed and s.mesh.comm_range_m == 4.0  # d + the hysteresis margin
+    assert s.warnings == ()
+    with pytest.raises(ScenarioError, match=r"architecture\.mode: must be one of centralized, distributed"):
+        from_dict({**base, "architecture": {"mode": "swarm"}})
+    with pytest.raises(ScenarioError, match=r"mesh\.links\.pair\.1-9: no vehicle with sysid 9"):
+        from_dict({**base, "mesh": {"links": {"pair": {"1-9": {"loss": 0.1}}}}})
+    with pytest.raises(ScenarioError, match=r"architecture\.local_link"):
+        from_dict({**base, "architecture": {"mode": "distributed", "local_link": {"loss": 2}}})
+    warned = from_dict({**base, "vehicle_params": {"NAV_DLL_ACT": 1}})
+    assert any("NAV_DLL_ACT" in w for w in warned.warnings)
