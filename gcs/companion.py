@@ -19,10 +19,11 @@ What it tells the mesh (the ground station overhears all of it):
                             it holds (0: none); system_status ACTIVE while it flies the formation
                             (started, its autopilot armed in OFFBOARD/GUIDED), else STANDBY
   GLOBAL_POSITION_INT       its vehicle's position and velocity, at the mesh rate
-  POSITION_TARGET_GLOBAL_INT  the target it last sent its autopilot, at the mesh rate
-  NAMED_VALUE_FLOAT 1 Hz    FORM_T: seconds since the formation started; per neighbour heard in
-                            the last LINK_WINDOW_S, "LQ<sysid>": the share of its frames that
-                            arrived (sequence numbers) and "LA<sysid>": seconds since the last one
+  POSITION_TARGET_GLOBAL_INT  the target it last sent its autopilot, at TARGET_REPORT_HZ
+  NAMED_VALUE_FLOAT 1 Hz    FORM_T: seconds since the formation started
+  TUNNEL 1 Hz, to the ground station only (gcs/mesh_report.py): per neighbour heard in the last
+                            NEIGHBOUR_FORGET_S, the share of its frames that arrived in the last
+                            LINK_WINDOW_S (sequence numbers) and the seconds since the last one
 
 Commands (COMMAND_INT/COMMAND_LONG to compid 191, answered with COMMAND_ACK):
   MAV_CMD_MISSION_START (COMMAND_INT, x = UNIX seconds, y = microseconds of the formation's t = 0)
@@ -45,7 +46,7 @@ from protocol.codec import mavlink
 from protocol.endpoint import Endpoint, EndpointConfig
 
 from . import formation as law
-from . import formation_upload
+from . import formation_upload, mesh_report
 from .fleet import Fleet
 from .scenario import Scenario, ScenarioError, from_dict
 
@@ -54,6 +55,7 @@ STATUS_PERIOD_S = 1.0
 LINK_WINDOW_S = 2.0  # link quality over this window
 NEIGHBOUR_FORGET_S = 10.0  # a neighbour silent this long leaves the status report
 SUPERVISOR_GRACE_S = 60.0
+TARGET_REPORT_HZ = 2.0  # POSITION_TARGET_GLOBAL_INT: for the ground station's record, not the law
 EXTERNAL_MODES = ("OFFBOARD", "GUIDED")
 MASK_POSITION_VELOCITY = 0x0DC0
 MASK_POSITION = 0x0DF8
@@ -100,7 +102,7 @@ class FormationCompanion:
         self.start_unix_s: float | None = None
         self.stopped = False
         self.landed_itself = False
-        self.adjacency: law.Adjacency | None = None
+        self.neighbour_sysids = np.zeros(0, int)  # N_i of our last cycle (the hysteresis' memory)
         self.target_ne_m: tuple[float, float] | None = None  # what we last sent (common frame)
         self.target_v_ne_m_s = (0.0, 0.0)
         self.cycles = 0
@@ -109,6 +111,8 @@ class FormationCompanion:
         self.rejected: dict[str, int] = {}
         self._timers: list = []
         self._index = None  # our row in the scenario's vehicles
+        self._broadcasts = 0
+        self._target_every = 1
         # The neighbours as the law's input rows (scenario order), kept up to date as the mesh is heard
         # so that a cycle turns them into arrays at once instead of visiting every neighbour.
         self._row_of: dict[int, int] = {}
@@ -224,7 +228,9 @@ class FormationCompanion:
         self.reference, self.biases = scenario.reference(), scenario.bias_schedule()
         self.law = onboard_law(scenario)
         self.fleet = Fleet(self.scheduler, scenario.geo_origin)
-        self.adjacency = None
+        self.neighbour_sysids = np.zeros(0, int)
+        self._sysids, self._leaders = np.array(scenario.sysids), scenario.leaders
+        self._target_every = max(1, round(scenario.mesh.rate_hz / TARGET_REPORT_HZ))
         self._note(f"formation {crc:08x} loaded ({scenario.name}, {scenario.n} vehicles)")
         self._ask_autopilot()
 
@@ -259,7 +265,7 @@ class FormationCompanion:
         if self.running and start_unix_s == self.start_unix_s:
             return mavlink.MAV_RESULT_ACCEPTED  # a retry of the command we already follow
         self.start_unix_s, self.stopped, self.landed_itself = start_unix_s, False, False
-        self.adjacency, self.target_ne_m = None, None
+        self.neighbour_sysids, self.target_ne_m = np.zeros(0, int), None
         self._note(f"formation started (t = 0 at UNIX {start_unix_s:.3f})")
         self._start_timers()
         return mavlink.MAV_RESULT_ACCEPTED
@@ -327,13 +333,25 @@ class FormationCompanion:
             return  # we do not know where we are: the autopilot's own failsafe decides
         r, r_dot = self.reference.at(t)
         d, d_dot = self.biases.at(t)
-        cycle = law.formation_step(p, v, d, s.leaders, r, r_dot, self.law, previous_adjacency=self.adjacency,
-                                   ages_s=ages, bias_rates_ne_m_s=d_dot, valid=valid, with_metrics=False)
-        self.adjacency = cycle.adjacency
+        # The law on the rows it can use (ourselves and the neighbours flying it with fresh data):
+        # our own row's eq. 3-4 depends on no other, and a fleet of 100 costs a companion then what
+        # its 8 neighbours cost, not what 100 vehicles do (the others' rows are never sent anywhere).
+        rows = np.flatnonzero(valid & (ages <= self.law.stale_after_s))
+        if k not in rows:
+            rows = np.sort(np.append(rows, k))
+        me = int(np.searchsorted(rows, k))
+        sysids = self._sysids[rows]
+        was = np.flatnonzero(np.isin(sysids, self.neighbour_sysids))
+        previous = law.Adjacency.from_undirected(len(rows), np.full(len(was), me), was)
+        cycle = law.formation_step(p[rows], v[rows], d[rows], self._leaders[rows], r, r_dot, self.law,
+                                   previous_adjacency=previous, ages_s=ages[rows], bias_rates_ne_m_s=d_dot[rows],
+                                   valid=valid[rows], with_metrics=False)
+        adjacency = cycle.adjacency
+        self.neighbour_sysids = sysids[adjacency.src[adjacency.dst == me]]
         targets = cycle.targets
-        if targets.has_target[k]:
-            self.target_ne_m = (float(targets.p_target_ne_m[k, 0]), float(targets.p_target_ne_m[k, 1]))
-            self.target_v_ne_m_s = (float(targets.v_target_ne_m_s[k, 0]), float(targets.v_target_ne_m_s[k, 1]))
+        if targets.has_target[me]:
+            self.target_ne_m = (float(targets.p_target_ne_m[me, 0]), float(targets.p_target_ne_m[me, 1]))
+            self.target_v_ne_m_s = (float(targets.v_target_ne_m_s[me, 0]), float(targets.v_target_ne_m_s[me, 1]))
         else:  # a follower without neighbours holds where its last target was (or where it is)
             if self.target_ne_m is None:
                 self.target_ne_m = (float(p[k, 0]), float(p[k, 1]))
@@ -378,7 +396,8 @@ class FormationCompanion:
         self.mesh.send(mavlink.MAVLink_global_position_int_message(
             ms, round(lat * 1e7), round(lon * 1e7), round(alt * 1000), round(-down * 1000),
             _cm(vx), _cm(vy), _cm(vz), 65535))
-        if self.target_ne_m is not None:
+        self._broadcasts += 1
+        if self.target_ne_m is not None and self._broadcasts % self._target_every == 0:
             t_lat, t_lon, t_alt = geo.to_geodetic(self.target_ne_m[0], self.target_ne_m[1], -self.scenario.altitude_m)
             self.mesh.send(mavlink.MAVLink_position_target_global_int_message(
                 ms, mavlink.MAV_FRAME_GLOBAL_INT, MASK_POSITION_VELOCITY, round(t_lat * 1e7), round(t_lon * 1e7),
@@ -399,12 +418,11 @@ class FormationCompanion:
         return out
 
     def _status(self, now: float) -> None:
-        ms = self._time_boot_ms(now)
-        send, named = self.mesh.send, mavlink.MAVLink_named_value_float_message
-        send(named(ms, b"FORM_T", self.formation_time_s(now)))
-        for sysid, (quality, age_s) in self.link_quality(now).items():
-            send(named(ms, f"LQ{sysid}".encode(), quality))
-            send(named(ms, f"LA{sysid}".encode(), age_s))
+        self.mesh.send(mavlink.MAVLink_named_value_float_message(self._time_boot_ms(now), b"FORM_T",
+                                                                 self.formation_time_s(now)))
+        ground = self.scenario.gcs.system_id
+        for msg in mesh_report.messages(self.link_quality(now), ground):
+            self.mesh.send(msg, ground)
 
     def _heartbeat(self, now: float):
         status = mavlink.MAV_STATE_ACTIVE if self.flying() else mavlink.MAV_STATE_STANDBY

@@ -8,8 +8,8 @@ Over the mesh (the ground station is one more radio on it, without a range limit
   - stops it at the end (MAV_CMD_DO_PAUSE_CONTINUE, param1 = 0) before the mission lands the fleet;
   - overhears what the companions say: their status, the targets they command
     (POSITION_TARGET_GLOBAL_INT, into the metrics' target columns), their formation time (FORM_T,
-    what a restarted ground station resumes from) and the mesh's link quality per pair (LQ<j>,
-    LA<j>: what companion i hears of j).
+    what a restarted ground station resumes from) and the mesh's link quality per pair (a TUNNEL
+    report to us, gcs/mesh_report.py: what companion i hears of j).
 A companion whose HEARTBEAT says ACTIVE with our crc flies its vehicle: the ground station stops
 streaming setpoints to that vehicle (gcs/station.py).
 """
@@ -22,13 +22,13 @@ import numpy as np
 
 from protocol.codec import mavlink
 
-from . import formation_upload
+from . import formation_upload, mesh_report
 from .companion import COMPID
 
 UPLOAD_RETRY_S = 2.0
 COMMAND_RETRY_S = 1.0
 STATUS_STALE_S = 3.0  # a companion HEARTBEAT older than this: its state is not known now
-TARGET_STALE_S = 1.0  # a reported target older than this is not shown as the vehicle's
+TARGET_STALE_S = 1.5  # a reported target older than this is not shown as the vehicle's (they come at 2 Hz)
 
 
 @dataclass
@@ -91,16 +91,15 @@ class Supervisor:
                 track.target_ne_m, track.target_v_ne_m_s, track.target_heard_s = (north, east), (m.vx, m.vy), now
             elif name == "NAMED_VALUE_FLOAT":
                 self._named_value(track, m, now)
+            elif name == "TUNNEL":
+                for j, quality, age_s in mesh_report.decode(m) or ():
+                    track.links[j] = [quality, age_s, now]
 
     def _named_value(self, track: CompanionTrack, m, now: float) -> None:
         name = m.name if isinstance(m.name, str) else m.name.decode(errors="replace")
         name = name.rstrip("\0")
         if name == "FORM_T":
             track.formation_t_s, track.formation_t_heard_s = float(m.value), now
-        elif name[:2] in ("LQ", "LA") and name[2:].isdigit():
-            entry = track.links.setdefault(int(name[2:]), [math.nan, math.nan, now])
-            entry[0 if name[1] == "Q" else 1] = float(m.value)
-            entry[2] = now
 
     # ------------------------------------------------------------------ questions the station asks
     def fresh(self, sysid: int, now: float) -> bool:
