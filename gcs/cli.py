@@ -5,6 +5,8 @@
     gcs scenarios/paper_4_circle.toml --connect udpin:0.0.0.0:14540 --connect udpin:0.0.0.0:14541 ...
     gcs scenarios/paper_4_circle.toml --connect tcp:127.0.0.1:5760        # ArduPilot SITL
     gcs scenarios/paper_4_circle.toml --signing-key fleet.key   # MAVLink 2 signing (vehicles need the key too)
+    gcs paper_4_circle --architecture distributed    # the law on board (tools.onboard_host or `formation
+                                                     # companion`), supervised over the mesh relay
 
 Start the vehicles first (e.g. `vehicle-sim --count 4`, PX4 SITL, ArduPilot SITL, real ones).
 Ctrl-C, SIGTERM or SIGHUP (its terminal closed) lands the fleet; a second one stops at once. Logs
@@ -29,7 +31,7 @@ from .outcome import EXIT_ERROR, exit_status, outcome_line
 from .progress import ProgressPrinter, print_summary
 from .realtime import RealtimeRun, default_connections
 from .rundir import RunDirError, make_run_dir
-from .scenario import ScenarioError, load, locate
+from .scenario import ARCHITECTURES, ScenarioError, load, locate
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,6 +46,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--pcap", action="store_true", help="also write flight.pcap")
     ap.add_argument("--sysid", type=int, help="our MAVLink system id (default: the scenario's [gcs] system_id, "
                                               "255); e.g. 254 when QGroundControl (255) shares the fleet")
+    ap.add_argument("--architecture", choices=ARCHITECTURES,
+                    help="where the formation law runs (overrides the scenario's [architecture] mode): centralized "
+                         "here, or distributed on the vehicles' companions, supervised over the mesh")
+    ap.add_argument("--mesh", metavar="CONN",
+                    help="distributed: our mesh radio's connection (default udpout:127.0.0.1:26000?bind=127.0.0.1:26001, "
+                         "the mesh relay)")
     eventloop.add_argument(ap)
     ap.add_argument("--dashboard", action=argparse.BooleanOptionalAction, default=None,
                     help="live terminal dashboard (default: when stdout is a terminal)")
@@ -67,6 +75,8 @@ def main(argv: list[str] | None = None) -> int:
             scenario = scenario.with_signing_key(args.signing_key)
         if args.sysid is not None:
             scenario = scenario.with_gcs_system_id(args.sysid)
+        if args.architecture:
+            scenario = scenario.with_architecture(args.architecture)
         run_dir = make_run_dir(args.out, scenario.name)
     except (ScenarioError, RunDirError) as exc:
         print(f"gcs: {exc}", file=sys.stderr)
@@ -74,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     for warning in scenario.warnings:
         print(f"gcs: warning: {warning}", file=sys.stderr)
     run = RealtimeRun(scenario, args.connect or default_connections(scenario), run_dir, pcap=args.pcap,
-                      spawn_offsets=not args.no_spawn_offsets)
+                      spawn_offsets=not args.no_spawn_offsets, mesh=args.mesh)
     show = args.dashboard if args.dashboard is not None else use_dashboard(sys.stdout)
     try:
         if show:

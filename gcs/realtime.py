@@ -7,6 +7,11 @@ One connection string for all vehicles means a shared link (e.g. udpin:0.0.0.0:1
 vehicle, in sysid order, otherwise. The scenario's fault models are applied at the ground station:
 uplink on what it sends, downlink on what it receives. With the scenario's `[signing]` every link
 signs (link id k for the k-th connection) and verifies; one timestamp source serves them all.
+
+Distributed mode ([architecture] mode = "distributed"): the companions on board fly the law; the
+ground station also opens its mesh radio (`mesh`, default bound on 127.0.0.1:26001 sending to the
+mesh relay on 26000, protocol/layout.py) and supervises through it (gcs/supervisor.py: upload,
+start, stop; a ground station restarted mid-flight finds the fleet flying our formation and resumes).
 """
 from __future__ import annotations
 
@@ -27,12 +32,18 @@ from .fleet import Fleet
 from .scenario import Scenario
 from .session import RunSession
 from .station import GroundStation
+from .supervisor import Supervisor
 from .terminal import Terminal
 
 FLUSH_EVERY_S = 1.0  # the logs go to the OS about once a second: a crash or kill -9 then loses at most that
 # The first of these lands the fleet, a second stops at once. SIGHUP: the terminal was closed (one
 # hang-up may arrive as several SIGHUPs: gcs/terminal.py).
 LANDING_SIGNALS = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM", signal.SIGHUP: "hang-up, SIGHUP"}
+
+
+def default_mesh_connection(host: str = "127.0.0.1") -> str:
+    """The ground station's mesh radio: bound on GCS_MESH_PORT, sending to the mesh relay."""
+    return f"udpout:{host}:{layout.MESH_RELAY_PORT}?bind={host}:{layout.GCS_MESH_PORT}"
 
 
 def default_connections(scenario: Scenario, host: str = "0.0.0.0") -> list[str]:
@@ -48,7 +59,9 @@ class RealtimeRun:
     asyncio links, the signals and the terminal."""
 
     def __init__(self, scenario: Scenario, connections: list[str], run_dir: Path | None, *, pcap: bool = False,
-                 spawn_offsets: bool = True) -> None:
+                 spawn_offsets: bool = True, mesh: str | None = None) -> None:
+        """mesh: distributed mode's mesh connection (default `default_mesh_connection()`); ignored
+        in centralized mode."""
         if len(connections) not in (1, scenario.n):
             raise ValueError(f"give one connection for all vehicles or one per vehicle ({scenario.n}), "
                              f"got {len(connections)}")
@@ -58,6 +71,9 @@ class RealtimeRun:
         self.pcap = pcap
         self.spawn_offsets = spawn_offsets
         self.links = []
+        self.mesh = mesh
+        self.mesh_link = None
+        self.supervisor: Supervisor | None = None
         self.session: RunSession | None = None
         self.signals: list[str] = []  # "sigint"/"sigterm"/"sighup", in the order received
         self.terminal: Terminal | None = None
@@ -107,7 +123,13 @@ class RealtimeRun:
                 if link.connect_error is not None:
                     print(f"gcs: {conn}: {link.connect_error.strerror or link.connect_error}; retrying every "
                           f"{TCP_RECONNECT_S:g} s", file=sys.stderr, flush=True)
-            station = session.make_station(loop, fleet, lambda track: track.runner if track else None, self.on_cycle)
+            if s.architecture.distributed:
+                self.supervisor = Supervisor(s, loop, time.time() - loop.time())
+                self.mesh_link = await open_link(self.mesh or default_mesh_connection(), session.endpoint(), None,
+                                                 tlog=session.tlog, pcap=session.pcap, run_start_s=run_start)
+                self.supervisor.bind(self.mesh_link.runner)
+            station = session.make_station(loop, fleet, lambda track: track.runner if track else None, self.on_cycle,
+                                           supervisor=self.supervisor)
             station.on_cycle.append(lambda st, now: st.mission.finished and finished.set())
             for sig in eventloop.stop_signals(LANDING_SIGNALS):  # not SIGHUP under nohup
                 loop.add_signal_handler(sig, self._interrupt, sig)
@@ -138,6 +160,8 @@ class RealtimeRun:
     def _close_links(self) -> None:
         for link in self.links:
             link.close()
+        if self.mesh_link is not None:
+            self.mesh_link.close()
 
     def _loop_exception(self, loop, context: dict) -> None:
         """An exception in a callback (the station's cycle, a datagram handler) would otherwise be

@@ -339,6 +339,16 @@ class Scenario:
     def with_overrides(self, **changes) -> "Scenario":
         return replace(self, **changes)
 
+    def with_architecture(self, mode: str, where: str = "--architecture") -> "Scenario":
+        """The same scenario flown `mode` ("centralized" | "distributed"; a command line's override),
+        its local_link and extrapolation settings kept."""
+        if mode not in ARCHITECTURES:
+            raise ScenarioError(f"{where}: expected one of {', '.join(ARCHITECTURES)}, got {mode!r}")
+        if mode == "distributed" and self.signing.enabled:
+            raise ScenarioError(f"{where}: distributed flight with [signing] is not supported yet (the companions "
+                                f"do not sign)")
+        return replace(self, architecture=replace(self.architecture, mode=mode))
+
 
 def load(path: str | Path) -> Scenario:
     path = Path(path)

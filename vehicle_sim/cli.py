@@ -27,6 +27,7 @@ import signal
 import sys
 import time
 import traceback
+from typing import Awaitable, Callable
 
 from protocol import eventloop, layout, lifeline
 from protocol.components import KINDS, parse_kinds
@@ -149,7 +150,13 @@ def ports(args, index: int) -> tuple[int, int]:
     return vehicle, gcs
 
 
-async def run(args) -> int:
+async def run(args, extra: Callable[[VehicleHost], Awaitable[None]] | None = None) -> int:
+    """Serve the vehicles until a signal, --duration or the lifeline. `extra(host)`: a coroutine
+    started on this loop once the vehicles' links are open and their simulation runs (another
+    program's components beside the vehicles, e.g. tools/onboard_host.py's companions); it runs for
+    the host's lifetime and is cancelled, and awaited, when the host stops (its own `finally` closes
+    what it opened). If it fails the host stops: OSError (a port it cannot open) exits 2, anything
+    else 4."""
     loop = asyncio.get_running_loop()
     if args.lifeline_fd is not None:
         lifeline.check_fd(args.lifeline_fd)  # before any port is bound
@@ -221,6 +228,15 @@ async def run(args) -> int:
 
     reporter = None if args.quiet else loop.create_task(status())
     failure: list[str] = []
+    extra_failure: list[BaseException] = []
+    extra_task = None
+    if extra is not None:
+        def extra_done(task: asyncio.Task) -> None:
+            if not task.cancelled() and task.exception() is not None:
+                extra_failure.append(task.exception())
+                stop.set()
+        extra_task = loop.create_task(extra(host))
+        extra_task.add_done_callback(extra_done)
 
     def on_exception(loop, context) -> None:
         # An exception in a vehicle's callback would otherwise be logged and leave that vehicle
@@ -235,11 +251,22 @@ async def run(args) -> int:
     try:
         await stop.wait()
     finally:
+        if extra_task is not None and not extra_task.done():
+            extra_task.cancel()
+            await asyncio.gather(extra_task, return_exceptions=True)  # its cleanup, before the links close
         host.stop()
         if reporter:
             reporter.cancel()
         for link in links:
             link.close()
+    if extra_failure:
+        exc = extra_failure[0]
+        if isinstance(exc, OSError):
+            print(f"vehicle-sim: {exc}", file=sys.stderr, flush=True)
+            return 2
+        print(f"vehicle-sim: unexpected error beside the vehicles, stopped\n"
+              f"{''.join(traceback.format_exception(exc))}", file=sys.stderr, flush=True)
+        return 4
     if failure:
         print(f"vehicle-sim: unexpected error, stopped\n{failure[0]}", file=sys.stderr, flush=True)
         return 4
@@ -266,13 +293,20 @@ def write_host_stats(path: str, host: VehicleHost) -> None:
         json.dump(stats, f, indent=2)
 
 
+def check_args(args) -> str | None:
+    """What is wrong with parsed arguments (one line), or None."""
+    if not 1 <= args.count <= layout.MAX_VEHICLES:
+        return f"--count must be 1..{layout.MAX_VEHICLES}"
+    if args.lifeline_grace < 0:
+        return "--lifeline-grace must be >= 0 s"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if not 1 <= args.count <= layout.MAX_VEHICLES:
-        print(f"vehicle-sim: --count must be 1..{layout.MAX_VEHICLES}", file=sys.stderr)
-        return 2
-    if args.lifeline_grace < 0:
-        print("vehicle-sim: --lifeline-grace must be >= 0 s", file=sys.stderr)
+    problem = check_args(args)
+    if problem:
+        print(f"vehicle-sim: {problem}", file=sys.stderr)
         return 2
     try:
         return eventloop.run(run(args), args.event_loop)
