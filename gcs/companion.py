@@ -87,8 +87,9 @@ class FormationCompanion:
         now = scheduler.time()
         self.autopilot_endpoint = Endpoint(endpoint_config(sysid, codec=codec), now)
         self.mesh_endpoint = Endpoint(endpoint_config(sysid, codec=codec), now)
-        for ep in (self.autopilot_endpoint, self.mesh_endpoint):
-            ep.streams.register(_ID_HEARTBEAT, self._heartbeat, STATUS_PERIOD_S, now)
+        self.autopilot_endpoint.streams.register(_ID_HEARTBEAT, self._heartbeat, STATUS_PERIOD_S, now)
+        self.mesh_endpoint.streams.register(_ID_HEARTBEAT, self._mesh_heartbeat, STATUS_PERIOD_S, now)
+        self._mesh_said_active = False  # what our last HEARTBEAT on the mesh said
         self.autopilot = None  # runners, bound by the driver (bind)
         self.mesh = None
         self.scenario: Scenario | None = None
@@ -350,6 +351,11 @@ class FormationCompanion:
         return int(now * 1000) & 0xFFFFFFFF
 
     def _broadcast(self, now: float) -> None:
+        if self.flying() != self._mesh_said_active:
+            # A change of state goes out at once, not at the next 1 Hz HEARTBEAT: the neighbours
+            # count us only once we say ACTIVE, and at the formation's start a leader may leave
+            # their range within that second.
+            self.mesh.send_heartbeat()
         track = self.own_track()
         if track is None or track.offset_ned_m is None:
             return
@@ -395,6 +401,11 @@ class FormationCompanion:
         status = mavlink.MAV_STATE_ACTIVE if self.flying() else mavlink.MAV_STATE_STANDBY
         return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
                                                  0, self.crc, status, 3)
+
+    def _mesh_heartbeat(self, now: float):
+        msg = self._heartbeat(now)
+        self._mesh_said_active = msg.system_status == mavlink.MAV_STATE_ACTIVE
+        return msg
 
     def as_dict(self) -> dict:
         """The companion's own account of its flight (summary.json's companions[])."""

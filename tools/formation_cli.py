@@ -12,6 +12,8 @@
     formation fuzz              hostile MAVLink against a flying vehicle or the ground station
     formation mesh-relay        the inter-vehicle radio mesh (distributed mode) on UDP 26000: range,
                                 loss and delay between the companions' mesh radios
+    formation companion         one formation companion as its own process (--autopilot CONN --mesh CONN
+                                --sysid N [--tlog FILE]), as on a vehicle's companion computer
     formation soak              20 vehicles, an hour of simulated flight under faults: memory growth,
                                 rate drift, errors, table sizes (JSON report)
 
@@ -28,13 +30,16 @@ from __future__ import annotations
 import argparse
 import errno
 import importlib
+import json
 import signal
 import subprocess
 import sys
+import threading
 import traceback
 from pathlib import Path
 
 from protocol import eventloop, layout
+from protocol.atomicfile import write_json
 from protocol.connstr import parse_connection
 from protocol.fastcodec import CODECS
 from protocol.lifeline import Lifeline
@@ -43,7 +48,7 @@ from gcs.outcome import EXIT_ERROR, exit_status, outcome_line
 from gcs.progress import ProgressPrinter, print_summary
 from gcs.realtime import RealtimeRun, default_connections
 from gcs.rundir import RunDirError, make_run_dir
-from gcs.scenario import Scenario, ScenarioError, load, locate
+from gcs.scenario import ARCHITECTURES, Scenario, ScenarioError, load, locate
 
 
 def _scenario(args) -> Scenario:
@@ -59,6 +64,8 @@ def _scenario(args) -> Scenario:
         scenario = scenario.with_overrides(**changes)
     if args.signing_key:
         scenario = scenario.with_signing_key(args.signing_key)
+    if getattr(args, "architecture", None):
+        scenario = scenario.with_architecture(args.architecture)
     return scenario
 
 
@@ -78,9 +85,12 @@ def _plots(run_dir: Path, enabled: bool) -> None:
     print(f"formation: {len(written)} plots in {run_dir / 'plots'}")
 
 
-def _vehicle_command(scenario: Scenario) -> list[str]:
+def _vehicle_command(scenario: Scenario, onboard: list[str] | None = None) -> list[str]:
+    """The vehicle host's command; `onboard`: tools.onboard_host's own arguments (distributed mode:
+    the host with a companion on each vehicle) instead of plain vehicle_sim."""
     spawn = ";".join(f"{v.spawn_ne_m[0]:g},{v.spawn_ne_m[1]:g}" for v in scenario.vehicles)
-    cmd = [sys.executable, "-m", "vehicle_sim", "--count", str(scenario.n), "--autopilot", scenario.mission.autopilot,
+    module = ["tools.onboard_host", *onboard] if onboard is not None else ["vehicle_sim"]
+    cmd = [sys.executable, "-m", *module, "--count", str(scenario.n), "--autopilot", scenario.mission.autopilot,
            f"--spawn={spawn}", "--quiet",
            "--origin", f"{scenario.geo_origin.lat_deg},{scenario.geo_origin.lon_deg},{scenario.geo_origin.alt_amsl_m}"]
     for name, value in scenario.vehicle_params.items():
@@ -97,13 +107,21 @@ def _vehicle_command(scenario: Scenario) -> list[str]:
     return cmd
 
 
-def _busy_port(vehicle_ports: list[int], connections: list[str]) -> str | None:
+def _busy_port(vehicle_ports: list[int], connections: list[str], distributed: bool = False) -> str | None:
     """The first port of the run that it cannot bind, as one line for the user; None when all are free.
 
     Vehicles of another run still on these ports would answer our ground station and be armed by it
-    (our own vehicle-sim could not bind): so check before anything is started."""
+    (our own vehicle-sim could not bind): so check before anything is started. Distributed: also the
+    companions' two ports per vehicle, the mesh relay's and our mesh radio's (protocol/layout.py)."""
     wanted = [("127.0.0.1", port, f"vehicle {i + 1}", "another run's vehicles? stop them first")
               for i, port in enumerate(vehicle_ports)]  # vehicle-sim's default --bind-host
+    if distributed:
+        hint = "another distributed run? stop it first"
+        for i in range(len(vehicle_ports)):
+            wanted += [("127.0.0.1", layout.companion_port(i), f"companion {i + 1}'s autopilot link", hint),
+                       ("127.0.0.1", layout.mesh_port(i), f"companion {i + 1}'s mesh radio", hint)]
+        wanted += [("127.0.0.1", layout.MESH_RELAY_PORT, "mesh relay", hint),
+                   ("127.0.0.1", layout.GCS_MESH_PORT, "ground station's mesh radio", hint)]
     for i, conn in enumerate(connections):
         spec = parse_connection(conn)
         local = spec.address if spec.kind == "udpin" else spec.bind  # tcp, plain udpout: nothing to bind
@@ -124,10 +142,11 @@ def _busy_port(vehicle_ports: list[int], connections: list[str]) -> str | None:
 
 def cmd_run(args) -> int:
     scenario = _scenario(args)
+    distributed = scenario.architecture.distributed
     vehicle_ports = [args.vehicle_port + i if args.vehicle_port else layout.vehicle_port(i) for i in range(scenario.n)]
     connections = ([f"udpin:127.0.0.1:{args.gcs_port + i}" for i in range(scenario.n)] if args.gcs_port
                    else default_connections(scenario, "127.0.0.1"))
-    busy = _busy_port(vehicle_ports, connections)
+    busy = _busy_port(vehicle_ports, connections, distributed)
     if busy:
         print(f"formation: {busy}", file=sys.stderr)
         return 2
@@ -137,27 +156,39 @@ def cmd_run(args) -> int:
     loop_args = ["--event-loop", args.event_loop]
     sim_args = ["--vehicle-port", str(args.vehicle_port)] if args.vehicle_port else []
     sim_args += ["--gcs-port", str(args.gcs_port)] if args.gcs_port else []
-    line = Lifeline()  # vehicle-sim stops when we are gone, kill -9 included
+    line = Lifeline()  # vehicle-sim (and the mesh relay) stop when we are gone, kill -9 included
     sim_args += ["--lifeline-fd", str(line.child_fd)]
-    vehicles = subprocess.Popen(_vehicle_command(scenario) + loop_args + sim_args, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE, pass_fds=[line.child_fd],
-                                text=True, start_new_session=True)  # our Ctrl-C must not reach it directly
-    line.started()
-    print(f"formation: {scenario.n} simulated {scenario.mission.autopilot} vehicles started (pid {vehicles.pid}); "
-          f"run directory {run_dir}", flush=True)
-    run = RealtimeRun(scenario, connections, run_dir, pcap=args.pcap)
-
-    def watch_vehicles(station, now):
-        if vehicles.poll() is not None and not station.mission.finished:
-            station.mission.abort(now, f"vehicle-sim exited (status {vehicles.returncode})")
-    run.on_cycle.append(watch_vehicles)
-    dashboard = None
-    from gcs.dashboard import Dashboard, use_dashboard  # rich; imported only for the live view
-    if not args.no_dashboard and use_dashboard(sys.stdout):
-        dashboard = Dashboard()
-    else:
-        run.on_cycle.append(ProgressPrinter(prefix="formation"))
+    children: list[tuple[str, subprocess.Popen]] = []
+    summary: dict = {}
     try:
+        onboard = None
+        if distributed:
+            scenario_file = str(locate(args.scenario))
+            relay = _start_mesh_relay(scenario_file, scenario.seed, run_dir, line, loop_args)
+            children.append(("mesh-relay", relay))
+            onboard = ["--scenario", scenario_file, "--seed", str(scenario.seed),
+                       "--companion-logs", str(run_dir / "companions")]
+        vehicles = subprocess.Popen(_vehicle_command(scenario, onboard) + loop_args + sim_args,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, pass_fds=[line.child_fd],
+                                    text=True, start_new_session=True)  # our Ctrl-C must not reach it directly
+        children.insert(0, ("vehicle host" if distributed else "vehicle-sim", vehicles))
+        line.started()
+        with_companions = " with a formation companion each, mesh relay" if distributed else ""
+        print(f"formation: {scenario.n} simulated {scenario.mission.autopilot} vehicles{with_companions} started "
+              f"(pid {vehicles.pid}); run directory {run_dir}", flush=True)
+        run = RealtimeRun(scenario, connections, run_dir, pcap=args.pcap)
+
+        def watch_vehicles(station, now):
+            for name, child in children:
+                if child.poll() is not None and not station.mission.finished:
+                    station.mission.abort(now, f"{name} exited (status {child.returncode})")
+        run.on_cycle.append(watch_vehicles)
+        dashboard = None
+        from gcs.dashboard import Dashboard, use_dashboard  # rich; imported only for the live view
+        if not args.no_dashboard and use_dashboard(sys.stdout):
+            dashboard = Dashboard()
+        else:
+            run.on_cycle.append(ProgressPrinter(prefix="formation"))
         if dashboard is not None:
             with dashboard:
                 run.on_cycle.append(dashboard)
@@ -165,16 +196,61 @@ def cmd_run(args) -> int:
         else:
             summary = eventloop.run(run.run(), args.event_loop)
     finally:
-        vehicles.send_signal(signal.SIGTERM)  # not SIGINT: a background job starts with it ignored
-        try:
-            _, err = vehicles.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            vehicles.kill()
-            _, err = vehicles.communicate()
+        for name, child in children:  # the vehicle host first: its companions stop before the mesh does
+            _stop_child(name, child)
         line.cut()
-        if vehicles.returncode not in (0, -signal.SIGTERM) and err:
-            print(f"formation: vehicle-sim: {err.strip()}", file=sys.stderr)
+    if distributed and summary:
+        _add_onboard_reports(summary, run_dir)
     return _finish(summary, run_dir, not args.no_plots)
+
+
+RELAY_READY_TIMEOUT_S = 20.0
+
+
+def _start_mesh_relay(scenario_file: str, seed: int, run_dir: Path, line: Lifeline, loop_args: list[str]):
+    """The mesh relay process (tools/mesh_relay.py), started with our lifeline; returns once it
+    listens (its first line), so the companions' first frames find it."""
+    cmd = [sys.executable, "-m", "tools.mesh_relay", "--scenario", scenario_file, "--seed", str(seed),
+           "--stats", str(run_dir / "mesh_relay.json"), "--lifeline-fd", str(line.child_fd), *loop_args]
+    relay = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, pass_fds=[line.child_fd], text=True,
+                             start_new_session=True)
+    ready: list[str] = []
+    reader = threading.Thread(target=lambda: ready.append(relay.stdout.readline()), daemon=True)
+    reader.start()
+    reader.join(RELAY_READY_TIMEOUT_S)
+    if not ready or not ready[0].startswith("mesh relay listening"):
+        relay.kill()
+        _, err = relay.communicate()
+        raise OSError(f"the mesh relay did not start: {(err or '').strip() or 'no word in '}"
+                      f"{'' if err else f'{RELAY_READY_TIMEOUT_S:g} s'}")
+    return relay
+
+
+def _stop_child(name: str, child: subprocess.Popen) -> None:
+    child.send_signal(signal.SIGTERM)  # not SIGINT: a background job starts with it ignored
+    try:
+        _, err = child.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        child.kill()
+        _, err = child.communicate()
+    if child.returncode not in (0, -signal.SIGTERM) and err:
+        print(f"formation: {name}: {err.strip()}", file=sys.stderr)
+
+
+def _add_onboard_reports(summary: dict, run_dir: Path) -> None:
+    """The onboard side's own accounts, written by its processes as they stopped, into summary.json's
+    `distributed` (companions_onboard, mesh_relay), as a batch run has them."""
+    distributed = summary.setdefault("distributed", {})
+    for key, path in (("companions_onboard", run_dir / "companions" / "companions.json"),
+                      ("mesh_relay", run_dir / "mesh_relay.json")):
+        try:
+            report = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            distributed[key] = {"missing": f"{path.name}: {exc}"}
+            continue
+        distributed[key] = report.get(key, report) if key == "companions_onboard" else report
+    if (run_dir / "summary.json").exists():
+        write_json(run_dir / "summary.json", summary)
 
 
 def cmd_batch(args) -> int:
@@ -253,6 +329,7 @@ LAZY_VERBS = {
     "soak": ("tools.soak", "fly many vehicles for a long simulated time under faults: memory, rates, errors"),
     "fuzz": ("tools.fuzz.run", "fire mutated MAVLink at a flying simulated vehicle or the ground station"),
     "mesh-relay": ("tools.mesh_relay", "the inter-vehicle radio mesh of the distributed mode: range, loss, delay"),
+    "companion": ("tools.companion", "one formation companion (the law on board a vehicle) pointed at any autopilot"),
 }
 # Verbs with a parser of their own (every option and --help belongs to the module's main).
 OWN_PARSER_VERBS = {
@@ -285,6 +362,10 @@ def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
         p.add_argument("--duration", type=float, help="formation phase length, s")
         p.add_argument("--seed", type=int, help="run seed (fault models); default the scenario's")
         p.add_argument("--pcap", action="store_true", help="also write flight.pcap")
+        p.add_argument("--architecture", choices=ARCHITECTURES,
+                       help="where the formation law runs, overriding the scenario's [architecture] mode: "
+                            "centralized (the ground station) or distributed (a companion on each vehicle, "
+                            "the mesh relay between them)")
         if name == "run":
             eventloop.add_argument(p)
         else:
