@@ -204,7 +204,8 @@ class Sweep:
 
     @classmethod
     def from_file(cls, path: str | Path, params: Sequence[str | Param] = (), seeds: int = 1, *,
-                  duration_s: float | None = None, base_seed: int | None = None) -> "Sweep":
+                  duration_s: float | None = None, base_seed: int | None = None,
+                  architecture: str | None = None) -> "Sweep":
         path = Path(path)
         try:
             data = tomllib.loads(path.read_text())
@@ -213,14 +214,14 @@ class Sweep:
         except tomllib.TOMLDecodeError as exc:
             raise SweepError(f"{path}: not valid TOML ({exc})") from None
         sweep = cls.from_dict(data, params, seeds, duration_s=duration_s, base_seed=base_seed, name=path.stem,
-                              base_dir=str(path.resolve().parent))
+                              base_dir=str(path.resolve().parent), architecture=architecture)
         sweep.scenario_file = str(path)
         return sweep
 
     @classmethod
     def from_dict(cls, data: Mapping, params: Sequence[str | Param] = (), seeds: int = 1, *,
                   duration_s: float | None = None, base_seed: int | None = None, name: str = "scenario",
-                  base_dir: str | None = None) -> "Sweep":
+                  base_dir: str | None = None, architecture: str | None = None) -> "Sweep":
         params = [p if isinstance(p, Param) else parse_param(p) for p in params]
         base = copy.deepcopy(dict(data))
         paths = [p.path for p in params]
@@ -241,6 +242,10 @@ class Sweep:
             base["duration_s"] = duration_s
         if base_seed is not None:
             base["seed"] = base_seed
+        if architecture is not None:
+            if "architecture.mode" in paths:
+                raise SweepError("--architecture: architecture.mode is also swept with --param; give one or the other")
+            base["architecture"] = {**dict(base.get("architecture", {})), "mode": architecture}
         resolved_name = _validate(base, name, base_dir, f"scenario {name}").name
         start = base.get("seed", 1)
         if isinstance(start, bool) or not isinstance(start, int):

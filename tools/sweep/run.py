@@ -323,6 +323,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--executor", default="local", metavar="local|serial|dask://HOST:PORT",
                    help="where the runs execute (default local processes; dask needs dask[distributed])")
     p.add_argument("--duration", type=float, metavar="S", help="formation phase length of every run, s")
+    p.add_argument("--architecture", choices=("centralized", "distributed"),
+                   help="where the law runs in every run, overriding the scenario's [architecture] mode "
+                        "(or sweep both: --param architecture.mode=centralized,distributed)")
     p.add_argument("--keep-runs", action="store_true", help="keep each run's batch directory under DIR/runs/<key>/")
     p.add_argument("--lost-rms", type=float, default=DEFAULT_LOST_RMS_M, metavar="M",
                    help=f"formation counts as lost above this steady-state RMS error (default {DEFAULT_LOST_RMS_M:g} m)")
@@ -345,7 +348,8 @@ def cmd_sweep(args) -> int:
             extra_lines = vlines_to_extra(args.vline)
         except ValueError as exc:
             raise SweepError(str(exc)) from None
-    sweep = Sweep.from_file(locate(args.scenario), args.param, args.seeds, duration_s=args.duration, base_seed=args.seed)
+    sweep = Sweep.from_file(locate(args.scenario), args.param, args.seeds, duration_s=args.duration, base_seed=args.seed,
+                             architecture=args.architecture)
     out = Path(args.out) if args.out else sweep.default_out()
     print(f"formation: sweep of {sweep.name}: {sweep.describe()} -> {out}", flush=True)
     if args.dry_run:
