@@ -5,6 +5,9 @@ the mask of vehicles flying the formation in that cycle (ready, armed, in OFFBOA
 fresh) and a function that says why a vehicle is out. Each cycle's mask holds from that cycle to the
 next, so the times add up to the formation phase's length.
 
+A ground station that resumed a formation in flight (distributed mode) counts from its first cycle
+(`counted_from_t_s`): the shares are of the time it saw, not of time before it was there.
+
 A run flew its formation when its formation phase ran to the end and the formation was held (at
 least two vehicles in it, or the one vehicle of a fleet of one) for at least `min_held_share` of
 that phase. Everything else is reported as not flown, with the reason (`verdict`).
@@ -29,6 +32,7 @@ class FormationMembership:
         self.left: list[list[tuple[float, str]]] = [[] for _ in range(n)]  # (formation t, why)
         self.rejoined: list[list[float]] = [[] for _ in range(n)]
         self._was = np.zeros(n, bool)
+        self.first_t_s: float | None = None  # formation time of the first cycle counted (> 0: a resumed run)
         self._last_t = 0.0
         self._started = False
         self._need = min(2, n)
@@ -45,7 +49,7 @@ class FormationMembership:
                 else:
                     self.left[k].append((round(t_formation_s, 3), why_out(k)))
         else:
-            self._started, self._last_t = True, t_formation_s
+            self._started, self._last_t, self.first_t_s = True, t_formation_s, t_formation_s
             for k in np.flatnonzero(~flying).tolist():  # out from the first cycle
                 self.left[k].append((round(t_formation_s, 3), why_out(k)))
         self._was = flying
@@ -104,4 +108,5 @@ class FormationMembership:
         return {"flown": self.flown(completed), "verdict": self.verdict(completed, duration_s, no_phase_reason),
                 "phase_s": round(self.phase_s, 3), "phase_completed": completed,
                 "held_s": round(self.held_s, 3), "held_share": round(share, 4) if math.isfinite(share) else None,
-                "min_held_share": self.min_held_share, "fleet_in_formation_s": round(self.fleet_s, 3)}
+                "min_held_share": self.min_held_share, "fleet_in_formation_s": round(self.fleet_s, 3),
+                "counted_from_t_s": round(self.first_t_s, 3) if self.first_t_s is not None else None}

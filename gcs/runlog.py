@@ -359,6 +359,7 @@ class RunRecorder:
             "wall_time_s": _round(wall_time_s),
             "realtime_factor": _round(sim_s / wall_time_s if wall_time_s > 0 else None),
             "formation": station.membership.report(mission.formation_completed, s.duration_s, mission.abort_reason),
+            "resumed": _resumed(station),
             "other_components": [c.as_dict(t0) for c in station.fleet.other_components()],
             "mission": {"phase": station.mission.phase, "abort_reason": station.mission.abort_reason,
                         "refused": mission.refused,
@@ -369,6 +370,19 @@ class RunRecorder:
             "warnings": list(s.warnings),
             "duplicate_sysids": {str(k): list(v) for k, v in getattr(station.fleet, "duplicate_sysids", {}).items()},
         }
+
+
+def _resumed(station) -> dict | None:
+    """A ground station that took over a formation in flight (distributed mode, restarted): when, in
+    the formation's time (the companions' FORM_T) and in this run's, and how long it supervised.
+    The summary's metrics, membership and `ended` are of that stretch; duration_s is the formation's
+    time at its end, as the companions count it. None for a run that started its formation itself."""
+    mission = station.mission
+    if mission.resumed_at_s is None:
+        return None
+    return {"at_formation_t_s": _round(mission.resumed_at_s - mission.formation_start_s, 3),
+            "at_run_t_s": _round(mission.resumed_at_s - (mission.started_s or mission.resumed_at_s), 3),
+            "supervised_s": _round(station.membership.phase_s, 3)}
 
 
 def _timing(station, sysid: int) -> dict:

@@ -107,21 +107,49 @@ def _vehicle_command(scenario: Scenario, onboard: list[str] | None = None) -> li
     return cmd
 
 
-def _busy_port(vehicle_ports: list[int], connections: list[str], distributed: bool = False) -> str | None:
+class OnboardPorts:
+    """Distributed mode's ports: protocol/layout.py's, or with `formation run --mesh-port BASE` one
+    block: the mesh relay on BASE, our mesh radio on BASE+1, companion i's autopilot link on BASE+2+i
+    and its mesh radio on BASE+2+n+i."""
+
+    def __init__(self, n: int, base: int | None = None) -> None:
+        self.base = base
+        if base is None:
+            self.relay, self.gcs_mesh = layout.MESH_RELAY_PORT, layout.GCS_MESH_PORT
+            self.companions = [layout.companion_port(i) for i in range(n)]
+            self.meshes = [layout.mesh_port(i) for i in range(n)]
+        else:
+            self.relay, self.gcs_mesh = base, base + 1
+            self.companions = [base + 2 + i for i in range(n)]
+            self.meshes = [base + 2 + n + i for i in range(n)]
+
+    def wanted(self) -> list[tuple[int, str]]:
+        out = [(self.relay, "mesh relay"), (self.gcs_mesh, "ground station's mesh radio")]
+        for i, (c, m) in enumerate(zip(self.companions, self.meshes)):
+            out += [(c, f"companion {i + 1}'s autopilot link"), (m, f"companion {i + 1}'s mesh radio")]
+        return out
+
+    def gcs_connection(self) -> str:
+        return f"udpout:127.0.0.1:{self.relay}?bind=127.0.0.1:{self.gcs_mesh}"
+
+    def host_args(self) -> list[str]:
+        if self.base is None:
+            return []
+        return ["--mesh-relay", f"127.0.0.1:{self.relay}", "--companion-port", str(self.companions[0]),
+                "--mesh-port", str(self.meshes[0])]
+
+
+def _busy_port(vehicle_ports: list[int], connections: list[str], onboard: OnboardPorts | None = None) -> str | None:
     """The first port of the run that it cannot bind, as one line for the user; None when all are free.
 
     Vehicles of another run still on these ports would answer our ground station and be armed by it
-    (our own vehicle-sim could not bind): so check before anything is started. Distributed: also the
-    companions' two ports per vehicle, the mesh relay's and our mesh radio's (protocol/layout.py)."""
+    (our own vehicle-sim could not bind): so check before anything is started. Distributed (`onboard`):
+    also the companions' two ports per vehicle, the mesh relay's and our mesh radio's."""
     wanted = [("127.0.0.1", port, f"vehicle {i + 1}", "another run's vehicles? stop them first")
               for i, port in enumerate(vehicle_ports)]  # vehicle-sim's default --bind-host
-    if distributed:
-        hint = "another distributed run? stop it first"
-        for i in range(len(vehicle_ports)):
-            wanted += [("127.0.0.1", layout.companion_port(i), f"companion {i + 1}'s autopilot link", hint),
-                       ("127.0.0.1", layout.mesh_port(i), f"companion {i + 1}'s mesh radio", hint)]
-        wanted += [("127.0.0.1", layout.MESH_RELAY_PORT, "mesh relay", hint),
-                   ("127.0.0.1", layout.GCS_MESH_PORT, "ground station's mesh radio", hint)]
+    if onboard is not None:
+        wanted += [("127.0.0.1", port, what, "another distributed run? stop it first (or choose --mesh-port)")
+                   for port, what in onboard.wanted()]
     for i, conn in enumerate(connections):
         spec = parse_connection(conn)
         local = spec.address if spec.kind == "udpin" else spec.bind  # tcp, plain udpout: nothing to bind
@@ -146,7 +174,8 @@ def cmd_run(args) -> int:
     vehicle_ports = [args.vehicle_port + i if args.vehicle_port else layout.vehicle_port(i) for i in range(scenario.n)]
     connections = ([f"udpin:127.0.0.1:{args.gcs_port + i}" for i in range(scenario.n)] if args.gcs_port
                    else default_connections(scenario, "127.0.0.1"))
-    busy = _busy_port(vehicle_ports, connections, distributed)
+    ports = OnboardPorts(scenario.n, args.mesh_port) if distributed else None
+    busy = _busy_port(vehicle_ports, connections, ports)
     if busy:
         print(f"formation: {busy}", file=sys.stderr)
         return 2
@@ -164,10 +193,10 @@ def cmd_run(args) -> int:
         onboard = None
         if distributed:
             scenario_file = str(locate(args.scenario))
-            relay = _start_mesh_relay(scenario_file, scenario.seed, run_dir, line, loop_args)
+            relay = _start_mesh_relay(scenario_file, scenario.seed, run_dir, line, loop_args + ["--port", str(ports.relay)])
             children.append(("mesh-relay", relay))
             onboard = ["--scenario", scenario_file, "--seed", str(scenario.seed),
-                       "--companion-logs", str(run_dir / "companions")]
+                       "--companion-logs", str(run_dir / "companions"), *ports.host_args()]
         vehicles = subprocess.Popen(_vehicle_command(scenario, onboard) + loop_args + sim_args,
                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, pass_fds=[line.child_fd],
                                     text=True, start_new_session=True)  # our Ctrl-C must not reach it directly
@@ -176,7 +205,8 @@ def cmd_run(args) -> int:
         with_companions = " with a formation companion each, mesh relay" if distributed else ""
         print(f"formation: {scenario.n} simulated {scenario.mission.autopilot} vehicles{with_companions} started "
               f"(pid {vehicles.pid}); run directory {run_dir}", flush=True)
-        run = RealtimeRun(scenario, connections, run_dir, pcap=args.pcap)
+        run = RealtimeRun(scenario, connections, run_dir, pcap=args.pcap,
+                          mesh=ports.gcs_connection() if distributed else None)
 
         def watch_vehicles(station, now):
             for name, child in children:
@@ -382,6 +412,10 @@ def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
             p.add_argument("--gcs-port", type=int, metavar="BASE",
                            help="ground-station UDP port of vehicle 1, consecutive for the others "
                                 "(default: PX4 layout, 14540+i)")
+            p.add_argument("--mesh-port", type=int, metavar="BASE",
+                           help="distributed: the onboard ports as one block from BASE (mesh relay BASE, our mesh "
+                                "radio BASE+1, companion i's autopilot link BASE+2+i, its mesh radio BASE+2+n+i; "
+                                "default protocol/layout.py's 26000, 26001, 24000+i, 25000+i)")
         p.set_defaults(fn=fn)
     p = sub.add_parser("plot", help="draw the figures of a run directory")
     p.add_argument("run_dir")

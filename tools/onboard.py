@@ -31,15 +31,20 @@ from protocol.udp import MavlinkLink, open_link
 HOST = "127.0.0.1"
 
 
-def autopilot_connection(index: int, vehicle_port: int | None = None, host: str = HOST) -> str:
-    """Companion `index`'s link to its autopilot: bound on companion_port(index), to the vehicle's port."""
+def autopilot_connection(index: int, vehicle_port: int | None = None, host: str = HOST,
+                         companion_port: int | None = None) -> str:
+    """Companion `index`'s link to its autopilot: bound on companion_port(index) (or `companion_port`),
+    to the vehicle's port (default vehicle_port(index))."""
     port = layout.vehicle_port(index) if vehicle_port is None else vehicle_port
-    return f"udpout:{host}:{port}?bind={host}:{layout.companion_port(index)}"
+    local = layout.companion_port(index) if companion_port is None else companion_port
+    return f"udpout:{host}:{port}?bind={host}:{local}"
 
 
-def mesh_connection(index: int, relay: tuple[str, int] = (HOST, layout.MESH_RELAY_PORT), host: str = HOST) -> str:
-    """Companion `index`'s mesh radio: bound on mesh_port(index), sending to the relay."""
-    return f"udpout:{relay[0]}:{relay[1]}?bind={host}:{layout.mesh_port(index)}"
+def mesh_connection(index: int, relay: tuple[str, int] = (HOST, layout.MESH_RELAY_PORT), host: str = HOST,
+                    mesh_port: int | None = None) -> str:
+    """Companion `index`'s mesh radio: bound on mesh_port(index) (or `mesh_port`), sending to the relay."""
+    local = layout.mesh_port(index) if mesh_port is None else mesh_port
+    return f"udpout:{relay[0]}:{relay[1]}?bind={host}:{local}"
 
 
 async def open_companion(sysid: int, autopilot: str, mesh: str, *, tlog: TlogWriter | None = None,
@@ -96,13 +101,14 @@ class OnboardFleet:
         return cls(companions, relay, tlogs)
 
     @classmethod
-    async def realtime(cls, indices, log_dir: Path | None, *, vehicle_ports=None, host: str = HOST,
-                       relay: tuple[str, int] = (HOST, layout.MESH_RELAY_PORT), local_link: dict | None = None,
-                       seed: int = 0, codec: str = "fast") -> "OnboardFleet":
+    async def realtime(cls, indices, log_dir: Path | None, *, vehicle_ports=None, companion_ports=None,
+                       mesh_ports=None, host: str = HOST, relay: tuple[str, int] = (HOST, layout.MESH_RELAY_PORT),
+                       local_link: dict | None = None, seed: int = 0, codec: str = "fast") -> "OnboardFleet":
         """Companions for fleet indices `indices` (sysid = index + 1) on the running asyncio loop:
-        each bound on companion_port(i) talking to its autopilot at vehicle_ports[k] (default the PX4
-        layout's vehicle_port(i)), and on mesh_port(i) talking to the relay; tlogs in
-        log_dir/<sysid>.tlog. A port that cannot be bound raises OSError (nothing left open)."""
+        each bound on companion_ports[k] (default companion_port(i)) talking to its autopilot at
+        vehicle_ports[k] (default the PX4 layout's vehicle_port(i)), and on mesh_ports[k] (default
+        mesh_port(i)) talking to the relay; tlogs in log_dir/<sysid>.tlog. A port that cannot be
+        bound raises OSError (nothing left open)."""
         run_start_s = asyncio.get_running_loop().time()
         if log_dir is not None:
             Path(log_dir).mkdir(parents=True, exist_ok=True)
@@ -113,9 +119,11 @@ class OnboardFleet:
                 tlog = TlogWriter(Path(log_dir) / f"{sysid}.tlog") if log_dir is not None else None
                 fleet.tlogs.append(tlog)
                 vport = vehicle_ports[k] if vehicle_ports is not None else None
+                cport = companion_ports[k] if companion_ports is not None else None
+                mport = mesh_ports[k] if mesh_ports is not None else None
                 companion, links = await open_companion(
-                    sysid, autopilot_connection(index, vport, host), mesh_connection(index, relay, host), tlog=tlog,
-                    local_link=local_link, seed=seed, codec=codec, run_start_s=run_start_s)
+                    sysid, autopilot_connection(index, vport, host, cport), mesh_connection(index, relay, host, mport),
+                    tlog=tlog, local_link=local_link, seed=seed, codec=codec, run_start_s=run_start_s)
                 fleet.companions.append(companion)
                 fleet.links += links
         except BaseException:

@@ -13,6 +13,8 @@ The arguments are `python -m vehicle_sim`'s (vehicle_sim/cli.py: ports, spawn po
   --companion-logs DIR   each companion's tlog (both links: what it heard and what it sent) as
                          DIR/<sysid>.tlog, flushed every second; DIR/companions.json at exit
   --mesh-relay HOST:PORT where the mesh relay listens (default 127.0.0.1:26000, tools/mesh_relay.py)
+  --companion-port BASE, --mesh-port BASE   the companions' own ports, vehicle k of this host's at
+                         BASE+k (default protocol/layout.py's 24000+i and 25000+i by fleet index i)
 
 Companion i is bound on 127.0.0.1:24000+i (its autopilot link, sending to vehicle i's port) and on
 127.0.0.1:25000+i (its mesh radio, sending to the relay): protocol/layout.py. Each vehicle's
@@ -54,6 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--companion-logs", metavar="DIR", help="write each companion's tlog as DIR/<sysid>.tlog")
     ap.add_argument("--mesh-relay", type=_address, default=("127.0.0.1", 26000), metavar="HOST:PORT",
                     help="the mesh relay's address (default 127.0.0.1:26000)")
+    ap.add_argument("--companion-port", type=int, metavar="BASE",
+                    help="port of this host's first companion's autopilot link, +1 per vehicle (default 24000+i)")
+    ap.add_argument("--mesh-port", type=int, metavar="BASE",
+                    help="port of this host's first companion's mesh radio, +1 per vehicle (default 25000+i)")
     return ap
 
 
@@ -62,9 +68,12 @@ def companions_extra(args, scenario):
     log_dir = Path(args.companion_logs) if args.companion_logs else None
 
     async def onboard(host) -> None:
-        indices = [host.index_of(k) for k in range(host.config.count)]
+        count = host.config.count
+        indices = [host.index_of(k) for k in range(count)]
         fleet = await OnboardFleet.realtime(
-            indices, log_dir, vehicle_ports=[vehicle_cli.ports(args, i)[0] for i in indices], host=args.bind_host,
+            indices, log_dir, vehicle_ports=[vehicle_cli.ports(args, i)[0] for i in indices],
+            companion_ports=[args.companion_port + k for k in range(count)] if args.companion_port else None,
+            mesh_ports=[args.mesh_port + k for k in range(count)] if args.mesh_port else None, host=args.bind_host,
             relay=args.mesh_relay, local_link=scenario.architecture.local_link,
             seed=scenario.seed if args.seed is None else args.seed)
         if not args.quiet:
