@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[2]
 N = 4
 KILL_AFTER_S = 15.0  # into the formation phase
 ABSENT_S = 30.0
-SETTLE_S = 3.0  # the RMS "before the kill" starts this far into the formation
+SETTLE_S = 5.0  # the RMS "before the kill" starts this far into the formation (past the start's transient)
 
 # paper_4_circle, spawned where the formation starts (r(0) + d_i): the error before the kill is the
 # formation's steady error, not its convergence from the spawn points, so before and during the
@@ -198,7 +198,9 @@ def test_ground_station_killed_and_restarted_the_formation_flies_on(tmp_path):
     during = formation_rms_m(logs, scenario, kill_unix_s, restart_unix_s)
     print(f"formation RMS from the companions' tlogs: {before:.3f} m before the kill, {during:.3f} m without "
           f"a ground station")
-    assert abs(during - before) <= 0.10 * before, (before, during)
+    # Not worse by more than 10 %. (Better is allowed: 5 s windows of this flight differ by about
+    # +-10 % anyway, and without a ground station process the machine has more time for the vehicles.)
+    assert during <= 1.10 * before, (before, during)
 
 
 @pytest.mark.realtime
