@@ -51,6 +51,10 @@ def tcp_port(index: int, base: int = SITL_TCP_PORT) -> int:
 #     companion i's link to its autopilot: 24000 + i (it sends to the autopilot's vehicle_port(i))
 #     companion i's mesh radio:            25000 + i
 #     the mesh relay (the radio medium):   26000; the ground station's mesh radio: 26001
+#     vehicle i's onboard link (its second MAVLink instance, where the companion sends): 14280 + i
+# The onboard port is PX4 SITL's (px4-rc.mavlink: `mavlink start -u $((14280+px4_instance)) -m onboard`,
+# its onboard payload link); 14280..14533 for every index stays below the ground station's 14540.
+ONBOARD_PORT = 14280
 MESH_RELAY_PORT = 26000
 GCS_MESH_PORT = 26001
 
@@ -65,3 +69,10 @@ def mesh_port(index: int) -> int:
     """Where vehicle `index`'s formation companion listens on the inter-vehicle mesh."""
     _check(index)
     return 25000 + index
+
+
+def onboard_port(index: int) -> int:
+    """Where vehicle `index` listens on its onboard link (its own MAVLink instance for the companion,
+    with its own stream table; vehicle_sim.host.HostConfig.onboard_links)."""
+    _check(index)
+    return ONBOARD_PORT + index

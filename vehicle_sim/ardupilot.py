@@ -168,8 +168,8 @@ class ArduPilotProfile(ProfileBase):
 
     def _push_home(self, now: float) -> None:
         ap = self.ap
-        ap._send(ap.home_position(now))
-        ap._send(ap.gps_global_origin(now))
+        ap._send_all(ap.home_position(now))
+        ap._send_all(ap.gps_global_origin(now))
 
     # ------------------------------------------------------------------ heartbeat, landed state
     def heartbeat_fields(self, now: float):
@@ -226,7 +226,7 @@ class ArduPilotProfile(ProfileBase):
         if mode == GUIDED:
             ap.setpoint = None  # GUIDED starts by holding where it is
         self._fly_mode(now)
-        ap._send(ap.heartbeat(now))  # Copter::set_mode pushes a HEARTBEAT on every mode change
+        ap._send_all(ap.heartbeat(now))  # Copter::set_mode pushes a HEARTBEAT on every mode change (all links)
 
     def _fly_mode(self, now: float) -> None:
         ap = self.ap

@@ -58,7 +58,13 @@ class StateRows:
 
 class Autopilot:
     """Vehicle `index` of `fleet`, speaking MAVLink through `endpoint`; its telemetry reads the state
-    through `state_rows` (the host's per-tick conversion; default: live reads)."""
+    through `state_rows` (the host's per-tick conversion; default: live reads).
+
+    Optionally a second link, the onboard link (`attach_onboard`): its own endpoint (own sequence
+    numbers and stream table, as each PX4 MAVLink instance has), for a companion computer. Requests
+    and commands are answered on the link they came on (`ep` is that link's endpoint while its
+    messages are handled, the main link's otherwise); STATUSTEXT goes out on every link; setpoints
+    and GCS heartbeats count from either."""
 
     def __init__(self, index: int, fleet, endpoint: Endpoint, clock: Clock, profile_cls,
                  geo_origin: GeoOrigin = GeoOrigin(), param_overrides: dict[str, float] | None = None,
@@ -66,7 +72,10 @@ class Autopilot:
         self.i = index
         self.fleet = fleet
         self._state_rows = state_rows if state_rows is not None else StateRows(fleet.state)
-        self.ep = endpoint
+        self.ep = endpoint  # the link being answered: the main one but while onboard messages are handled
+        self.main_ep = endpoint
+        self.onboard_ep: Endpoint | None = None
+        self.links: tuple[Endpoint, ...] = (endpoint,)
         self.clock = clock
         self.boot_s = clock.time()
         # Its own clock (time_boot_ms, TIMESYNC): booted `booted_before_s` earlier, drifting by `drift_ppm`.
@@ -141,7 +150,13 @@ class Autopilot:
         return int(self.since_boot_s(now) * 1000) & 0xFFFFFFFF
 
     def _send(self, msg, target_system: int | None = None) -> None:
+        """On the link being answered (see the class docstring)."""
         self.ep.send(msg, target_system)
+
+    def _send_all(self, msg, target_system: int | None = None) -> None:
+        """On every link (what PX4 and ArduPilot send to all their MAVLink instances)."""
+        for ep in self.links:
+            ep.send(msg, target_system)
 
     def say(self, severity: int, text: str) -> None:
         """STATUSTEXT to everyone on the link (and kept for tests and logs). A text longer than the
@@ -150,12 +165,12 @@ class Autopilot:
         self.statustexts.append((self.now(), severity, text))
         raw = text.encode("ascii", "replace")
         if len(raw) <= STATUSTEXT_MAX:
-            self._send(mavlink.MAVLink_statustext_message(severity, raw))
+            self._send_all(mavlink.MAVLink_statustext_message(severity, raw))
             return
         self._statustext_id = self._statustext_id % 0xFFFF + 1
         for seq, start in enumerate(range(0, len(raw) + 1, STATUSTEXT_MAX)):  # the last chunk ends in NUL
-            self._send(mavlink.MAVLink_statustext_message(severity, raw[start:start + STATUSTEXT_MAX],
-                                                          self._statustext_id, seq))
+            self._send_all(mavlink.MAVLink_statustext_message(severity, raw[start:start + STATUSTEXT_MAX],
+                                                              self._statustext_id, seq))
 
     def p_local(self) -> np.ndarray:
         """This vehicle's position in its own local frame (a fresh (3,) array)."""
@@ -306,6 +321,25 @@ class Autopilot:
             if handler is not None:
                 handler(m)
 
+    def attach_onboard(self, endpoint: Endpoint, now: float) -> None:
+        """The onboard link's endpoint: the same telemetry providers, but only HEARTBEAT (1 Hz)
+        streamed until the link asks for more (PX4's onboard instances start nearly silent too)."""
+        if self.onboard_ep is not None:
+            raise ValueError(f"vehicle {self.system_id} has an onboard link already")
+        self.onboard_ep = endpoint
+        self.links = (self.main_ep, endpoint)
+        for msg_id, provider in self._providers().items():
+            endpoint.register_stream(msg_id, provider, 1.0 if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT else None,
+                                     now)
+
+    def on_onboard_messages(self, msgs, source) -> None:
+        """Messages from the onboard link: handled as any, answered on that link."""
+        answering, self.ep = self.ep, self.onboard_ep
+        try:
+            self.on_messages(msgs, source)
+        finally:
+            self.ep = answering  # (a synchronous network may nest one link's handling in another's)
+
     def _on_heartbeat(self, m) -> None:
         if self.profile.is_gcs_heartbeat(m) and not accepted_unsigned(m):  # datalink liveness: verified only
             self.last_gcs_heartbeat_s = self.now()
@@ -390,7 +424,15 @@ class Autopilot:
     # ------------------------------------------------------------------ telemetry
     def _register_streams(self) -> None:
         rates = self.profile.default_rates_hz()
-        providers = {
+        now = self.boot_s
+        for msg_id, provider in self._providers().items():
+            hz = rates.get(msg_id)
+            self.ep.register_stream(msg_id, provider, None if not hz else 1.0 / hz, now)
+        self.profile.register_streams(now)
+
+    def _providers(self) -> dict:
+        """The telemetry every link can stream, by message id."""
+        return {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self.heartbeat,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: self.sys_status,
             mavlink.MAVLINK_MSG_ID_ATTITUDE: self.attitude,
@@ -402,11 +444,6 @@ class Autopilot:
             mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self.position_target_local_ned,
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.autopilot_version,
         }
-        now = self.boot_s
-        for msg_id, provider in providers.items():
-            hz = rates.get(msg_id)
-            self.ep.register_stream(msg_id, provider, None if not hz else 1.0 / hz, now)
-        self.profile.register_streams(now)
 
     def heartbeat(self, now: float):
         mav_type, base_mode, custom_mode, status = self.profile.heartbeat_fields(now)

@@ -10,6 +10,9 @@
     vehicle-sim --count 4 --signing-key fleet.key  # MAVLink 2 signing (key: `formation keygen fleet.key`)
     vehicle-sim --count 4 --components camera,companion   # each vehicle also carries a camera (compid 100)
                                                # and a companion computer (191), heartbeats and all
+    vehicle-sim --count 4 --onboard-links      # also an onboard link per vehicle for a companion computer:
+                                               # udpin on 14280+i (PX4 SITL's `-m onboard` port), its own
+                                               # streams (HEARTBEAT 1 Hz until asked), replies to its sender
 
 Ctrl-C, SIGTERM or SIGHUP stops cleanly (exit 0); an unexpected error stops the host with a message (exit 4).
 With --lifeline-fd (how `formation run` starts it) it also stops, with one line on stderr, once the
@@ -108,6 +111,12 @@ def build_parser() -> argparse.ArgumentParser:
                          "on --bind-host:5760+10i (any number of clients)")
     ap.add_argument("--tcp-port", type=int, default=layout.SITL_TCP_PORT,
                     help=f"with --tcp: port of vehicle 0 (default {layout.SITL_TCP_PORT}), +10 per vehicle")
+    ap.add_argument("--onboard-links", action="store_true",
+                    help="a second MAVLink link per vehicle for its companion computer, with its own streams "
+                         "(HEARTBEAT 1 Hz until asked): UDP on --bind-host:14280+i, answering whoever sends to it")
+    ap.add_argument("--onboard-port", type=int, metavar="BASE",
+                    help="with --onboard-links: port of vehicle 0's onboard link, consecutive for the others "
+                         "(default 14280+i, protocol/layout.py)")
     ap.add_argument("--param", type=parse_param, action="append", default=[], metavar="NAME=VALUE",
                     help="autopilot parameter for every vehicle (repeatable)")
     ap.add_argument("--rate", type=parse_rate, action="append", default=[], metavar="MESSAGE=HZ",
@@ -150,6 +159,11 @@ def ports(args, index: int) -> tuple[int, int]:
     return vehicle, gcs
 
 
+def onboard_port(args, index: int) -> int:
+    """Where vehicle `index` listens on its onboard link (--onboard-links)."""
+    return args.onboard_port + index - args.first_index if args.onboard_port else layout.onboard_port(index)
+
+
 async def run(args, extra: Callable[[VehicleHost], Awaitable[None]] | None = None) -> int:
     """Serve the vehicles until a signal, --duration or the lifeline. `extra(host)`: a coroutine
     started on this loop once the vehicles' links are open and their simulation runs (another
@@ -167,7 +181,8 @@ async def run(args, extra: Callable[[VehicleHost], Awaitable[None]] | None = Non
                         signing_key=load_key_file(args.signing_key) if args.signing_key else None,
                         allow_unsigned=tuple(args.allow_unsigned or DEFAULT_ALLOW_UNSIGNED),
                         components=args.components, clock_spread_s=args.clock_spread,
-                        clock_drift_ppm=args.clock_drift, clock_seed=args.clock_seed)
+                        clock_drift_ppm=args.clock_drift, clock_seed=args.clock_seed,
+                        onboard_links=args.onboard_links)
     host = VehicleHost(config, loop, epoch_unix_s=time.time() - loop.time())
     links = []
     try:
@@ -189,6 +204,12 @@ async def run(args, extra: Callable[[VehicleHost], Awaitable[None]] | None = Non
                                        ap.on_messages, timers=False)
                 links.append(link)
                 host.add_runner(link.runner)
+        for k, (ep, ap) in enumerate(zip(host.onboard_endpoints, host.autopilots)):  # none unless --onboard-links
+            # udpin: the companion speaks first (its HEARTBEAT), replies go where it was heard from.
+            link = await open_link(f"udpin:{args.bind_host}:{onboard_port(args, host.index_of(k))}", ep,
+                                   ap.on_onboard_messages, timers=False)
+            links.append(link)
+            host.add_runner(link.runner)
     except OSError as exc:
         for link in links:
             link.close()
@@ -198,6 +219,8 @@ async def run(args, extra: Callable[[VehicleHost], Awaitable[None]] | None = Non
     if not args.quiet:
         where = args.shared or (f"vehicle 0 serving tcp {args.bind_host}:{args.tcp_port} (+10 per vehicle)" if args.tcp
                                 else f"vehicle 0 on {args.bind_host}:{first_v} -> {args.gcs_host}:{first_g}")
+        if args.onboard_links:
+            where += f", onboard links on {args.bind_host}:{onboard_port(args, args.first_index)} (+1 per vehicle)"
         signed = f", signed (unsigned accepted: {', '.join(config.allow_unsigned) or 'none'})" if host.signing else ""
         print(f"vehicle-sim: {args.count} {args.autopilot} vehicles, sysids {args.first_index + 1}.."
               f"{args.first_index + args.count}, {where}{signed}", flush=True)
@@ -299,6 +322,8 @@ def check_args(args) -> str | None:
         return f"--count must be 1..{layout.MAX_VEHICLES}"
     if args.lifeline_grace < 0:
         return "--lifeline-grace must be >= 0 s"
+    if args.onboard_port is not None and not args.onboard_links:
+        return "--onboard-port needs --onboard-links"
     return None
 
 

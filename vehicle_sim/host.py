@@ -85,6 +85,11 @@ class HostConfig:
     """Each vehicle's crystal runs fast or slow by up to this many parts per million (drawn likewise)."""
     clock_seed: int = 0
     """Seeds the clocks' draws (with the vehicle index: the same vehicle gets the same clock on any host)."""
+    onboard_links: bool = False
+    """A second MAVLink link per vehicle for its companion computer (PX4 SITL's `-m onboard` instance
+    on 14280 + i, protocol.layout.onboard_port): its own endpoint, sequence numbers and stream table
+    (HEARTBEAT at 1 Hz until the companion asks for more), so the ground station's streams stay off
+    it and the companion's off the ground station's link. Off: the one link of every run before."""
 
     def __post_init__(self) -> None:
         if self.count < 1:
@@ -154,6 +159,17 @@ class VehicleHost:
             ep.streams.stagger(k / config.count)  # spread the fleet's telemetry over the ticks
             self.endpoints.append(ep)
             self.autopilots.append(ap)
+        # The onboard links, made after every main link (so signing link ids of those stay as without).
+        self.onboard_endpoints: list[Endpoint] = []
+        if config.onboard_links:
+            for k, (main, ap) in enumerate(zip(self.endpoints, self.autopilots)):
+                ep = Endpoint(EndpointConfig(main.system_id, main.component_id, heartbeat_interval_s=None,
+                                             mav_type=mavlink.MAV_TYPE_QUADROTOR, autopilot=profile.mav_autopilot,
+                                             signing=self.signing.link() if self.signing else None,
+                                             codec=config.codec), now)
+                ap.attach_onboard(ep, now)
+                ep.streams.stagger(k / config.count)
+                self.onboard_endpoints.append(ep)
         # Each vehicle's other components, sending through its endpoint (their frames signed on its link id).
         self.components: list[list[SimComponent]] = [
             [SimComponent(kind, ep.system_id, now, ep.config.signing.sign if ep.config.signing else None, ep.layouts)
@@ -173,16 +189,23 @@ class VehicleHost:
         return self.config.first_index + k
 
     # ------------------------------------------------------------------ attaching links
-    def attach_virtual(self, network, host: str = "127.0.0.1", gcs_host: str = "127.0.0.1") -> None:
-        """Each vehicle on its own address of a VirtualNetwork, PX4 SITL port layout."""
+    def attach_virtual(self, network, host: str = "127.0.0.1", gcs_host: str = "127.0.0.1",
+                       companion_host: str = "127.0.0.1") -> None:
+        """Each vehicle on its own address of a VirtualNetwork, PX4 SITL port layout; with onboard
+        links also on (host, onboard_port(i)), sending to its companion at companion_port(i)."""
         for k, (ep, ap) in enumerate(zip(self.endpoints, self.autopilots)):
             index = self.index_of(k)
             ep.add_remote((gcs_host, layout.gcs_port(index)))
             self.runners.append(network.attach(ep, (host, layout.vehicle_port(index)), ap.on_messages,
                                                timers=False))
+        for k, (ep, ap) in enumerate(zip(self.onboard_endpoints, self.autopilots)):
+            index = self.index_of(k)
+            ep.add_remote((companion_host, layout.companion_port(index)))
+            self.runners.append(network.attach(ep, (host, layout.onboard_port(index)), ap.on_onboard_messages,
+                                               timers=False))
 
     def attach_virtual_shared(self, network, address, gcs_address) -> None:
-        """Every vehicle on one address (shared link), sending to `gcs_address`."""
+        """Every vehicle on one address (shared link), sending to `gcs_address` (main links only)."""
         shared = network.attach_shared(address)
         for ep, ap in zip(self.endpoints, self.autopilots):
             ep.add_remote(gcs_address)
