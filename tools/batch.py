@@ -64,7 +64,7 @@ def _model_factory(scenario: Scenario):
         put((HOST, layout.gcs_port(i)), (HOST, layout.vehicle_port(i)), scenario.link_config(v.sysid),
             f"links (vehicle {v.sysid})")
         if scenario.architecture.distributed:
-            put((HOST, layout.companion_port(i)), (HOST, layout.vehicle_port(i)), scenario.architecture.local_link,
+            put((HOST, layout.companion_port(i)), (HOST, layout.onboard_port(i)), scenario.architecture.local_link,
                 "architecture.local_link")
     return lambda src, dst: by_address.get((src, dst))
 
@@ -104,6 +104,7 @@ def run_batch(scenario: Scenario, out: str | Path | None = None, *, write: bool 
                                       components=scenario.mission.components, codec=codec,
                                       clock_spread_s=scenario.mission.clock_spread_s,
                                       clock_drift_ppm=scenario.mission.clock_drift_ppm, clock_seed=scenario.seed,
+                                      onboard_links=scenario.architecture.distributed,  # the companions' own links
                                       **(host_config or {})), sched, DEFAULT_EPOCH_S)
         host.attach_virtual(net, HOST, HOST)
         offsets = {v.sysid: spawns[k] for k, v in enumerate(scenario.vehicles)} if spawn_offsets else None

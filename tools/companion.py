@@ -1,8 +1,9 @@
 """`formation companion`: one formation companion (gcs/companion.py) as its own process, pointed at
 any autopilot, the way it would run on a vehicle's companion computer.
 
-    formation companion --sysid 1                                   # vehicle 1 of a local vehicle-sim:
-        # autopilot udpout:127.0.0.1:14580?bind=127.0.0.1:24000, mesh udpout:127.0.0.1:26000?bind=127.0.0.1:25000
+    formation companion --sysid 1                # vehicle 1 of a local `vehicle-sim --onboard-links`:
+        # autopilot udpout:127.0.0.1:14280?bind=127.0.0.1:24000 (its onboard link, PX4 SITL's port),
+        # mesh udpout:127.0.0.1:26000?bind=127.0.0.1:25000
     formation companion --sysid 3 --autopilot tcp:127.0.0.1:5780 --mesh udpout:10.0.0.1:26000 --tlog c3.tlog
 
 It waits for the ground station's formation upload over the mesh, flies its vehicle's row of the
@@ -46,8 +47,8 @@ def _connection(text: str) -> str:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sysid", type=int, required=True, help="the vehicle's MAVLink system id (we are its compid 191)")
     p.add_argument("--autopilot", type=_connection, metavar="CONN",
-                   help="connection to the autopilot (default: the PX4 layout's port of vehicle SYSID, bound on "
-                        "127.0.0.1:24000+SYSID-1)")
+                   help="connection to the autopilot (default: the onboard link of vehicle SYSID, "
+                        "udpout:127.0.0.1:14280+SYSID-1, bound on 127.0.0.1:24000+SYSID-1)")
     p.add_argument("--mesh", type=_connection, metavar="CONN",
                    help="the mesh radio (default: the mesh relay 127.0.0.1:26000, bound on 127.0.0.1:25000+SYSID-1)")
     p.add_argument("--tlog", metavar="FILE", help="log both links (what it heard and what it sent) here")

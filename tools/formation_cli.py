@@ -109,8 +109,8 @@ def _vehicle_command(scenario: Scenario, onboard: list[str] | None = None) -> li
 
 class OnboardPorts:
     """Distributed mode's ports: protocol/layout.py's, or with `formation run --mesh-port BASE` one
-    block: the mesh relay on BASE, our mesh radio on BASE+1, companion i's autopilot link on BASE+2+i
-    and its mesh radio on BASE+2+n+i."""
+    block: the mesh relay on BASE, our mesh radio on BASE+1, companion i's autopilot link on BASE+2+i,
+    its mesh radio on BASE+2+n+i and vehicle i's onboard link (where that companion sends) on BASE+2+2n+i."""
 
     def __init__(self, n: int, base: int | None = None) -> None:
         self.base = base
@@ -118,15 +118,18 @@ class OnboardPorts:
             self.relay, self.gcs_mesh = layout.MESH_RELAY_PORT, layout.GCS_MESH_PORT
             self.companions = [layout.companion_port(i) for i in range(n)]
             self.meshes = [layout.mesh_port(i) for i in range(n)]
+            self.onboard = [layout.onboard_port(i) for i in range(n)]
         else:
             self.relay, self.gcs_mesh = base, base + 1
             self.companions = [base + 2 + i for i in range(n)]
             self.meshes = [base + 2 + n + i for i in range(n)]
+            self.onboard = [base + 2 + 2 * n + i for i in range(n)]
 
     def wanted(self) -> list[tuple[int, str]]:
         out = [(self.relay, "mesh relay"), (self.gcs_mesh, "ground station's mesh radio")]
-        for i, (c, m) in enumerate(zip(self.companions, self.meshes)):
-            out += [(c, f"companion {i + 1}'s autopilot link"), (m, f"companion {i + 1}'s mesh radio")]
+        for i, (c, m, v) in enumerate(zip(self.companions, self.meshes, self.onboard)):
+            out += [(c, f"companion {i + 1}'s autopilot link"), (m, f"companion {i + 1}'s mesh radio"),
+                    (v, f"vehicle {i + 1}'s onboard link")]
         return out
 
     def gcs_connection(self) -> str:
@@ -136,7 +139,7 @@ class OnboardPorts:
         if self.base is None:
             return []
         return ["--mesh-relay", f"127.0.0.1:{self.relay}", "--companion-port", str(self.companions[0]),
-                "--mesh-port", str(self.meshes[0])]
+                "--mesh-port", str(self.meshes[0]), "--onboard-port", str(self.onboard[0])]
 
 
 def _busy_port(vehicle_ports: list[int], connections: list[str], onboard: OnboardPorts | None = None) -> str | None:
@@ -144,7 +147,8 @@ def _busy_port(vehicle_ports: list[int], connections: list[str], onboard: Onboar
 
     Vehicles of another run still on these ports would answer our ground station and be armed by it
     (our own vehicle-sim could not bind): so check before anything is started. Distributed (`onboard`):
-    also the companions' two ports per vehicle, the mesh relay's and our mesh radio's."""
+    also the companions' two ports per vehicle, the vehicles' onboard links, the mesh relay's and our
+    mesh radio's."""
     wanted = [("127.0.0.1", port, f"vehicle {i + 1}", "another run's vehicles? stop them first")
               for i, port in enumerate(vehicle_ports)]  # vehicle-sim's default --bind-host
     if onboard is not None:
@@ -414,8 +418,9 @@ def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
                                 "(default: PX4 layout, 14540+i)")
             p.add_argument("--mesh-port", type=int, metavar="BASE",
                            help="distributed: the onboard ports as one block from BASE (mesh relay BASE, our mesh "
-                                "radio BASE+1, companion i's autopilot link BASE+2+i, its mesh radio BASE+2+n+i; "
-                                "default protocol/layout.py's 26000, 26001, 24000+i, 25000+i)")
+                                "radio BASE+1, companion i's autopilot link BASE+2+i, its mesh radio BASE+2+n+i, "
+                                "vehicle i's onboard link BASE+2+2n+i; default protocol/layout.py's 26000, 26001, "
+                                "24000+i, 25000+i, 14280+i)")
         p.set_defaults(fn=fn)
     p = sub.add_parser("plot", help="draw the figures of a run directory")
     p.add_argument("run_dir")

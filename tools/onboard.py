@@ -2,12 +2,13 @@
 companion per vehicle (gcs/companion.py) and the mesh relay (protocol/mesh.py).
 
 `OnboardFleet.virtual(...)` puts them on the in-memory network of a batch run: companion i at
-(HOST, companion_port(i)) talking to its autopilot at (HOST, vehicle_port(i)), and at
+(HOST, companion_port(i)) talking to its autopilot's onboard link at (HOST, onboard_port(i)) (the
+vehicle's own MAVLink instance for it: vehicle_sim HostConfig.onboard_links), and at
 (HOST, mesh_port(i)) on the mesh, whose relay sits at (HOST, MESH_RELAY_PORT). Each companion logs
 both of its links (what it heard and what it sent) to companions/<sysid>.tlog in the run directory.
 `await OnboardFleet.realtime(...)` does the same over real UDP on the running asyncio loop (what
 tools/onboard_host.py runs beside the simulated vehicles): companion i's autopilot link bound on
-127.0.0.1:companion_port(i) sending to its autopilot's port, its mesh link bound on
+127.0.0.1:companion_port(i) sending to its autopilot's onboard port, its mesh link bound on
 127.0.0.1:mesh_port(i) sending to the mesh relay process (tools/mesh_relay.py); the relay itself
 is its own process there. `open_companion(...)` is one companion on any two connection strings
 (`formation companion`, tools/companion.py).
@@ -34,8 +35,8 @@ HOST = "127.0.0.1"
 def autopilot_connection(index: int, vehicle_port: int | None = None, host: str = HOST,
                          companion_port: int | None = None) -> str:
     """Companion `index`'s link to its autopilot: bound on companion_port(index) (or `companion_port`),
-    to the vehicle's port (default vehicle_port(index))."""
-    port = layout.vehicle_port(index) if vehicle_port is None else vehicle_port
+    to the vehicle's onboard link (default onboard_port(index); `vehicle_port` for another port)."""
+    port = layout.onboard_port(index) if vehicle_port is None else vehicle_port
     local = layout.companion_port(index) if companion_port is None else companion_port
     return f"udpout:{host}:{port}?bind={host}:{local}"
 
@@ -91,7 +92,7 @@ class OnboardFleet:
         for i, vehicle in enumerate(scenario.vehicles):
             companion = FormationCompanion(vehicle.sysid, scheduler, epoch_unix_s, codec=codec)
             tlog = TlogWriter(run_dir / "companions" / f"{vehicle.sysid}.tlog") if run_dir else None
-            companion.autopilot_endpoint.add_remote((HOST, layout.vehicle_port(i)))
+            companion.autopilot_endpoint.add_remote((HOST, layout.onboard_port(i)))
             companion.mesh_endpoint.add_remote((HOST, layout.MESH_RELAY_PORT))
             autopilot = network.attach(companion.autopilot_endpoint, (HOST, layout.companion_port(i)), tlog=tlog)
             mesh = network.attach(companion.mesh_endpoint, (HOST, layout.mesh_port(i)), tlog=tlog)
@@ -105,8 +106,8 @@ class OnboardFleet:
                        mesh_ports=None, host: str = HOST, relay: tuple[str, int] = (HOST, layout.MESH_RELAY_PORT),
                        local_link: dict | None = None, seed: int = 0, codec: str = "fast") -> "OnboardFleet":
         """Companions for fleet indices `indices` (sysid = index + 1) on the running asyncio loop:
-        each bound on companion_ports[k] (default companion_port(i)) talking to its autopilot at
-        vehicle_ports[k] (default the PX4 layout's vehicle_port(i)), and on mesh_ports[k] (default
+        each bound on companion_ports[k] (default companion_port(i)) talking to its autopilot's
+        onboard link at vehicle_ports[k] (default onboard_port(i)), and on mesh_ports[k] (default
         mesh_port(i)) talking to the relay; tlogs in log_dir/<sysid>.tlog. A port that cannot be
         bound raises OSError (nothing left open)."""
         run_start_s = asyncio.get_running_loop().time()

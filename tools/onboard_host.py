@@ -16,11 +16,13 @@ The arguments are `python -m vehicle_sim`'s (vehicle_sim/cli.py: ports, spawn po
   --companion-port BASE, --mesh-port BASE   the companions' own ports, vehicle k of this host's at
                          BASE+k (default protocol/layout.py's 24000+i and 25000+i by fleet index i)
 
-Companion i is bound on 127.0.0.1:24000+i (its autopilot link, sending to vehicle i's port) and on
-127.0.0.1:25000+i (its mesh radio, sending to the relay): protocol/layout.py. Each vehicle's
-endpoint sends its telemetry to every address it knows (the ground station's port and the
-companion's, learned from the companion's first frame), so both hear it. Only UDP vehicle links
-(not --shared / --tcp) carry companions. Stops as vehicle_sim does; the companions stop with it.
+Companion i is bound on 127.0.0.1:24000+i (its autopilot link, sending to vehicle i's onboard link
+on 14280+i, which --onboard-links opens and this host always does; --onboard-port BASE moves it) and
+on 127.0.0.1:25000+i (its mesh radio, sending to the relay): protocol/layout.py. The onboard link is
+the vehicle's own MAVLink instance for its companion, with its own streams (what the companion asks
+for), so the ground station's link carries none of the companion's traffic and the companion none
+of the ground station's streams. Only UDP vehicle links (not --shared / --tcp) carry companions.
+Stops as vehicle_sim does; the companions stop with it.
 """
 from __future__ import annotations
 
@@ -71,7 +73,7 @@ def companions_extra(args, scenario):
         count = host.config.count
         indices = [host.index_of(k) for k in range(count)]
         fleet = await OnboardFleet.realtime(
-            indices, log_dir, vehicle_ports=[vehicle_cli.ports(args, i)[0] for i in indices],
+            indices, log_dir, vehicle_ports=[vehicle_cli.onboard_port(args, i) for i in indices],
             companion_ports=[args.companion_port + k for k in range(count)] if args.companion_port else None,
             mesh_ports=[args.mesh_port + k for k in range(count)] if args.mesh_port else None, host=args.bind_host,
             relay=args.mesh_relay, local_link=scenario.architecture.local_link,
@@ -92,6 +94,7 @@ def companions_extra(args, scenario):
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.onboard_links = True  # the companions' own links (vehicle_sim --onboard-links)
     problem = vehicle_cli.check_args(args)
     if problem is None and (args.shared or args.tcp):
         problem = "--shared and --tcp are not for companions: each companion talks to its vehicle's own UDP port"

@@ -156,3 +156,22 @@ def test_ground_station_lost_for_30_s_the_distributed_formation_flies_on(tmp_pat
     assert said["distributed"] == [[]] * 4
     assert all(texts for texts in said["centralized"]), said["centralized"]
     assert cent.summary["formation_rms_error_m"] > 3 * dist.summary["formation_rms_error_m"]
+
+
+def test_companions_talk_to_their_vehicles_onboard_links_and_hear_only_what_they_asked():
+    from protocol import layout
+    from tools.batch import HOST
+    result = run_batch(distributed("paper_4_circle", duration_s=20.0), write=False, history=False)
+    assert result.summary["ended"] == "completed"
+    paths, elapsed_s = result.network.paths, result.network.scheduler.time()
+    position_hz = result.station.scenario.rates.position_hz
+    for i in range(result.station.scenario.n):
+        companion, onboard = (HOST, layout.companion_port(i)), (HOST, layout.onboard_port(i))
+        main = (HOST, layout.vehicle_port(i))
+        assert (companion, main) not in paths and (main, companion) not in paths  # the main link: no companion
+        assert paths[(companion, onboard)].stats.sent > 0
+        heard = paths[(onboard, companion)].stats.sent
+        # Its LOCAL_POSITION_NED (asked for once the formation loaded), HEARTBEAT, a few answers:
+        # not the ground station's ATTITUDE, GLOBAL_POSITION_INT, SYS_STATUS, ... as well.
+        assert 0.5 * position_hz * elapsed_s < heard < (position_hz + 5) * elapsed_s
+        assert paths[(main, (HOST, layout.gcs_port(i)))].stats.sent > heard  # the ground station's streams

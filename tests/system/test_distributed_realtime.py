@@ -116,9 +116,11 @@ def _gcs(scenario_file: Path, out: Path, base: int) -> subprocess.Popen:
 
 @pytest.mark.realtime
 def test_ground_station_killed_and_restarted_the_formation_flies_on(tmp_path):
-    # base..+3 ground station, +4..+7 vehicles, +8 relay, +9 our mesh radio, +10.. companions, +14.. mesh radios
-    base = free_consecutive_ports(2 * N + 2 + 2 * N)
+    # base..+3 ground station, +4..+7 vehicles, +8 relay, +9 our mesh radio, +10.. companions, +14.. mesh radios,
+    # +18.. the vehicles' onboard links
+    base = free_consecutive_ports(2 * N + 2 + 3 * N)
     relay_port, companion_base, mesh_base = base + 2 * N, base + 2 * N + 2, base + 3 * N + 2
+    onboard_base = base + 4 * N + 2
     duration_s = KILL_AFTER_S + ABSENT_S + 10.0
     scenario_file = tmp_path / "kill.toml"
     scenario_file.write_text(SCENARIO.format(duration=duration_s))
@@ -137,7 +139,8 @@ def test_ground_station_killed_and_restarted_the_formation_flies_on(tmp_path):
                                  "--scenario", str(scenario_file), "--companion-logs", str(tmp_path / "companions"),
                                  "--gcs-port", str(base), "--vehicle-port", str(base + N),
                                  "--mesh-relay", f"127.0.0.1:{relay_port}", "--companion-port", str(companion_base),
-                                 "--mesh-port", str(mesh_base), "--lifeline-fd", str(line.child_fd)],
+                                 "--mesh-port", str(mesh_base), "--onboard-port", str(onboard_base),
+                                 "--lifeline-fd", str(line.child_fd)],
                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                 pass_fds=[line.child_fd], start_new_session=True)
         procs.append(host)

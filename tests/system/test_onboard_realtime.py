@@ -72,21 +72,24 @@ def _frames(path: Path):
 
 @pytest.mark.realtime
 def test_companion_process_beside_a_vehicle_sim_and_its_clean_stop(tmp_path):
-    base = free_consecutive_ports(5)  # ground station, vehicle, companion's autopilot link, its mesh radio, relay
+    # ground station, vehicle, companion's autopilot link, its mesh radio, relay, the vehicle's onboard link
+    base = free_consecutive_ports(6)
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", base))
     gcs.settimeout(0.5)
     tlog = tmp_path / "c1.tlog"
     sim = subprocess.Popen([sys.executable, "-m", "vehicle_sim", "--count", "1", "--gcs-port", str(base),
-                            "--vehicle-port", str(base + 1), "--quiet"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+                            "--vehicle-port", str(base + 1), "--onboard-links", "--onboard-port", str(base + 5),
+                            "--quiet"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     companion = subprocess.Popen([sys.executable, "-m", "tools", "companion", "--sysid", "1",
-                                  "--autopilot", f"udpout:127.0.0.1:{base + 1}?bind=127.0.0.1:{base + 2}",
+                                  "--autopilot", f"udpout:127.0.0.1:{base + 5}?bind=127.0.0.1:{base + 2}",
                                   "--mesh", f"udpout:127.0.0.1:{base + 4}?bind=127.0.0.1:{base + 3}",
                                   "--tlog", str(tlog)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                  text=True)
     try:
-        # The vehicle's telemetry reaches both its ground station (its fixed peer) and the companion
-        # (an address it learned from the companion's HEARTBEATs): the tlog, flushed every second, shows it.
+        # The vehicle's telemetry reaches its ground station (its fixed peer) on the main link and its
+        # HEARTBEAT the companion on the onboard link (which learned the companion's address from the
+        # companion's HEARTBEATs): the tlog, flushed every second, shows it.
         deadline = time.monotonic() + 30
         gcs_heard = companion_heard = False
         while time.monotonic() < deadline and not (gcs_heard and companion_heard):
@@ -108,4 +111,6 @@ def test_companion_process_beside_a_vehicle_sim_and_its_clean_stop(tmp_path):
     assert "companion: stopped" in out
     frames = _frames(tlog)
     assert ("HEARTBEAT", 1, 191) in frames  # what it sent is logged too
-    assert ("LOCAL_POSITION_NED", 1, 1) in frames  # the vehicle's default streams reach it as well
+    # The onboard link streams what its companion asks for (nothing yet: no formation, no request),
+    # not the main link's defaults the ground station hears.
+    assert {name for name, sysid, compid in frames if (sysid, compid) == (1, 1)} == {"HEARTBEAT"}
