@@ -280,11 +280,15 @@ class FormationCompanion:
 
     def _start_timers(self) -> None:
         self.close()
-        now = self.scheduler.time()
+        # Independent computers never share a phase: each companion's slots are offset by its own
+        # fraction of a period (the golden ratio's spread of sysids), so that companions hosted in one
+        # process (a simulator's) do not all wake in the same instant and delay the vehicles' tick.
+        start = self.scheduler.time()
+        phase = (self.sysid * 0.6180339887498949) % 1.0
         s = self.scenario
         for period_s, job in ((1.0 / s.rates.setpoint_hz, self._cycle), (1.0 / s.mesh.rate_hz, self._broadcast),
                               (STATUS_PERIOD_S, self._status)):
-            self._every(period_s, job, now)
+            self._every(period_s, job, start + phase * period_s)
 
     def _every(self, period_s: float, job, start_s: float) -> None:
         slot = [0]
