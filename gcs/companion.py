@@ -103,7 +103,6 @@ class FormationCompanion:
         self.start_unix_s: float | None = None
         self.stopped = False
         self.landed_itself = False
-        self.neighbour_sysids = np.zeros(0, int)  # N_i of our last cycle (the hysteresis' memory)
         self.target_ne_m: tuple[float, float] | None = None  # what we last sent (common frame)
         self.target_v_ne_m_s = (0.0, 0.0)
         self.cycles = 0
@@ -117,10 +116,11 @@ class FormationCompanion:
         # The neighbours as the law's input rows (scenario order), kept up to date as the mesh is heard
         # so that a cycle turns them into arrays at once instead of visiting every neighbour.
         self._row_of: dict[int, int] = {}
-        self._rows_p: list = []
-        self._rows_v: list = []
-        self._rows_heard_s: list = []
-        self._rows_flying: list = []
+        self._rows_p = np.zeros((0, 2))  # (n, 2) common frame, NaN never heard
+        self._rows_v = np.zeros((0, 2))
+        self._rows_heard_s = np.zeros(0)  # -inf: never heard
+        self._rows_flying = np.zeros(0, bool)
+        self._was_neighbour = np.zeros(0, bool)  # N_i of our last cycle, by row (the hysteresis' memory)
 
     # ------------------------------------------------------------------ wiring
     def bind(self, autopilot_runner, mesh_runner) -> None:
@@ -193,7 +193,9 @@ class FormationCompanion:
         nb.heard_s = now
         k = self._row_of.get(sysid)
         if k is not None:
-            self._rows_p[k], self._rows_v[k], self._rows_heard_s[k] = nb.p_ne_m, nb.v_ne_m_s, now
+            self._rows_p[k] = nb.p_ne_m
+            self._rows_v[k] = nb.v_ne_m_s
+            self._rows_heard_s[k] = now
 
     def _upload_chunk(self, m, src_sysid: int) -> None:
         done = self.upload.feed(m)
@@ -222,14 +224,14 @@ class FormationCompanion:
         self._index = scenario.sysids.index(self.sysid)
         self._row_of = {sysid: k for k, sysid in enumerate(scenario.sysids) if sysid != self.sysid}
         nbs = [self.neighbours.get(sysid) or Neighbour(sysid) for sysid in scenario.sysids]
-        self._rows_p = [nb.p_ne_m for nb in nbs]
-        self._rows_v = [nb.v_ne_m_s for nb in nbs]
-        self._rows_heard_s = [nb.heard_s for nb in nbs]
-        self._rows_flying = [nb.flying for nb in nbs]
+        self._rows_p = np.array([nb.p_ne_m for nb in nbs], float).reshape(-1, 2)
+        self._rows_v = np.array([nb.v_ne_m_s for nb in nbs], float).reshape(-1, 2)
+        self._rows_heard_s = np.array([nb.heard_s for nb in nbs], float)
+        self._rows_flying = np.array([nb.flying for nb in nbs], bool)
+        self._was_neighbour = np.zeros(scenario.n, bool)
         self.reference, self.biases = scenario.reference(), scenario.bias_schedule()
         self.law = onboard_law(scenario)
         self.fleet = Fleet(self.scheduler, scenario.geo_origin)
-        self.neighbour_sysids = np.zeros(0, int)
         self._sysids, self._leaders = np.array(scenario.sysids), scenario.leaders
         self._target_every = max(1, round(scenario.mesh.rate_hz / TARGET_REPORT_HZ))
         self._note(f"formation {crc:08x} loaded ({scenario.name}, {scenario.n} vehicles)")
@@ -266,7 +268,8 @@ class FormationCompanion:
         if self.running and start_unix_s == self.start_unix_s:
             return mavlink.MAV_RESULT_ACCEPTED  # a retry of the command we already follow
         self.start_unix_s, self.stopped, self.landed_itself = start_unix_s, False, False
-        self.neighbour_sysids, self.target_ne_m = np.zeros(0, int), None
+        self._was_neighbour[:] = False
+        self.target_ne_m = None
         self._note(f"formation started (t = 0 at UNIX {start_unix_s:.3f})")
         self._start_timers()
         return mavlink.MAV_RESULT_ACCEPTED
@@ -309,11 +312,11 @@ class FormationCompanion:
         """The fleet as we know it now: positions, velocities (common frame), ages, valid. A neighbour
         never heard has no position (NaN), no velocity, an infinite age and is not valid; one heard
         is valid while its companion says it flies the formation."""
-        p = np.array(self._rows_p, dtype=float)
-        v = np.array(self._rows_v, dtype=float)
-        heard_s = np.array(self._rows_heard_s, dtype=float)
+        p = self._rows_p.copy()
+        v = self._rows_v.copy()
+        heard_s = self._rows_heard_s
         ages = now - heard_s  # never heard: -inf, an infinite age
-        valid = np.array(self._rows_flying, dtype=bool) & (heard_s > -math.inf)
+        valid = self._rows_flying & (heard_s > -math.inf)
         track = self.own_track()
         k = self._index
         if track is not None and track.offset_ned_m is not None:
@@ -345,14 +348,14 @@ class FormationCompanion:
         if k not in rows:
             rows = np.sort(np.append(rows, k))
         me = int(np.searchsorted(rows, k))
-        sysids = self._sysids[rows]
-        was = np.flatnonzero(np.isin(sysids, self.neighbour_sysids))
-        previous = law.Adjacency.from_undirected(len(rows), np.full(len(was), me), was)
+        was = np.flatnonzero(self._was_neighbour[rows])
+        previous = law.Adjacency.from_undirected(len(rows), np.full(len(was), me), was) if len(was) else None
         cycle = law.formation_step(p[rows], v[rows], d[rows], self._leaders[rows], r, r_dot, self.law,
                                    previous_adjacency=previous, ages_s=ages[rows], bias_rates_ne_m_s=d_dot[rows],
                                    valid=valid[rows], with_metrics=False)
         adjacency = cycle.adjacency
-        self.neighbour_sysids = sysids[adjacency.src[adjacency.dst == me]]
+        self._was_neighbour[:] = False
+        self._was_neighbour[rows[adjacency.src[adjacency.dst == me]]] = True
         targets = cycle.targets
         if targets.has_target[me]:
             self.target_ne_m = (float(targets.p_target_ne_m[me, 0]), float(targets.p_target_ne_m[me, 1]))
