@@ -22,8 +22,8 @@ What it tells the mesh (the ground station overhears all of it):
   POSITION_TARGET_GLOBAL_INT  the target it last sent its autopilot, at TARGET_REPORT_HZ
   NAMED_VALUE_FLOAT 1 Hz    FORM_T: seconds since the formation started
   TUNNEL 1 Hz, to the ground station only (gcs/mesh_report.py): per neighbour heard in the last
-                            NEIGHBOUR_FORGET_S, the share of its frames that arrived in the last
-                            LINK_WINDOW_S (sequence numbers) and the seconds since the last one
+                            NEIGHBOUR_FORGET_S, the share of its position broadcasts that arrived
+                            over the last LINK_WINDOW_S and the seconds since the last one
 
 Commands (COMMAND_INT/COMMAND_LONG to compid 191, answered with COMMAND_ACK):
   MAV_CMD_MISSION_START (COMMAND_INT, x = UNIX seconds, y = microseconds of the formation's t = 0)
@@ -38,7 +38,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -52,7 +53,7 @@ from .scenario import Scenario, ScenarioError, from_dict
 
 COMPID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
 STATUS_PERIOD_S = 1.0
-LINK_WINDOW_S = 2.0  # link quality over this window
+LINK_WINDOW_S = 5.0  # the link report's quality is over this window
 NEIGHBOUR_FORGET_S = 10.0  # a neighbour silent this long leaves the status report
 SUPERVISOR_GRACE_S = 60.0
 TARGET_REPORT_HZ = 2.0  # POSITION_TARGET_GLOBAL_INT: for the ground station's record, not the law
@@ -78,7 +79,7 @@ class Neighbour:
     v_ne_m_s: tuple[float, float] = (0.0, 0.0)
     heard_s: float = -math.inf  # when its last position arrived
     flying: bool = False  # its companion's last HEARTBEAT said ACTIVE
-    window: list = field(default_factory=lambda: [0, 0])  # (received, lost) at the window's start
+    positions_heard: int = 0  # its GLOBAL_POSITION_INT broadcasts that reached us
 
 
 class FormationCompanion:
@@ -112,6 +113,7 @@ class FormationCompanion:
         self._timers: list = []
         self._index = None  # our row in the scenario's vehicles
         self._broadcasts = 0
+        self._quality_samples: deque = deque()  # (time, {sysid: positions heard}) over the link window
         self._target_every = 1
         # The neighbours as the law's input rows (scenario order), kept up to date as the mesh is heard
         # so that a cycle turns them into arrays at once instead of visiting every neighbour.
@@ -191,6 +193,7 @@ class FormationCompanion:
         nb.p_ne_m = (north, east)
         nb.v_ne_m_s = (m.vx * 0.01, m.vy * 0.01)
         nb.heard_s = now
+        nb.positions_heard += 1
         k = self._row_of.get(sysid)
         if k is not None:
             self._rows_p[k] = nb.p_ne_m
@@ -287,6 +290,7 @@ class FormationCompanion:
         # fraction of a period (the golden ratio's spread of sysids), so that companions hosted in one
         # process (a simulator's) do not all wake in the same instant and delay the vehicles' tick.
         start = self.scheduler.time()
+        self._quality_samples = deque([(start, {sysid: nb.positions_heard for sysid, nb in self.neighbours.items()})])
         phase = (self.sysid * 0.6180339887498949) % 1.0
         s = self.scenario
         for period_s, job in ((1.0 / s.rates.setpoint_hz, self._cycle), (1.0 / s.mesh.rate_hz, self._broadcast),
@@ -417,17 +421,23 @@ class FormationCompanion:
                 t_alt, self.target_v_ne_m_s[0], self.target_v_ne_m_s[1], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
 
     def link_quality(self, now: float) -> dict[int, tuple[float, float]]:
-        """Per neighbour heard lately: (share of its frames that arrived in the last window, age s);
-        each call starts a new window."""
+        """Per neighbour heard lately: (the share of its position broadcasts, due at the mesh rate,
+        that arrived over the last LINK_WINDOW_S, capped at 1; the age of its last one, s). Counted
+        from the broadcasts rather than from sequence gaps: on a broadcast medium a frame sent to one
+        node (a report to the ground station) is a gap at every other, and is no loss. Called once
+        per report (each call closes one sample of the window)."""
+        samples = self._quality_samples
+        samples.append((now, {sysid: nb.positions_heard for sysid, nb in self.neighbours.items()}))
+        while len(samples) > 2 and now - samples[1][0] >= LINK_WINDOW_S:
+            samples.popleft()
+        start_s, counts = samples[0]
+        due = (now - start_s) * self.scenario.mesh.rate_hz
         out = {}
-        peers = self.mesh_endpoint.peers
         for sysid, nb in self.neighbours.items():
-            peer = peers.get((sysid, COMPID))
-            if peer is None or now - peer.last_heard_s > NEIGHBOUR_FORGET_S:
+            if now - nb.heard_s > NEIGHBOUR_FORGET_S:
                 continue
-            received, lost = peer.received - nb.window[0], peer.lost - nb.window[1]
-            nb.window = [peer.received, peer.lost]
-            out[sysid] = (received / (received + lost) if received + lost > 0 else 0.0, now - peer.last_heard_s)
+            arrived = nb.positions_heard - counts.get(sysid, 0)
+            out[sysid] = (min(1.0, arrived / due) if due > 0 else 0.0, now - nb.heard_s)
         return out
 
     def _status(self, now: float) -> None:

@@ -156,3 +156,18 @@ def test_ground_station_lost_for_30_s_the_distributed_formation_flies_on(tmp_pat
     assert said["distributed"] == [[]] * 4
     assert all(texts for texts in said["centralized"]), said["centralized"]
     assert cent.summary["formation_rms_error_m"] > 3 * dist.summary["formation_rms_error_m"]
+
+
+def test_the_mesh_link_report_is_what_each_pair_delivers():
+    """What companion i reports of j is the share of j's position broadcasts that reached it: an
+    ideal pair says 100 % (a report sent to the ground station alone is no loss to the others), a
+    pair losing half its frames about 50 %, as the relay's own counters say."""
+    mesh = dict(load(locate("paper_4_circle")).mesh.as_dict(), links={"default": {}, "pair": {"1-2": {"loss": 0.5}}})
+    result = run_batch(distributed("paper_4_circle", duration_s=30.0, mesh=mesh), write=False, history=False)
+    supervisor = result.station.supervisor
+    now = result.station.scheduler.time()
+    reported = {(link["from"], link["to"]): link["quality"] for link in supervisor.mesh_links(now)}
+    assert 0.3 <= reported[(1, 2)] <= 0.7  # over the report's 5 s window: 50 broadcasts, sd 0.07
+    assert reported[(2, 1)] >= 0.95 and reported[(1, 4)] >= 0.95 and reported[(3, 2)] >= 0.95
+    relay = result.onboard.relay.pair_stats()
+    assert 0.4 <= relay[(1, 2)].delivered / relay[(1, 2)].sent <= 0.6
