@@ -22,8 +22,8 @@ What it tells the mesh (the ground station overhears all of it):
   POSITION_TARGET_GLOBAL_INT  the target it last sent its autopilot, at TARGET_REPORT_HZ
   NAMED_VALUE_FLOAT 1 Hz    FORM_T: seconds since the formation started
   TUNNEL 1 Hz, to the ground station only (gcs/mesh_report.py): per neighbour heard in the last
-                            NEIGHBOUR_FORGET_S, the share of its frames that arrived in the last
-                            LINK_WINDOW_S (sequence numbers) and the seconds since the last one
+                            NEIGHBOUR_FORGET_S, the share of its position broadcasts that arrived
+                            over the last LINK_WINDOW_S and the seconds since the last one
 
 Commands (COMMAND_INT/COMMAND_LONG to compid 191, answered with COMMAND_ACK):
   MAV_CMD_MISSION_START (COMMAND_INT, x = UNIX seconds, y = microseconds of the formation's t = 0)
@@ -38,7 +38,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -52,7 +53,7 @@ from .scenario import Scenario, ScenarioError, from_dict
 
 COMPID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
 STATUS_PERIOD_S = 1.0
-LINK_WINDOW_S = 2.0  # link quality over this window
+LINK_WINDOW_S = 5.0  # the link report's quality is over this window
 NEIGHBOUR_FORGET_S = 10.0  # a neighbour silent this long leaves the status report
 SUPERVISOR_GRACE_S = 60.0
 TARGET_REPORT_HZ = 2.0  # POSITION_TARGET_GLOBAL_INT: for the ground station's record, not the law
@@ -78,7 +79,7 @@ class Neighbour:
     v_ne_m_s: tuple[float, float] = (0.0, 0.0)
     heard_s: float = -math.inf  # when its last position arrived
     flying: bool = False  # its companion's last HEARTBEAT said ACTIVE
-    window: list = field(default_factory=lambda: [0, 0])  # (received, lost) at the window's start
+    positions_heard: int = 0  # its GLOBAL_POSITION_INT broadcasts that reached us
 
 
 class FormationCompanion:
@@ -103,7 +104,6 @@ class FormationCompanion:
         self.start_unix_s: float | None = None
         self.stopped = False
         self.landed_itself = False
-        self.neighbour_sysids = np.zeros(0, int)  # N_i of our last cycle (the hysteresis' memory)
         self.target_ne_m: tuple[float, float] | None = None  # what we last sent (common frame)
         self.target_v_ne_m_s = (0.0, 0.0)
         self.cycles = 0
@@ -113,14 +113,16 @@ class FormationCompanion:
         self._timers: list = []
         self._index = None  # our row in the scenario's vehicles
         self._broadcasts = 0
+        self._quality_samples: deque = deque()  # (time, {sysid: positions heard}) over the link window
         self._target_every = 1
         # The neighbours as the law's input rows (scenario order), kept up to date as the mesh is heard
         # so that a cycle turns them into arrays at once instead of visiting every neighbour.
         self._row_of: dict[int, int] = {}
-        self._rows_p: list = []
-        self._rows_v: list = []
-        self._rows_heard_s: list = []
-        self._rows_flying: list = []
+        self._rows_p = np.zeros((0, 2))  # (n, 2) common frame, NaN never heard
+        self._rows_v = np.zeros((0, 2))
+        self._rows_heard_s = np.zeros(0)  # -inf: never heard
+        self._rows_flying = np.zeros(0, bool)
+        self._was_neighbour = np.zeros(0, bool)  # N_i of our last cycle, by row (the hysteresis' memory)
 
     # ------------------------------------------------------------------ wiring
     def bind(self, autopilot_runner, mesh_runner) -> None:
@@ -191,9 +193,12 @@ class FormationCompanion:
         nb.p_ne_m = (north, east)
         nb.v_ne_m_s = (m.vx * 0.01, m.vy * 0.01)
         nb.heard_s = now
+        nb.positions_heard += 1
         k = self._row_of.get(sysid)
         if k is not None:
-            self._rows_p[k], self._rows_v[k], self._rows_heard_s[k] = nb.p_ne_m, nb.v_ne_m_s, now
+            self._rows_p[k] = nb.p_ne_m
+            self._rows_v[k] = nb.v_ne_m_s
+            self._rows_heard_s[k] = now
 
     def _upload_chunk(self, m, src_sysid: int) -> None:
         done = self.upload.feed(m)
@@ -222,14 +227,14 @@ class FormationCompanion:
         self._index = scenario.sysids.index(self.sysid)
         self._row_of = {sysid: k for k, sysid in enumerate(scenario.sysids) if sysid != self.sysid}
         nbs = [self.neighbours.get(sysid) or Neighbour(sysid) for sysid in scenario.sysids]
-        self._rows_p = [nb.p_ne_m for nb in nbs]
-        self._rows_v = [nb.v_ne_m_s for nb in nbs]
-        self._rows_heard_s = [nb.heard_s for nb in nbs]
-        self._rows_flying = [nb.flying for nb in nbs]
+        self._rows_p = np.array([nb.p_ne_m for nb in nbs], float).reshape(-1, 2)
+        self._rows_v = np.array([nb.v_ne_m_s for nb in nbs], float).reshape(-1, 2)
+        self._rows_heard_s = np.array([nb.heard_s for nb in nbs], float)
+        self._rows_flying = np.array([nb.flying for nb in nbs], bool)
+        self._was_neighbour = np.zeros(scenario.n, bool)
         self.reference, self.biases = scenario.reference(), scenario.bias_schedule()
         self.law = onboard_law(scenario)
         self.fleet = Fleet(self.scheduler, scenario.geo_origin)
-        self.neighbour_sysids = np.zeros(0, int)
         self._sysids, self._leaders = np.array(scenario.sysids), scenario.leaders
         self._target_every = max(1, round(scenario.mesh.rate_hz / TARGET_REPORT_HZ))
         self._note(f"formation {crc:08x} loaded ({scenario.name}, {scenario.n} vehicles)")
@@ -266,7 +271,8 @@ class FormationCompanion:
         if self.running and start_unix_s == self.start_unix_s:
             return mavlink.MAV_RESULT_ACCEPTED  # a retry of the command we already follow
         self.start_unix_s, self.stopped, self.landed_itself = start_unix_s, False, False
-        self.neighbour_sysids, self.target_ne_m = np.zeros(0, int), None
+        self._was_neighbour[:] = False
+        self.target_ne_m = None
         self._note(f"formation started (t = 0 at UNIX {start_unix_s:.3f})")
         self._start_timers()
         return mavlink.MAV_RESULT_ACCEPTED
@@ -280,11 +286,16 @@ class FormationCompanion:
 
     def _start_timers(self) -> None:
         self.close()
-        now = self.scheduler.time()
+        # Independent computers never share a phase: each companion's slots are offset by its own
+        # fraction of a period (the golden ratio's spread of sysids), so that companions hosted in one
+        # process (a simulator's) do not all wake in the same instant and delay the vehicles' tick.
+        start = self.scheduler.time()
+        self._quality_samples = deque([(start, {sysid: nb.positions_heard for sysid, nb in self.neighbours.items()})])
+        phase = (self.sysid * 0.6180339887498949) % 1.0
         s = self.scenario
         for period_s, job in ((1.0 / s.rates.setpoint_hz, self._cycle), (1.0 / s.mesh.rate_hz, self._broadcast),
                               (STATUS_PERIOD_S, self._status)):
-            self._every(period_s, job, now)
+            self._every(period_s, job, start + phase * period_s)
 
     def _every(self, period_s: float, job, start_s: float) -> None:
         slot = [0]
@@ -305,11 +316,11 @@ class FormationCompanion:
         """The fleet as we know it now: positions, velocities (common frame), ages, valid. A neighbour
         never heard has no position (NaN), no velocity, an infinite age and is not valid; one heard
         is valid while its companion says it flies the formation."""
-        p = np.array(self._rows_p, dtype=float)
-        v = np.array(self._rows_v, dtype=float)
-        heard_s = np.array(self._rows_heard_s, dtype=float)
+        p = self._rows_p.copy()
+        v = self._rows_v.copy()
+        heard_s = self._rows_heard_s
         ages = now - heard_s  # never heard: -inf, an infinite age
-        valid = np.array(self._rows_flying, dtype=bool) & (heard_s > -math.inf)
+        valid = self._rows_flying & (heard_s > -math.inf)
         track = self.own_track()
         k = self._index
         if track is not None and track.offset_ned_m is not None:
@@ -341,14 +352,14 @@ class FormationCompanion:
         if k not in rows:
             rows = np.sort(np.append(rows, k))
         me = int(np.searchsorted(rows, k))
-        sysids = self._sysids[rows]
-        was = np.flatnonzero(np.isin(sysids, self.neighbour_sysids))
-        previous = law.Adjacency.from_undirected(len(rows), np.full(len(was), me), was)
+        was = np.flatnonzero(self._was_neighbour[rows])
+        previous = law.Adjacency.from_undirected(len(rows), np.full(len(was), me), was) if len(was) else None
         cycle = law.formation_step(p[rows], v[rows], d[rows], self._leaders[rows], r, r_dot, self.law,
                                    previous_adjacency=previous, ages_s=ages[rows], bias_rates_ne_m_s=d_dot[rows],
                                    valid=valid[rows], with_metrics=False)
         adjacency = cycle.adjacency
-        self.neighbour_sysids = sysids[adjacency.src[adjacency.dst == me]]
+        self._was_neighbour[:] = False
+        self._was_neighbour[rows[adjacency.src[adjacency.dst == me]]] = True
         targets = cycle.targets
         if targets.has_target[me]:
             self.target_ne_m = (float(targets.p_target_ne_m[me, 0]), float(targets.p_target_ne_m[me, 1]))
@@ -410,17 +421,23 @@ class FormationCompanion:
                 t_alt, self.target_v_ne_m_s[0], self.target_v_ne_m_s[1], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
 
     def link_quality(self, now: float) -> dict[int, tuple[float, float]]:
-        """Per neighbour heard lately: (share of its frames that arrived in the last window, age s);
-        each call starts a new window."""
+        """Per neighbour heard lately: (the share of its position broadcasts, due at the mesh rate,
+        that arrived over the last LINK_WINDOW_S, capped at 1; the age of its last one, s). Counted
+        from the broadcasts rather than from sequence gaps: on a broadcast medium a frame sent to one
+        node (a report to the ground station) is a gap at every other, and is no loss. Called once
+        per report (each call closes one sample of the window)."""
+        samples = self._quality_samples
+        samples.append((now, {sysid: nb.positions_heard for sysid, nb in self.neighbours.items()}))
+        while len(samples) > 2 and now - samples[1][0] >= LINK_WINDOW_S:
+            samples.popleft()
+        start_s, counts = samples[0]
+        due = (now - start_s) * self.scenario.mesh.rate_hz
         out = {}
-        peers = self.mesh_endpoint.peers
         for sysid, nb in self.neighbours.items():
-            peer = peers.get((sysid, COMPID))
-            if peer is None or now - peer.last_heard_s > NEIGHBOUR_FORGET_S:
+            if now - nb.heard_s > NEIGHBOUR_FORGET_S:
                 continue
-            received, lost = peer.received - nb.window[0], peer.lost - nb.window[1]
-            nb.window = [peer.received, peer.lost]
-            out[sysid] = (received / (received + lost) if received + lost > 0 else 0.0, now - peer.last_heard_s)
+            arrived = nb.positions_heard - counts.get(sysid, 0)
+            out[sysid] = (min(1.0, arrived / due) if due > 0 else 0.0, now - nb.heard_s)
         return out
 
     def _status(self, now: float) -> None:
