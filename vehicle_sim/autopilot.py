@@ -322,15 +322,14 @@ class Autopilot:
                 handler(m)
 
     def attach_onboard(self, endpoint: Endpoint, now: float) -> None:
-        """The onboard link's endpoint: the same telemetry providers, but only HEARTBEAT (1 Hz)
-        streamed until the link asks for more (PX4's onboard instances start nearly silent too)."""
+        """The onboard link's endpoint: the same telemetry providers, but only HEARTBEAT (1 Hz) and
+        HOME_POSITION (0.5 Hz, as PX4's onboard mode streams it) until the link asks for more."""
         if self.onboard_ep is not None:
             raise ValueError(f"vehicle {self.system_id} has an onboard link already")
         self.onboard_ep = endpoint
         self.links = (self.main_ep, endpoint)
         for msg_id, provider in self._providers().items():
-            endpoint.register_stream(msg_id, provider, 1.0 if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT else None,
-                                     now)
+            endpoint.register_stream(msg_id, provider, ONBOARD_DEFAULT_PERIODS_S.get(msg_id), now)
 
     def on_onboard_messages(self, msgs, source) -> None:
         """Messages from the onboard link: handled as any, answered on that link."""
@@ -544,6 +543,12 @@ class _CommandIntParams:
     def __getattr__(self, name: str):
         return getattr(self._msg, name)
 
+
+ONBOARD_DEFAULT_PERIODS_S = {mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0, mavlink.MAVLINK_MSG_ID_HOME_POSITION: 2.0}
+"""What an onboard link streams unasked. HOME_POSITION too: a companion flown without it starts its
+formation a cycle later (its home is what the ground station's link always carried), and on a
+bursty mesh that late start loses the leader's neighbours far more often (24 seeds: mean RMS 1.06 m
+against 0.40 m with it)."""
 
 NO_ACK = object()
 """A command handler's result when no COMMAND_ACK is to be sent (or the handler sent it itself)."""

@@ -12,7 +12,7 @@
                                                # and a companion computer (191), heartbeats and all
     vehicle-sim --count 4 --onboard-links      # also an onboard link per vehicle for a companion computer:
                                                # udpin on 14280+i (PX4 SITL's `-m onboard` port), its own
-                                               # streams (HEARTBEAT 1 Hz until asked), replies to its sender
+                                               # streams (HEARTBEAT, HOME_POSITION until asked), replies to its sender
 
 Ctrl-C, SIGTERM or SIGHUP stops cleanly (exit 0); an unexpected error stops the host with a message (exit 4).
 With --lifeline-fd (how `formation run` starts it) it also stops, with one line on stderr, once the
@@ -113,7 +113,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"with --tcp: port of vehicle 0 (default {layout.SITL_TCP_PORT}), +10 per vehicle")
     ap.add_argument("--onboard-links", action="store_true",
                     help="a second MAVLink link per vehicle for its companion computer, with its own streams "
-                         "(HEARTBEAT 1 Hz until asked): UDP on --bind-host:14280+i, answering whoever sends to it")
+                         "(HEARTBEAT 1 Hz, HOME_POSITION 0.5 Hz until asked): UDP on --bind-host:14280+i, "
+                         "answering whoever sends to it")
     ap.add_argument("--onboard-port", type=int, metavar="BASE",
                     help="with --onboard-links: port of vehicle 0's onboard link, consecutive for the others "
                          "(default 14280+i, protocol/layout.py)")

@@ -88,8 +88,9 @@ class HostConfig:
     onboard_links: bool = False
     """A second MAVLink link per vehicle for its companion computer (PX4 SITL's `-m onboard` instance
     on 14280 + i, protocol.layout.onboard_port): its own endpoint, sequence numbers and stream table
-    (HEARTBEAT at 1 Hz until the companion asks for more), so the ground station's streams stay off
-    it and the companion's off the ground station's link. Off: the one link of every run before."""
+    (HEARTBEAT 1 Hz and HOME_POSITION 0.5 Hz until the companion asks for more), so the ground
+    station's streams stay off it and the companion's off the ground station's link. Off: the one
+    link of every run before."""
 
     def __post_init__(self) -> None:
         if self.count < 1:

@@ -111,6 +111,7 @@ def test_companion_process_beside_a_vehicle_sim_and_its_clean_stop(tmp_path):
     assert "companion: stopped" in out
     frames = _frames(tlog)
     assert ("HEARTBEAT", 1, 191) in frames  # what it sent is logged too
-    # The onboard link streams what its companion asks for (nothing yet: no formation, no request),
-    # not the main link's defaults the ground station hears.
-    assert {name for name, sysid, compid in frames if (sysid, compid) == (1, 1)} == {"HEARTBEAT"}
+    # The onboard link streams what its companion asks for (nothing yet: no formation, no request)
+    # beside its HEARTBEAT and HOME_POSITION, not the main link's defaults the ground station hears.
+    assert {name for name, sysid, compid in frames if (sysid, compid) == (1, 1)} <= {"HEARTBEAT", "HOME_POSITION"}
+    assert ("LOCAL_POSITION_NED", 1, 1) not in frames and ("ATTITUDE", 1, 1) not in frames

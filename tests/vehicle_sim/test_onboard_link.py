@@ -43,12 +43,13 @@ def _gcs_types(rig: SimRig, since: float) -> Counter:
     return Counter({kind: rig.count(kind, 1, since) for (_, kind) in list(rig.received)})
 
 
-def test_onboard_link_streams_only_its_heartbeat_until_asked():
+def test_onboard_link_streams_only_heartbeat_and_home_until_asked():
     rig = SimRig(onboard_links=True)
     companion = Companion(rig)
     rig.run(5.0)
-    assert set(companion.types()) == {"HEARTBEAT"}
+    assert set(companion.types()) == {"HEARTBEAT", "HOME_POSITION"}
     assert 4 <= companion.types()["HEARTBEAT"] <= 6  # 1 Hz
+    assert 2 <= companion.types()["HOME_POSITION"] <= 3  # 0.5 Hz
     gcs = _gcs_types(rig, 0.0)
     assert gcs["LOCAL_POSITION_NED"] > 20 and gcs["ATTITUDE"] > 20  # the main link's defaults as ever
 
