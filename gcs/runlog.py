@@ -334,6 +334,8 @@ class RunRecorder:
                 **_timing(station, v.sysid),
             })
         convergence = self._converged_at_s if self._cycles_in_formation else None
+        if station.mission.resumed_at_s is not None and not self._any_unconverged:
+            convergence = None  # resumed in flight and never out of the band since: not seen converging
         sent = (self.setpoints_at_formation_end or 0) - (self.setpoints_at_formation_start or 0)
         setpoint_rate = sent / flown / s.n if flown > 0 else None
         sim_s = station.scheduler.time() - (station.mission.started_s or 0.0)

@@ -186,6 +186,7 @@ def test_ground_station_killed_and_restarted_the_formation_flies_on(tmp_path):
     # Membership shares are of the supervised stretch, which ran to the formation's end.
     assert summary["formation"]["phase_s"] == pytest.approx(duration_s - resumed["at_formation_t_s"], abs=0.5)
     assert summary["distributed"]["resumed_at_s"] is not None
+    assert summary["convergence_time_s"] is None  # it never saw the formation converge: not 0 s
     assert summary["mission"]["phase"] == "done"
 
     logs = read_companion_logs(tmp_path / "companions", scenario)
