@@ -323,7 +323,9 @@ class Autopilot:
 
     def attach_onboard(self, endpoint: Endpoint, now: float) -> None:
         """The onboard link's endpoint: the same telemetry providers, but only HEARTBEAT (1 Hz) and
-        HOME_POSITION (0.5 Hz, as PX4's onboard mode streams it) until the link asks for more."""
+        HOME_POSITION (0.5 Hz, one of PX4's onboard-mode streams) until the link asks for more. Leaner
+        than PX4: its onboard mode (mavlink_main.cpp) also streams LOCAL_POSITION_NED at 30 Hz,
+        ATTITUDE at 100, GLOBAL_POSITION_INT at 50 and more, unasked."""
         if self.onboard_ep is not None:
             raise ValueError(f"vehicle {self.system_id} has an onboard link already")
         self.onboard_ep = endpoint

@@ -11,7 +11,7 @@
     vehicle-sim --count 4 --components camera,companion   # each vehicle also carries a camera (compid 100)
                                                # and a companion computer (191), heartbeats and all
     vehicle-sim --count 4 --onboard-links      # also an onboard link per vehicle for a companion computer:
-                                               # udpin on 14280+i (PX4 SITL's `-m onboard` port), its own
+                                               # udpin on 14280+i (PX4 SITL's onboard payload port), its own
                                                # streams (HEARTBEAT, HOME_POSITION until asked), replies to its sender
 
 Ctrl-C, SIGTERM or SIGHUP stops cleanly (exit 0); an unexpected error stops the host with a message (exit 4).

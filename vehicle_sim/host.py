@@ -86,8 +86,9 @@ class HostConfig:
     clock_seed: int = 0
     """Seeds the clocks' draws (with the vehicle index: the same vehicle gets the same clock on any host)."""
     onboard_links: bool = False
-    """A second MAVLink link per vehicle for its companion computer (PX4 SITL's `-m onboard` instance
-    on 14280 + i, protocol.layout.onboard_port): its own endpoint, sequence numbers and stream table
+    """A second MAVLink link per vehicle for its companion computer (on 14280 + i, the port of PX4
+    SITL's onboard payload instance, protocol.layout.onboard_port): its own endpoint, sequence numbers
+    and stream table
     (HEARTBEAT 1 Hz and HOME_POSITION 0.5 Hz until the companion asks for more), so the ground
     station's streams stay off it and the companion's off the ground station's link. Off: the one
     link of every run before."""
