@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import gc
+import traceback
 from typing import Any, Coroutine
 
 CHOICES = ("asyncio", "uvloop")
@@ -26,6 +27,23 @@ def run(coro: Coroutine[Any, Any, Any], loop: str = "asyncio") -> Any:
             raise ValueError("uvloop is not installed: pip install 'mavformation[uvloop]'") from None
         return uvloop.run(coro)
     return asyncio.run(coro)
+
+
+def stop_on_callback_error(loop: asyncio.AbstractEventLoop, stop: asyncio.Event, failures: list[str]):
+    """Make an exception in any loop callback stop the process (its traceback appended to `failures`,
+    `stop` set) instead of being logged while the rest runs on without that part. Returns the handler
+    it replaced, for loop.set_exception_handler when done."""
+    previous = loop.get_exception_handler()
+
+    def on_exception(loop, context) -> None:
+        exc = context.get("exception")
+        if exc is None:
+            loop.default_exception_handler(context)
+            return
+        failures.append("".join(traceback.format_exception(exc)))
+        stop.set()
+    loop.set_exception_handler(on_exception)
+    return previous
 
 
 def add_argument(parser) -> None:

@@ -24,7 +24,6 @@ import asyncio
 import errno
 import signal
 import sys
-import traceback
 
 from protocol import eventloop, layout
 from protocol.connstr import ConnectionStringError, parse_connection
@@ -76,15 +75,7 @@ async def serve(args, out=print) -> dict:
     installed = []
     failure: list[str] = []
 
-    def on_exception(loop, context) -> None:
-        exc = context.get("exception")
-        if exc is None:
-            loop.default_exception_handler(context)
-            return
-        failure.append("".join(traceback.format_exception(exc)))
-        stop.set()
-    previous = loop.get_exception_handler()
-    loop.set_exception_handler(on_exception)
+    previous = eventloop.stop_on_callback_error(loop, stop, failure)
     links = []
     companion = None
     try:

@@ -262,16 +262,9 @@ async def run(args, extra: Callable[[VehicleHost], Awaitable[None]] | None = Non
         extra_task = loop.create_task(extra(host))
         extra_task.add_done_callback(extra_done)
 
-    def on_exception(loop, context) -> None:
-        # An exception in a vehicle's callback would otherwise be logged and leave that vehicle
-        # dead in the air: stop the host instead, with a clear message.
-        exc = context.get("exception")
-        if exc is None:
-            loop.default_exception_handler(context)
-            return
-        failure.append("".join(traceback.format_exception(exc)))
-        stop.set()
-    loop.set_exception_handler(on_exception)
+    # An exception in a vehicle's callback would otherwise be logged and leave that vehicle dead in
+    # the air: stop the host instead, with a clear message.
+    eventloop.stop_on_callback_error(loop, stop, failure)
     try:
         await stop.wait()
     finally:
