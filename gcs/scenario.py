@@ -529,21 +529,23 @@ def _links(raw: Any, sysids: set[int]) -> dict:
     default = t.get("default", {})
     per_vehicle = t.get("vehicle", {})
     t.done()
-    try:
-        build_link(default, "links.default")
-    except ValueError as exc:
-        raise ScenarioError(str(exc)) from None
+    _check_link(default, "links.default")
     if not isinstance(per_vehicle, Mapping):
         raise ScenarioError(f"links.vehicle: expected tables keyed by sysid, got {per_vehicle!r}")
     for key, cfg in per_vehicle.items():
         if not str(key).isdigit() or int(key) not in sysids:
             raise ScenarioError(f"links.vehicle.{key}: no vehicle with that sysid (sysids: "
                                 f"{', '.join(map(str, sorted(sysids)))})")
-        try:
-            build_link(cfg, f"links.vehicle.{key}")
-        except ValueError as exc:
-            raise ScenarioError(str(exc)) from None
+        _check_link(cfg, f"links.vehicle.{key}")
     return {"default": dict(default), "vehicle": {str(k): dict(v) for k, v in per_vehicle.items()}}
+
+
+def _check_link(config: Any, where: str) -> None:
+    """A link's fault models build (protocol.faults.build_link), or a ScenarioError naming the field."""
+    try:
+        build_link(config, where)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
 
 
 def _architecture(t: _Table) -> ArchitectureSpec:
@@ -552,10 +554,7 @@ def _architecture(t: _Table) -> ArchitectureSpec:
     local = t.get("local_link", {})
     if not isinstance(local, Mapping):
         raise ScenarioError(f"architecture.local_link: expected a table, got {local!r}")
-    try:
-        build_link(local, "architecture.local_link")
-    except ValueError as exc:
-        raise ScenarioError(str(exc)) from None
+    _check_link(local, "architecture.local_link")
     t.done()
     return ArchitectureSpec(mode, dict(local), extrapolate)
 
